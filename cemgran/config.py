@@ -1,0 +1,673 @@
+"""Typed run configuration: dataclasses, TOML in and out, presets, validation.
+
+Units follow the FreeFEM programs (see DESIGN.md): lengths in mm, times in µs,
+stresses and moduli in MPa unless a name says otherwise (``E_GPa``), densities
+in kg/m³, frequencies in MHz. Strains are fractions (0.0158, not 1.58 %).
+
+A configuration is a frozen tree of dataclasses. ``load_config`` builds one from
+a preset, an optional TOML file and ``--set dotted.key=value`` overrides, then
+``validate`` rejects every invalid value before any computation with a message
+naming the key, the value and the allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, get_type_hints
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value: names the key, the value and what is allowed."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        self.key, self.value, self.allowed = key, value, allowed
+        super().__init__(f"config: {key} = {value!r} is invalid; allowed: {allowed}")
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class Material:
+    """Isotropic linear elastic material (Table 1 of the paper).
+
+    Attributes
+    ----------
+    rho : float
+        Mass density, kg/m³ (= N·µs²/mm⁴ in the mm/µs/MPa system).
+    E_GPa : float
+        Young's modulus, GPa.
+    nu : float
+        Poisson's ratio.
+    """
+
+    rho: float = 2600.0
+    E_GPa: float = 60.0
+    nu: float = 0.24
+
+    @property
+    def E(self) -> float:
+        """Young's modulus in MPa."""
+        return self.E_GPa * 1e3
+
+    @property
+    def lame_lambda(self) -> float:
+        """First Lamé coefficient λ, MPa (3D / plane strain)."""
+        return self.E * self.nu / ((1 + self.nu) * (1 - 2 * self.nu))
+
+    @property
+    def lame_mu(self) -> float:
+        """Shear modulus μ, MPa."""
+        return self.E / (2 * (1 + self.nu))
+
+    @property
+    def M(self) -> float:
+        """P-wave (uniaxial strain) modulus λ + 2μ, MPa."""
+        return self.lame_lambda + 2 * self.lame_mu
+
+    @property
+    def bulk(self) -> float:
+        """Bulk modulus K = λ + 2μ/3, MPa."""
+        return self.lame_lambda + 2 * self.lame_mu / 3
+
+    @property
+    def cp(self) -> float:
+        """P-wave speed sqrt(M/ρ), mm/µs (= km/s)."""
+        return math.sqrt(self.M / self.rho)
+
+    @property
+    def cs(self) -> float:
+        """S-wave speed sqrt(μ/ρ), mm/µs (= km/s)."""
+        return math.sqrt(self.lame_mu / self.rho)
+
+
+@dataclass(frozen=True)
+class BondMaterial(Material):
+    """Cement: elastic constants plus von Mises plasticity and Lemaitre damage.
+
+    Attributes
+    ----------
+    yield_MPa : float
+        Yield limit k (κ0 in the paper), MPa.
+    eps_p_activation : float
+        Accumulated plastic strain at which damage starts.
+    eps_p_max : float
+        Accumulated plastic strain at which damage reaches ``d_max``.
+    d_max : float
+        Maximal damage.
+    damage : bool
+        Switch the damage law off (pure plasticity) for verification.
+    """
+
+    rho: float = 1200.0
+    E_GPa: float = 3.5
+    nu: float = 0.33
+    yield_MPa: float = 135.0
+    eps_p_activation: float = 0.02
+    eps_p_max: float = 0.20
+    d_max: float = 0.8
+    damage: bool = True
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The edometric cell D0 = (0, width) × (0, height), mm."""
+
+    width: float = 30.0
+    height: float = 10.0
+
+
+@dataclass(frozen=True)
+class PackingConfig:
+    """How the sample is built.
+
+    Attributes
+    ----------
+    kind : str
+        ``"disks"`` (cemented bead packing) or ``"block"`` (the whole cell is bond
+        material: one region, for verification against analytic solutions).
+    n_beads : int
+        Number of disks.
+    r_min, r_max : float
+        Radius range, mm (radii drawn uniformly, then rescaled to hit the fraction).
+    packing_fraction : float
+        Σπr² / (width·height) of the initial sample.
+    n_bonds : int
+        Number of cement bonds (the closest pairs are bonded).
+    bond_bead_area_ratio : float
+        Σ bond area / Σ bead area; sets the bond half-width factor λ.
+    seed : int
+        Seed of the random generator; same seed, same packing.
+    g_min : float
+        Minimum gap between two beads (and the sample's minimum feature size), mm.
+    wall_cut : float
+        Depth by which a bead touching a wall is cut by it (flat contact), mm.
+    wall_contact_gap : float
+        Beads whose gap to a wall is below this are put in contact with it, mm.
+    """
+
+    kind: str = "disks"
+    n_beads: int = 382
+    r_min: float = 0.3
+    r_max: float = 0.6
+    packing_fraction: float = 0.772
+    n_bonds: int = 956
+    bond_bead_area_ratio: float = 0.0632
+    seed: int = 1
+    g_min: float = 0.01
+    wall_cut: float = 0.01
+    wall_contact_gap: float = 0.02
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """gmsh mesh sizes, mm.
+
+    Attributes
+    ----------
+    h_fine : float
+        Loading mesh size in bonds and bead peripheries.
+    h_coarse : float
+        Loading mesh size in bead cores.
+    grading_distance : float
+        Distance from a bond over which the size grows from fine to coarse.
+    h_wave : float
+        Uniform size of the wave mesh.
+    """
+
+    h_fine: float = 0.02
+    h_coarse: float = 0.15
+    grading_distance: float = 0.3
+    h_wave: float = 0.06
+
+
+@dataclass(frozen=True)
+class LoadingConfig:
+    """Quasi-static edometric compression.
+
+    Attributes
+    ----------
+    axis : str
+        ``"y"`` (top wall moves down) or ``"x"`` (right wall moves left).
+    final_strain : float
+        Δl / l0 at the end of loading.
+    n_steps : int
+        Number of load steps from 0 to ``final_strain`` (uniform increments).
+    states : tuple of float
+        Strains at which snapshots (mesh, damage, plastic strain, stress) are kept.
+    von_mises : str
+        ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|) or ``"sqrt2/3"`` (as printed).
+    adapt_every : int
+        Re-mesh with ``adaptmesh`` every this many steps (0: only when distorted).
+    adapt_ratio : float
+        Fine / coarse size ratio of the adapted mesh (the paper's 1/4).
+    max_iterations : int
+        Newton iterations per step before the step is cut.
+    tolerance : float
+        Relative residual tolerance of the equilibrium iterations.
+    checkpoint_every : int
+        Steps between checkpoints (resume points).
+    timeout_s : float
+        Wall-clock limit of the FreeFEM program, s.
+    """
+
+    axis: str = "y"
+    final_strain: float = 0.0158
+    n_steps: int = 158
+    states: tuple[float, ...] = (0.0, 0.002, 0.004, 0.0051, 0.0054, 0.0065, 0.0084,
+                                 0.01, 0.012, 0.014, 0.0158)
+    von_mises: str = "sqrt3/2"
+    adapt_every: int = 10
+    adapt_ratio: float = 0.25
+    max_iterations: int = 25
+    tolerance: float = 1e-6
+    checkpoint_every: int = 5
+    timeout_s: float = 4 * 3600.0
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """Elastic wave probing of stored states.
+
+    Attributes
+    ----------
+    frequencies_MHz : tuple of float
+        Centre frequencies of the single-sine pulses.
+    directions : tuple of str
+        ``"y"`` (top → bottom) and/or ``"x"`` (left → right).
+    states : tuple of str
+        Names of states to probe; empty means every stored state.
+    n_receivers : int
+        Receivers on the reception wall.
+    amplitude_MPa : float
+        Amplitude of the overstress pulse (linear problem: only a scale).
+    dt_us : float
+        Time step, µs; 0 chooses 1/(40 f).
+    duration_us : float
+        Record length, µs; 0 chooses 3 transit times at the bond speed plus the pulse.
+    timeout_s : float
+        Wall-clock limit of one probe, s.
+    """
+
+    frequencies_MHz: tuple[float, ...] = (0.15, 1.5)
+    directions: tuple[str, ...] = ("y",)
+    states: tuple[str, ...] = ()
+    n_receivers: int = 1000
+    amplitude_MPa: float = 1.0
+    dt_us: float = 0.0
+    duration_us: float = 0.0
+    timeout_s: float = 3600.0
+
+
+@dataclass(frozen=True)
+class DvvConfig:
+    """dv/v measurement parameters (namespaced as in MSNoise).
+
+    Attributes
+    ----------
+    mwcs_window_us, mwcs_step_us : float
+        Moving-window length and step, µs.
+    mwcs_fmin_MHz, mwcs_fmax_MHz : float
+        Frequency band of the phase fit, MHz.
+    mwcs_smoothing : int
+        Half-width (bins) of the Hann smoothing of the spectra.
+    mwcs_min_coherence : float
+        Windows below this mean coherence are left out of the δt(t) regression.
+    tmin_us, tmax_us : float
+        Lapse-time range used for dv/v, µs (tmax 0 means the end of the record).
+    stretching_max : float
+        Largest |ε| searched by stretching.
+    stretching_n : int
+        Number of trial stretches of the grid search.
+    """
+
+    mwcs_window_us: float = 4.0
+    mwcs_step_us: float = 1.0
+    mwcs_fmin_MHz: float = 0.75
+    mwcs_fmax_MHz: float = 2.25
+    mwcs_smoothing: int = 5
+    mwcs_min_coherence: float = 0.5
+    tmin_us: float = 0.0
+    tmax_us: float = 0.0
+    stretching_max: float = 0.05
+    stretching_n: int = 1001
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The whole run: every stage's section."""
+
+    name: str = "paper"
+    cell: CellConfig = field(default_factory=CellConfig)
+    beads: Material = field(default_factory=Material)
+    bonds: BondMaterial = field(default_factory=BondMaterial)
+    packing: PackingConfig = field(default_factory=PackingConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    loading: LoadingConfig = field(default_factory=LoadingConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    dvv: DvvConfig = field(default_factory=DvvConfig)
+
+    def section(self, name: str) -> dict:
+        """One section as a plain dict (hashed to decide whether a stage re-runs)."""
+        return to_dict(getattr(self, name))
+
+    def to_toml(self) -> str:
+        """The full configuration as TOML text."""
+        return dumps_toml(to_dict(self))
+
+
+# ----------------------------------------------------------------------------- presets
+
+PAPER_X_STATES = (0.0, 0.004, 0.008, 0.012, 0.0165, 0.0217)
+
+PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
+    # Every value the paper gives (Table 1, sections 2.1-2.3, 3.1).
+    "paper": {},
+    # Section 4: compression along x to 2.17 %, probed along x and y at six steps.
+    "paper-x": {
+        "name": "paper-x",
+        "loading.axis": "x",
+        "loading.final_strain": 0.0217,
+        "loading.n_steps": 217,
+        "loading.states": PAPER_X_STATES,
+        "probe.frequencies_MHz": (0.15,),
+        "probe.directions": ("x", "y"),
+    },
+    # A sample small enough for the whole pipeline in a few minutes.
+    "small": {
+        "name": "small",
+        "cell.width": 6.0,
+        "cell.height": 3.0,
+        "packing.n_beads": 21,
+        "packing.n_bonds": 52,
+        "mesh.h_fine": 0.03,
+        "mesh.h_coarse": 0.15,
+        "mesh.h_wave": 0.08,
+        "loading.n_steps": 40,
+        "loading.states": (0.0, 0.004, 0.008, 0.012, 0.0158),
+        "loading.checkpoint_every": 5,
+        "probe.n_receivers": 200,
+        "probe.frequencies_MHz": (0.75, 1.5),
+    },
+    # A homogeneous rectangle of bond material: verification against analytic solutions.
+    "block": {
+        "name": "block",
+        "cell.width": 2.0,
+        "cell.height": 1.0,
+        "packing.kind": "block",
+        "packing.n_beads": 0,
+        "packing.n_bonds": 0,
+        "mesh.h_fine": 0.1,
+        "mesh.h_coarse": 0.1,
+        "mesh.h_wave": 0.05,
+        "loading.final_strain": 0.06,
+        "loading.n_steps": 60,
+        "loading.states": (0.0, 0.03, 0.06),
+        "loading.adapt_every": 0,
+        "probe.n_receivers": 100,
+        "probe.frequencies_MHz": (1.5,),
+    },
+}
+
+PRESETS = tuple(PRESET_OVERRIDES)
+
+
+def preset(name: str) -> RunConfig:
+    """The configuration of a named preset (``small``, ``paper``, ``paper-x``, ``block``)."""
+    if name not in PRESET_OVERRIDES:
+        raise ConfigError("preset", name, "one of " + ", ".join(PRESETS))
+    cfg = RunConfig()
+    for key, value in PRESET_OVERRIDES[name].items():
+        cfg = with_value(cfg, key, value)
+    return cfg
+
+
+# ----------------------------------------------------------------------------- dict / TOML
+
+
+def to_dict(obj: Any) -> Any:
+    """A dataclass tree as nested dicts (tuples become lists)."""
+    if is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _coerce(key: str, hint: Any, value: Any) -> Any:
+    """Convert a TOML / command-line value to the field's declared type."""
+    origin = getattr(hint, "__origin__", None)
+    try:
+        if origin is tuple:
+            (inner, *_rest) = hint.__args__
+            if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+                value = [value]
+            return tuple(_coerce(key, inner, v) for v in value)
+        if hint is bool:
+            if isinstance(value, str):
+                if value.lower() in ("true", "1", "yes"):
+                    return True
+                if value.lower() in ("false", "0", "no"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if hint is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            return float(value)
+        if hint is str:
+            return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(key, value, f"a value of type {getattr(hint, '__name__', hint)}")
+    return value
+
+
+def from_dict(cls: type, data: dict, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from nested dicts; unknown keys are errors."""
+    hints = get_type_hints(cls)
+    names = {f.name for f in fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(dotted, value, "one of " + ", ".join(sorted(names)))
+        hint = hints[key]
+        if is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ConfigError(dotted, value, f"a table of {hint.__name__} keys")
+            kwargs[key] = from_dict(hint, value, dotted + ".")
+        else:
+            kwargs[key] = _coerce(dotted, hint, value)
+    return cls(**kwargs)
+
+
+def with_value(cfg: Any, dotted: str, value: Any, _full: str | None = None) -> Any:
+    """A copy of ``cfg`` with ``dotted`` (e.g. ``packing.seed``) set to ``value``."""
+    full = _full or dotted
+    head, _, rest = dotted.partition(".")
+    names = {f.name: f for f in fields(cfg)}
+    if head not in names:
+        raise ConfigError(full, value, "a key among " + ", ".join(sorted(names)))
+    current = getattr(cfg, head)
+    if rest:
+        if not is_dataclass(current):
+            raise ConfigError(full, value, f"{head} has no sub-keys")
+        return dataclasses.replace(cfg, **{head: with_value(current, rest, value, full)})
+    if is_dataclass(current):
+        raise ConfigError(full, value, f"a key inside [{head}]")
+    hint = get_type_hints(type(cfg))[head]
+    return dataclasses.replace(cfg, **{head: _coerce(full, hint, value)})
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Split ``key=value``; the value is read as TOML when it parses, else as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError("--set", text, "key=value, e.g. packing.seed=3")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def dumps_toml(data: dict, _prefix: str = "") -> str:
+    """Nested dicts of scalars and lists as TOML (tables after the plain keys)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out += f"\n[{_prefix}{k}]\n" + dumps_toml(v, f"{_prefix}{k}.")
+    return out
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ConfigError(key, value, allowed)
+
+
+def _validate_material(m: Material, key: str) -> None:
+    _check(m.rho > 0, f"{key}.rho", m.rho, "> 0 kg/m³")
+    _check(m.E_GPa > 0, f"{key}.E_GPa", m.E_GPa, "> 0 GPa")
+    _check(-1 < m.nu < 0.5, f"{key}.nu", m.nu, "-1 < nu < 0.5")
+
+
+# The densest packing of disks in the plane (hexagonal); polydisperse packers reach less.
+MAX_PACKING_FRACTION = 0.85
+
+
+def validate(cfg: RunConfig) -> RunConfig:
+    """Reject every invalid value before any computation; return ``cfg`` unchanged.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first invalid key, its value and the allowed range.
+    """
+    c, p, b = cfg.cell, cfg.packing, cfg.bonds
+    _check(c.width > 0, "cell.width", c.width, "> 0 mm")
+    _check(c.height > 0, "cell.height", c.height, "> 0 mm")
+    _check(1e-3 <= c.width <= 1e3 and 1e-3 <= c.height <= 1e3, "cell.width",
+           c.width, "1e-3 to 1e3 mm (FreeFEM rejects triangles of area < 1e-8)")
+    _validate_material(cfg.beads, "beads")
+    _validate_material(b, "bonds")
+    _check(b.yield_MPa > 0, "bonds.yield_MPa", b.yield_MPa, "> 0 MPa")
+    _check(0 <= b.eps_p_activation < b.eps_p_max, "bonds.eps_p_activation",
+           b.eps_p_activation, f"0 <= value < bonds.eps_p_max = {b.eps_p_max}")
+    _check(0 <= b.d_max < 1, "bonds.d_max", b.d_max, "0 <= d_max < 1")
+
+    _check(p.kind in ("disks", "block"), "packing.kind", p.kind, '"disks" or "block"')
+    _check(p.g_min > 0, "packing.g_min", p.g_min, "> 0 mm")
+    if p.kind == "disks":
+        _check(p.n_beads >= 2, "packing.n_beads", p.n_beads, ">= 2")
+        _check(0 < p.r_min <= p.r_max, "packing.r_min", p.r_min,
+               f"0 < r_min <= r_max = {p.r_max} mm")
+        _check(2 * p.r_max < min(c.width, c.height), "packing.r_max", p.r_max,
+               f"< half the smaller cell side ({min(c.width, c.height) / 2} mm)")
+        _check(0.3 <= p.packing_fraction <= MAX_PACKING_FRACTION, "packing.packing_fraction",
+               p.packing_fraction, f"0.3 to {MAX_PACKING_FRACTION} (what a packer can reach)")
+        _check(p.n_bonds >= 1, "packing.n_bonds", p.n_bonds, ">= 1")
+        _check(p.n_bonds <= 3 * p.n_beads, "packing.n_bonds", p.n_bonds,
+               f"<= 3 × n_beads = {3 * p.n_beads} (a planar contact network)")
+        _check(0 < p.bond_bead_area_ratio <= 0.3, "packing.bond_bead_area_ratio",
+               p.bond_bead_area_ratio, "0 < value <= 0.3")
+        _check(p.g_min < p.r_min, "packing.g_min", p.g_min, f"< r_min = {p.r_min} mm")
+        _check(0 <= p.wall_cut < p.r_min / 2, "packing.wall_cut", p.wall_cut,
+               f"0 <= value < r_min/2 = {p.r_min / 2} mm")
+        _check(p.wall_contact_gap >= 0, "packing.wall_contact_gap", p.wall_contact_gap,
+               ">= 0 mm")
+        # The bead areas must fit: the rescaled radii stay within the drawn range.
+        mean_area = math.pi * (p.r_min**2 + p.r_min * p.r_max + p.r_max**2) / 3
+        implied = p.n_beads * mean_area / (c.width * c.height)
+        _check(0.5 * p.packing_fraction <= implied <= 1.5 * p.packing_fraction,
+               "packing.n_beads", p.n_beads,
+               f"about {round(p.packing_fraction * c.width * c.height / mean_area)} beads "
+               f"of radius {p.r_min}-{p.r_max} mm fill {p.packing_fraction:.3f} of the cell")
+
+    m = cfg.mesh
+    for key in ("h_fine", "h_coarse", "h_wave", "grading_distance"):
+        _check(getattr(m, key) > 0, f"mesh.{key}", getattr(m, key), "> 0 mm")
+    _check(m.h_fine <= m.h_coarse, "mesh.h_fine", m.h_fine, f"<= mesh.h_coarse = {m.h_coarse}")
+    _check(m.h_coarse <= min(c.width, c.height) / 4, "mesh.h_coarse", m.h_coarse,
+           f"<= a quarter of the smaller cell side ({min(c.width, c.height) / 4} mm)")
+
+    ld = cfg.loading
+    _check(ld.axis in ("x", "y"), "loading.axis", ld.axis, '"x" or "y"')
+    # Beyond ~10 % the ALE mesh motion of 0.01-mm bonds inverts triangles between remeshes.
+    _check(0 < ld.final_strain <= 0.10, "loading.final_strain", ld.final_strain,
+           "0 < value <= 0.10 (what the mesh motion can bear)")
+    _check(ld.n_steps >= 1, "loading.n_steps", ld.n_steps, ">= 1")
+    _check(ld.final_strain / ld.n_steps <= 1e-3, "loading.n_steps", ld.n_steps,
+           f">= {math.ceil(ld.final_strain / 1e-3)} (strain increment <= 1e-3)")
+    for s in ld.states:
+        _check(0 <= s <= ld.final_strain + 1e-12, "loading.states", list(ld.states),
+               f"strains in [0, final_strain = {ld.final_strain}]")
+    _check(list(ld.states) == sorted(set(ld.states)), "loading.states", list(ld.states),
+           "increasing, without repeats")
+    _check(ld.von_mises in ("sqrt3/2", "sqrt2/3"), "loading.von_mises", ld.von_mises,
+           '"sqrt3/2" or "sqrt2/3"')
+    _check(ld.adapt_every >= 0, "loading.adapt_every", ld.adapt_every, ">= 0")
+    _check(0 < ld.adapt_ratio <= 1, "loading.adapt_ratio", ld.adapt_ratio, "0 < value <= 1")
+    _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
+    _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
+    _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")
+    _check(ld.timeout_s > 0, "loading.timeout_s", ld.timeout_s, "> 0 s")
+
+    pr = cfg.probe
+    _check(len(pr.frequencies_MHz) >= 1, "probe.frequencies_MHz", list(pr.frequencies_MHz),
+           "at least one frequency")
+    for f in pr.frequencies_MHz:
+        _check(0 < f <= 20, "probe.frequencies_MHz", list(pr.frequencies_MHz),
+               "frequencies in (0, 20] MHz")
+    for d in pr.directions:
+        _check(d in ("x", "y"), "probe.directions", list(pr.directions), '"x" and/or "y"')
+    _check(len(pr.directions) >= 1, "probe.directions", list(pr.directions), "at least one")
+    _check(pr.n_receivers >= 2, "probe.n_receivers", pr.n_receivers, ">= 2")
+    _check(pr.amplitude_MPa > 0, "probe.amplitude_MPa", pr.amplitude_MPa, "> 0 MPa")
+    _check(pr.dt_us >= 0, "probe.dt_us", pr.dt_us, ">= 0 µs (0: automatic)")
+    _check(pr.duration_us >= 0, "probe.duration_us", pr.duration_us, ">= 0 µs (0: automatic)")
+    fmax = max(pr.frequencies_MHz)
+    if pr.dt_us > 0:
+        _check(pr.dt_us <= 1 / (8 * fmax), "probe.dt_us", pr.dt_us,
+               f"<= 1/(8 f_max) = {1 / (8 * fmax):.4g} µs (8 steps per period)")
+
+    d = cfg.dvv
+    _check(d.mwcs_window_us > 0, "dvv.mwcs_window_us", d.mwcs_window_us, "> 0 µs")
+    _check(0 < d.mwcs_step_us, "dvv.mwcs_step_us", d.mwcs_step_us, "> 0 µs")
+    _check(0 <= d.mwcs_fmin_MHz < d.mwcs_fmax_MHz, "dvv.mwcs_fmin_MHz", d.mwcs_fmin_MHz,
+           f"0 <= value < dvv.mwcs_fmax_MHz = {d.mwcs_fmax_MHz}")
+    _check(0 <= d.mwcs_min_coherence < 1, "dvv.mwcs_min_coherence", d.mwcs_min_coherence,
+           "0 <= value < 1")
+    _check(0 < d.stretching_max < 0.5, "dvv.stretching_max", d.stretching_max,
+           "0 < value < 0.5")
+    _check(d.stretching_n >= 3, "dvv.stretching_n", d.stretching_n, ">= 3")
+    return cfg
+
+
+def load_config(preset_name: str | None = "paper", path: str | Path | None = None,
+                overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
+    """Preset, then a TOML file, then ``key=value`` overrides; validated.
+
+    Parameters
+    ----------
+    preset_name : str or None
+        Starting preset (``paper`` when None and no file is given).
+    path : path-like, optional
+        A TOML file written by ``cemgran config`` (or by hand, any subset of keys).
+    overrides : sequence of str
+        ``dotted.key=value`` strings, applied in order.
+    """
+    cfg = preset(preset_name or "paper")
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError("--config", str(path), "an existing TOML file")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("--config", str(path), f"valid TOML ({exc})") from None
+        base = to_dict(cfg)
+        _merge(base, data)
+        cfg = from_dict(RunConfig, base)
+    for text in overrides:
+        key, value = parse_override(text)
+        cfg = with_value(cfg, key, value)
+    return validate(cfg)
+
+
+def _merge(base: dict, new: dict) -> None:
+    for k, v in new.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge(base[k], v)
+        else:
+            base[k] = v
+
+
+def state_name(strain: float) -> str:
+    """The name of the state stored at ``strain``: ``initial`` or e.g. ``e0.0051``."""
+    return "initial" if strain == 0 else f"e{strain:.4f}"

@@ -1,0 +1,308 @@
+"""Render Jinja2 templates into FreeFEM programs and run them.
+
+A rendered program is self-contained in its directory: the ``edp/*.idp`` macro
+libraries it includes are copied beside it, and so is a ``freefem++.pref`` that
+fixes Debian's broken load path (``/etc/freefem++.pref`` points to a directory
+that does not exist). A user can therefore ``cd`` there and run ``FreeFem++ -nw
+prog.edp`` by hand and get exactly what the CLI runs.
+
+Programs report progress on stdout as lines ``PROGRESS key=value key=value ...``;
+:func:`run` parses them and hands them to a callback. A failure becomes a
+:class:`FreeFemError` naming the program, the line and FreeFEM's message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import jinja2
+
+from .store import atomic_write_text, digest
+
+ROOT = Path(__file__).resolve().parent.parent
+TEMPLATE_DIR = ROOT / "templates"
+EDP_DIR = ROOT / "edp"
+
+PREF_TEXT = (
+    "// Written by cemgran: Debian's /etc/freefem++.pref points to a missing directory.\n"
+    'loadpath += "/usr/lib/freefem++"\n'
+    'includepath += "/usr/include/freefem++/idp"\n'
+)
+
+# FreeFEM's exit codes as seen on Debian bookworm.
+EXIT_MEANING = {1: "compile error", 5: "mesher error", 6: "assertion failed",
+                8: "runtime error", -9: "killed", 124: "timeout"}
+
+
+class FreeFemNotFound(RuntimeError):
+    """FreeFem++ is not on the PATH."""
+
+
+@dataclass
+class FreeFemError(RuntimeError):
+    """A FreeFEM program failed.
+
+    Attributes
+    ----------
+    program : Path
+        The ``.edp`` file that ran (its directory is kept for inspection).
+    returncode : int
+        FreeFEM's exit code.
+    line : int or None
+        Line of the program where FreeFEM stopped, when it says.
+    message : str
+        FreeFEM's own message.
+    tail : str
+        The last lines of its output.
+    """
+
+    program: Path
+    returncode: int
+    line: int | None
+    message: str
+    tail: str
+
+    def __str__(self) -> str:
+        where = f"{self.program}:{self.line}" if self.line else str(self.program)
+        kind = EXIT_MEANING.get(self.returncode, "error")
+        return (f"FreeFEM {kind} (exit {self.returncode}) at {where}: {self.message}\n"
+                f"--- last output ---\n{self.tail}\n--- the run directory is kept: "
+                f"{self.program.parent}")
+
+
+def find_freefem() -> str:
+    """The path of ``FreeFem++``, or :class:`FreeFemNotFound` with the fix."""
+    exe = shutil.which("FreeFem++")
+    if exe is None:
+        raise FreeFemNotFound("FreeFem++ is not installed: run `make install` "
+                              "(apt-get install freefem++ libfreefem++ libfreefem++-dev)")
+    return exe
+
+
+def write_pref(directory: str | Path) -> Path:
+    """Write the ``freefem++.pref`` that fixes Debian's load path into ``directory``."""
+    return atomic_write_text(Path(directory) / "freefem++.pref", PREF_TEXT)
+
+
+def environment() -> jinja2.Environment:
+    """The Jinja2 environment: templates/ and edp/ on the search path, strict variables."""
+    return jinja2.Environment(
+        loader=jinja2.FileSystemLoader([str(TEMPLATE_DIR), str(EDP_DIR)]),
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+
+
+def edp_literal(value) -> str:
+    """A Python value as a FreeFEM literal (reals keep full precision)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(edp_literal(v) for v in value) + "]"
+    raise TypeError(f"no FreeFEM literal for {value!r}")
+
+
+INCLUDE_RE = re.compile(r'^\s*include\s+"([^"]+\.idp)"', re.MULTILINE)
+
+
+def render(template: str, out: str | Path, **context) -> tuple[Path, str]:
+    """Render ``templates/<template>`` to ``out`` with its idp libraries beside it.
+
+    Parameters
+    ----------
+    template : str
+        File name in ``templates/`` (e.g. ``quasistatic.edp.j2``).
+    out : path-like
+        The ``.edp`` file to write; its directory receives the included
+        ``edp/*.idp`` files and a ``freefem++.pref``.
+    **context
+        Template variables (numbers, strings, paths).
+
+    Returns
+    -------
+    path : Path
+        The rendered program.
+    sha256 : str
+        Hash of the program text and of every library it includes.
+    """
+    env = environment()
+    env.filters["edp"] = edp_literal
+    try:
+        text = env.get_template(template).render(**context)
+    except jinja2.TemplateNotFound:
+        names = sorted(p.name for p in TEMPLATE_DIR.glob("*.j2"))
+        raise FileNotFoundError(f"template {template!r} not found; available: {names}")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = [text]
+    for name in _included_libraries(text):
+        src = EDP_DIR / name
+        if src.is_file():
+            lib = src.read_text()
+            atomic_write_text(out.parent / name, lib)
+            parts.append(lib)
+    write_pref(out.parent)
+    atomic_write_text(out, text)
+    return out, digest("\n".join(parts))
+
+
+def _included_libraries(text: str) -> list[str]:
+    """Every ``edp/*.idp`` a program includes, transitively."""
+    seen: list[str] = []
+    todo = INCLUDE_RE.findall(text)
+    while todo:
+        name = todo.pop()
+        if name in seen or not (EDP_DIR / name).is_file():
+            continue
+        seen.append(name)
+        todo.extend(INCLUDE_RE.findall((EDP_DIR / name).read_text()))
+    return seen
+
+
+PROGRESS_RE = re.compile(r"^PROGRESS\s+(.*)$")
+LINE_RES = (re.compile(r"Error line number (\d+), in file ([^,]+),"),
+            re.compile(r"current line = (\d+)"),
+            re.compile(r"line number :(\d+)"))
+
+
+def parse_progress(line: str) -> dict[str, str] | None:
+    """``PROGRESS step=3 strain=1e-3`` → ``{"step": "3", "strain": "1e-3"}``."""
+    m = PROGRESS_RE.match(line.strip())
+    if not m:
+        return None
+    out = {}
+    for token in m.group(1).split():
+        key, sep, value = token.partition("=")
+        if sep:
+            out[key] = value
+    return out
+
+
+def parse_error(output: str) -> tuple[int | None, str]:
+    """FreeFEM's failing line and message from its output."""
+    line = None
+    for rx in LINE_RES:
+        m = rx.search(output)
+        if m:
+            line = int(m.group(1))
+            break
+    msg = ""
+    for rx in (r"(Compile error : .*)", r"(Exec error : .*)", r"(Assertion fail .*)",
+               r"(Error: .*)", r"(Error .*)"):
+        m = re.search(rx, output)
+        if m:
+            msg = m.group(1).strip()
+            break
+    extra = re.search(r"Out of bound[^\n]*", output)
+    if extra:
+        msg = f"{msg} ({extra.group(0).strip()})" if msg else extra.group(0).strip()
+    return line, msg or "no message (see the output)"
+
+
+def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = None,
+        progress: Callable[[dict[str, str]], None] | None = None,
+        log: str | Path | None = None, echo: Callable[[str], None] | None = None,
+        env: dict | None = None) -> str:
+    """Run a FreeFEM program in its own directory.
+
+    Parameters
+    ----------
+    program : path-like
+        The ``.edp`` file.
+    args : iterable of str
+        Extra arguments after the program (read with ``getARGV``).
+    timeout : float, optional
+        Seconds before the program is killed (a :class:`FreeFemError` with code 124).
+    progress : callable, optional
+        Called with the parsed fields of every ``PROGRESS`` line.
+    log : path-like, optional
+        Where the whole output is appended.
+    echo : callable, optional
+        Called with every non-progress output line (e.g. ``print``).
+    env : dict, optional
+        Extra environment variables.
+
+    Returns
+    -------
+    str
+        The whole output.
+    """
+    exe = find_freefem()
+    program = Path(program).resolve()
+    write_pref(program.parent)
+    cmd = [exe, "-nw", "-ne", "-v", "0", program.name, *args]
+    full_env = dict(os.environ, **(env or {}))
+    # One thread per process: probes run side by side at the Python level instead.
+    full_env.setdefault("OMP_NUM_THREADS", "1")
+    proc = subprocess.Popen(cmd, cwd=program.parent, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, bufsize=1, env=full_env,
+                            start_new_session=True)
+    lines: list[str] = []
+    tail: deque[str] = deque(maxlen=40)
+    logf = open(log, "a") if log else None
+    timed_out = threading.Event()
+
+    def _kill():
+        timed_out.set()
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+    timer = threading.Timer(timeout, _kill) if timeout else None
+    if timer:
+        timer.daemon = True
+        timer.start()
+    t0 = time.monotonic()
+    try:
+        assert proc.stdout is not None
+        for raw in proc.stdout:
+            line = raw.rstrip("\n")
+            lines.append(line)
+            tail.append(line)
+            if logf:
+                logf.write(raw)
+            fields = parse_progress(line)
+            if fields is not None:
+                if progress:
+                    fields.setdefault("elapsed_s", f"{time.monotonic() - t0:.1f}")
+                    progress(fields)
+            elif echo and line.strip():
+                echo(line)
+        rc = proc.wait()
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise
+    finally:
+        if timer:
+            timer.cancel()
+        if logf:
+            logf.close()
+    output = "\n".join(lines)
+    if timed_out.is_set():
+        raise FreeFemError(program, 124, None, f"timed out after {timeout:.0f} s",
+                           "\n".join(tail))
+    if rc != 0:
+        line, msg = parse_error(output)
+        raise FreeFemError(program, rc, line, msg, "\n".join(tail))
+    return output
+
