@@ -34,14 +34,15 @@ ROOT = Path(__file__).resolve().parent.parent
 TEMPLATE_DIR = ROOT / "templates"
 EDP_DIR = ROOT / "edp"
 
+# freefem++.pref accepts no comments: Debian's /etc/freefem++.pref points to a
+# directory that does not exist (/usr/lib/ff++/4.9), these two lines fix it.
 PREF_TEXT = (
-    "// Written by cemgran: Debian's /etc/freefem++.pref points to a missing directory.\n"
     'loadpath += "/usr/lib/freefem++"\n'
     'includepath += "/usr/include/freefem++/idp"\n'
 )
 
 # FreeFEM's exit codes as seen on Debian bookworm.
-EXIT_MEANING = {1: "compile error", 5: "mesher error", 6: "assertion failed",
+EXIT_MEANING = {1: "compile error", 2: "plugin load error", 5: "mesher error", 6: "assertion failed",
                 8: "runtime error", -9: "killed", 124: "timeout"}
 
 
@@ -206,7 +207,7 @@ def parse_error(output: str) -> tuple[int | None, str]:
             line = int(m.group(1))
             break
     msg = ""
-    for rx in (r"(Compile error : .*)", r"(Exec error : .*)", r"(Assertion fail .*)",
+    for rx in (r"(Compile error : .*)", r"(Exec error : .*)", r"(Assertion fail .*)", r"(Load error : .*)",
                r"(Error: .*)", r"(Error .*)"):
         m = re.search(rx, output)
         if m:
