@@ -109,6 +109,8 @@ def environment() -> jinja2.Environment:
 
 def edp_literal(value) -> str:
     """A Python value as a FreeFEM literal (reals keep full precision)."""
+    if isinstance(value, jinja2.Undefined):
+        value._fail_with_undefined_error()  # a missing template variable is an error
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
@@ -119,6 +121,8 @@ def edp_literal(value) -> str:
         return '"' + value.replace('"', '\\"') + '"'
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(edp_literal(v) for v in value) + "]"
+    if hasattr(value, "item"):  # numpy scalars
+        return edp_literal(value.item())
     raise TypeError(f"no FreeFEM literal for {value!r}")
 
 

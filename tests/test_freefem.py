@@ -1,0 +1,96 @@
+"""FreeFEM runner: the pref fix, rendering, progress, errors with their line."""
+
+import shutil
+
+import pytest
+
+from cemgran import freefem
+
+needs_freefem = pytest.mark.skipif(shutil.which("FreeFem++") is None, reason="no FreeFem++")
+
+
+def test_edp_literals():
+    assert freefem.edp_literal(1.5e-3) == "0.0015"
+    assert freefem.edp_literal(3) == "3"
+    assert freefem.edp_literal(True) == "true"
+    assert freefem.edp_literal("a.msh") == '"a.msh"'
+    assert freefem.edp_literal([1.0, 2.0]) == "[1.0, 2.0]"
+
+
+def test_parse_progress():
+    assert freefem.parse_progress("PROGRESS step=3 strain=1e-3") == {"step": "3",
+                                                                     "strain": "1e-3"}
+    assert freefem.parse_progress("something else") is None
+
+
+def test_parse_error_compile_and_runtime():
+    out = ("\n Error line number 3, in file bad.edp, before  token real\nsyntax error\n"
+           "  current line = 2\nCompile error : syntax error\n")
+    assert freefem.parse_error(out) == (3, "Compile error : syntax error")
+    out = "  current line = 7\nExec error : exec assert\n   -- number :1\n"
+    assert freefem.parse_error(out) == (7, "Exec error : exec assert")
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_run_uses_the_pref_fix_and_streams_progress(tmp_path):
+    # gmsh is a plugin: it only loads when the pref file fixes Debian's load path.
+    prog = tmp_path / "p.edp"
+    prog.write_text('load "gmsh"\nfor (int i = 1; i <= 3; i++) '
+                    'cout << "PROGRESS step=" << i << " x=" << 0.5*i << endl;\n')
+    seen = []
+    freefem.run(prog, progress=seen.append)
+    assert [s["step"] for s in seen] == ["1", "2", "3"]
+    assert seen[-1]["x"] == "1.5"
+    assert (tmp_path / "freefem++.pref").read_text() == freefem.PREF_TEXT
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_compile_error_names_program_and_line(tmp_path):
+    prog = tmp_path / "bad.edp"
+    prog.write_text("real a = 1;\nreal b = 2\nreal c = 3;\n")
+    with pytest.raises(freefem.FreeFemError) as err:
+        freefem.run(prog)
+    e = err.value
+    assert e.returncode == 1 and e.line == 3
+    assert "syntax error" in e.message
+    assert f"{prog.resolve()}:3" in str(e)
+    assert prog.exists()  # the run directory is kept
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_runtime_error_and_timeout(tmp_path):
+    prog = tmp_path / "rt.edp"
+    prog.write_text("real[int] a(3);\na[5] = 1;\n")
+    with pytest.raises(freefem.FreeFemError) as err:
+        freefem.run(prog)
+    assert err.value.returncode == 8 and err.value.line == 2
+    assert "Out of bound" in err.value.message
+    slow = tmp_path / "slow.edp"
+    slow.write_text("real s = 0; for (int i = 0; i < 2000000000; i++) s += i;\n")
+    with pytest.raises(freefem.FreeFemError, match="timed out"):
+        freefem.run(slow, timeout=1.0)
+
+
+def test_render_copies_libraries_and_pref(tmp_path, monkeypatch):
+    tpl = tmp_path / "templates"
+    edp = tmp_path / "edp"
+    tpl.mkdir()
+    edp.mkdir()
+    (edp / "lib.idp").write_text('include "inner.idp"\nmacro twice(a) (2*(a)) //\n')
+    (edp / "inner.idp").write_text("real inner = 1;\n")
+    (tpl / "t.edp.j2").write_text('include "lib.idp"\nreal E = {{ E | edp }};\n')
+    monkeypatch.setattr(freefem, "TEMPLATE_DIR", tpl)
+    monkeypatch.setattr(freefem, "EDP_DIR", edp)
+    path, sha = freefem.render("t.edp.j2", tmp_path / "run" / "t.edp", E=3500.0)
+    assert path.read_text() == 'include "lib.idp"\nreal E = 3500.0;\n'
+    assert (path.parent / "lib.idp").exists() and (path.parent / "inner.idp").exists()
+    assert (path.parent / "freefem++.pref").exists()
+    _, sha2 = freefem.render("t.edp.j2", tmp_path / "run" / "t.edp", E=3600.0)
+    assert sha != sha2
+    import jinja2
+
+    with pytest.raises(jinja2.UndefinedError):
+        freefem.render("t.edp.j2", tmp_path / "run" / "t.edp")
