@@ -1,0 +1,293 @@
+"""The ``cemgran`` command: one sub-command per stage, plus ``config``, ``render``, ``dvv``, ``run``.
+
+Every command that builds a configuration takes ``--preset``, ``--config FILE`` and
+repeated ``--set dotted.key=value``; the configuration is validated before anything
+is computed, and a bad value is reported with its key, value and allowed range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import __version__
+from .config import PRESETS, ConfigError, RunConfig, load_config
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=PRESETS, default=None,
+                   help="starting preset (default: paper, or the run directory's config.toml)")
+    p.add_argument("--config", metavar="FILE", help="TOML file (any subset of keys)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   dest="overrides", help="override one key, e.g. packing.seed=3 (repeatable)")
+
+
+def _out_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--out", metavar="DIR", required=required, type=Path,
+                   help="run directory (created)")
+
+
+def build_config(args: argparse.Namespace) -> RunConfig:
+    """The validated configuration of a command's arguments.
+
+    Without ``--preset`` and ``--config``, a run directory's own ``config.toml`` (written
+    by an earlier command) is the starting point, so stage commands on one directory agree.
+    """
+    path = args.config
+    out = getattr(args, "out", None)
+    if path is None and args.preset is None and out is not None \
+            and (Path(out) / "config.toml").is_file():
+        path = Path(out) / "config.toml"
+    return load_config(args.preset, path, args.overrides)
+
+
+def _save_config(cfg: RunConfig, out: Path) -> None:
+    from .store import atomic_write_text
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", cfg.to_toml())
+
+
+def _reporter(out: Path):
+    from .progress import Reporter
+
+    return Reporter(out / "run.log")
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_config(args) -> int:
+    cfg = build_config(args)
+    sys.stdout.write(cfg.to_toml())
+    return 0
+
+
+def cmd_pack(args) -> int:
+    from .packing import pack_stage
+
+    cfg = build_config(args)
+    _save_config(cfg, args.out)
+    path = pack_stage(cfg, args.out)
+    print(f"packing written to {path}")
+    return 0
+
+
+def cmd_mesh(args) -> int:
+    from .meshing import mesh_stage
+
+    cfg = build_config(args)
+    _save_config(cfg, args.out)
+    report = mesh_stage(cfg, args.out)
+    print(json.dumps(report, indent=2, default=str))
+    return 0
+
+
+def cmd_load(args) -> int:
+    from .loading import load_stage
+
+    cfg = build_config(args)
+    _save_config(cfg, args.out)
+    rep = _reporter(args.out)
+    path = load_stage(cfg, args.out, resume=args.resume,
+                      progress=rep.callback("load", "strain", cfg.loading.final_strain))
+    print(f"loading written to {path}")
+    return 0
+
+
+def cmd_probe(args) -> int:
+    from .probing import probe_all, probe_stage
+
+    cfg = build_config(args)
+    _save_config(cfg, args.out)
+    rep = _reporter(args.out)
+    if args.state == "all" or args.frequency is None or args.direction is None:
+        import dataclasses
+
+        probe = cfg.probe
+        if args.frequency is not None:
+            probe = dataclasses.replace(probe, frequencies_MHz=(args.frequency,))
+        if args.direction is not None:
+            probe = dataclasses.replace(probe, directions=(args.direction,))
+        if args.state not in (None, "all"):
+            probe = dataclasses.replace(probe, states=(args.state,))
+        cfg = dataclasses.replace(cfg, probe=probe)
+        paths = probe_all(cfg, args.out, jobs=args.jobs,
+                          progress=lambda f: rep.progress("probe", f))
+    else:
+        paths = [probe_stage(cfg, args.out, args.state, args.frequency, args.direction,
+                             progress=lambda f: rep.progress("probe", f))]
+    for p in paths:
+        print(f"probe written to {p}")
+    return 0
+
+
+def cmd_dvv(args) -> int:
+    import obspy
+
+    from .dvv import measure_pair
+
+    def _one(path: str):
+        st = obspy.read(path)
+        if len(st) != 1:
+            raise ValueError(f"{path} holds {len(st)} traces; give a file with one trace")
+        return st[0]
+
+    ref, cur = _one(args.ref), _one(args.cur)
+    params = {k: v for k, v in dict(tmin=args.tmin, tmax=args.tmax, fmin=args.fmin,
+                                    fmax=args.fmax, window=args.window, step=args.step,
+                                    max_stretch=args.max_stretch).items() if v is not None}
+    result = measure_pair(ref, cur, method=args.method, **params)
+    d = result.to_dict()
+    if args.json:
+        print(json.dumps(d, indent=2, default=float))
+    else:
+        extra = f"cc = {d['cc']:.4f}" if "cc" in d and d["cc"] is not None else \
+            f"coherence = {d.get('coherence', float('nan')):.4f}"
+        print(f"dv/v = {100 * d['dvv']:+.4f} % ± {100 * d['error']:.4f} % "
+              f"({args.method}, {extra})")
+    return 0
+
+
+def cmd_render(args) -> int:
+    cfg = build_config(args)
+    name = Path(args.template).name
+    run_dir = args.run_dir or args.out.parent
+    if name.startswith("quasistatic"):
+        from .loading import render_program
+
+        path, sha = render_program(cfg, run_dir, out=args.out)
+    elif name.startswith("wave"):
+        from .probing import render_program
+
+        path, sha = render_program(cfg, run_dir, state=args.state, frequency_MHz=args.frequency,
+                                   direction=args.direction, out=args.out)
+    else:
+        raise ConfigError("TEMPLATE", args.template, "quasistatic.edp.j2 or wave.edp.j2")
+    print(f"{path} (sha256 {sha[:12]}); run it with: cd {path.parent} && FreeFem++ -nw {path.name}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .pipeline import run_pipeline
+
+    cfg = build_config(args)
+    status = run_pipeline(cfg, args.out, jobs=args.jobs, resume=args.resume,
+                          reporter=_reporter(args.out))
+    print("stages: " + ", ".join(f"{k} {v}" for k, v in status.items()))
+    print(f"report: {args.out / 'report' / 'summary.md'}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .pipeline import run_pipeline
+
+    cfg = build_config(args)
+    run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=_reporter(args.out))
+    print(f"report: {args.out / 'report' / 'summary.md'}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``cemgran`` command."""
+    parser = argparse.ArgumentParser(
+        prog="cemgran", description="Damage and elastic wave velocity in 2D cemented granular "
+        "media: packing, gmsh meshes, FreeFEM loading and probing, dv/v.")
+    parser.add_argument("--version", action="version", version=f"cemgran {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("config", help="print the full configuration as TOML")
+    _config_args(p)
+    p.set_defaults(func=cmd_config, out=None)
+
+    p = sub.add_parser("pack", help="generate the bead packing and its bonds (packing.h5)")
+    _config_args(p)
+    _out_arg(p)
+    p.set_defaults(func=cmd_pack)
+
+    p = sub.add_parser("mesh", help="mesh beads and bonds with gmsh (mesh/*.msh)")
+    _config_args(p)
+    _out_arg(p)
+    p.set_defaults(func=cmd_mesh)
+
+    p = sub.add_parser("load", help="quasi-static edometric loading in FreeFEM (loading.h5)")
+    _config_args(p)
+    _out_arg(p)
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.set_defaults(func=cmd_load)
+
+    p = sub.add_parser("probe", help="elastic wave probing of stored states in FreeFEM")
+    _config_args(p)
+    _out_arg(p)
+    p.add_argument("--state", default="all", help="state name (initial, e0.0051, ...) or all")
+    p.add_argument("--frequency", type=float, metavar="MHZ", help="pulse frequency, MHz")
+    p.add_argument("--direction", choices=("x", "y"), help="probing axis")
+    p.add_argument("--jobs", type=int, default=1, help="probes run side by side")
+    p.set_defaults(func=cmd_probe)
+
+    p = sub.add_parser("dvv", help="dv/v between two traces obspy can read")
+    p.add_argument("ref", help="reference trace file")
+    p.add_argument("cur", help="current trace file")
+    p.add_argument("--method", choices=("stretching", "mwcs"), default="stretching")
+    for name, unit in (("tmin", "s"), ("tmax", "s"), ("fmin", "Hz"), ("fmax", "Hz"),
+                       ("window", "s"), ("step", "s")):
+        p.add_argument(f"--{name}", type=float, help=f"{name} ({unit}, in the file's time base)")
+    p.add_argument("--max-stretch", type=float, dest="max_stretch",
+                   help="largest |dv/v| searched by stretching")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_dvv)
+
+    p = sub.add_parser("render", help="render a FreeFEM program to run by hand")
+    p.add_argument("template", help="quasistatic.edp.j2 or wave.edp.j2")
+    _config_args(p)
+    _out_arg(p)
+    p.add_argument("--run-dir", type=Path, help="run directory whose files it reads "
+                   "(default: the output's directory)")
+    p.add_argument("--state", default="initial", help="(wave) state to probe")
+    p.add_argument("--frequency", type=float, default=0.15, help="(wave) MHz")
+    p.add_argument("--direction", choices=("x", "y"), default="y", help="(wave) axis")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("run", help="the whole pipeline: pack, mesh, load, probe, measure, report")
+    _config_args(p)
+    _out_arg(p)
+    p.add_argument("--jobs", type=int, default=1, help="probes run side by side")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run from its last checkpoint")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("report", help="(re)make the measurements and the report of a run")
+    _config_args(p)
+    _out_arg(p)
+    p.set_defaults(func=cmd_report)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code (2 for a bad configuration, 1 for a failure)."""
+    args = make_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"cemgran: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cemgran: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - a failure is reported, not a traceback dump
+        from .freefem import FreeFemError
+        from .pipeline import StageError
+
+        if isinstance(exc, (FreeFemError, StageError, FileNotFoundError, ValueError)):
+            print(f"cemgran: {exc}", file=sys.stderr)
+            return 1
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

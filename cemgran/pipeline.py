@@ -1,0 +1,189 @@
+"""The whole run: pack → mesh → load → probe → measure → report, with a stage cache.
+
+Each stage is keyed by a hash of the configuration sections it reads and of the
+key of the stage before it (as devito names its compiled operators): a stage whose
+key is unchanged and whose outputs exist is skipped, so a second identical run
+takes seconds and a changed ``[probe]`` section re-runs probing and measurement
+only. Keys are recorded in ``DIR/stages.json`` only after a stage has finished, so
+an interrupted stage is never mistaken for a finished one; ``resume=True`` lets the
+loading stage continue from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from . import __version__
+from .config import RunConfig
+from .progress import Reporter, format_duration
+from .store import atomic_write_text, digest
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the run.
+
+    Attributes
+    ----------
+    name : str
+        Stage name (``pack``, ``mesh``, ...).
+    sections : tuple of str
+        Config sections the stage reads (its cache key).
+    outputs : tuple of str
+        Files (relative to the run directory) that must exist for the stage to count as done.
+    """
+
+    name: str
+    sections: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+
+STAGES = (
+    Stage("pack", ("cell", "packing"), ("packing.h5",)),
+    Stage("mesh", ("mesh",), ("mesh/loading.msh", "mesh/wave.msh", "mesh/labels.json")),
+    Stage("load", ("beads", "bonds", "loading"), ("loading.h5",)),
+    Stage("probe", ("probe",), ()),
+    Stage("measure", ("dvv",), ("analysis.json",)),
+    Stage("report", (), ("report/summary.json", "report/summary.md")),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+
+
+class StageError(RuntimeError):
+    """A stage failed: names the stage, the cause and how to resume."""
+
+
+def stage_keys(cfg: RunConfig) -> dict[str, str]:
+    """The cache key of every stage (each includes the key of the stage before it)."""
+    keys: dict[str, str] = {}
+    previous = digest({"cemgran": __version__})
+    for stage in STAGES:
+        payload = {"previous": previous, **{s: cfg.section(s) for s in stage.sections}}
+        if stage.name == "probe":
+            payload["h_wave"] = cfg.mesh.h_wave
+        previous = keys[stage.name] = digest(payload)[:16]
+    return keys
+
+
+def _read_done(out: Path) -> dict[str, str]:
+    path = out / "stages.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return {}
+
+
+def _record_done(out: Path, done: dict[str, str]) -> None:
+    atomic_write_text(out / "stages.json", json.dumps(done, indent=2) + "\n")
+
+
+def _stage_function(name: str) -> Callable:
+    """The function that runs stage ``name`` (imported lazily: stages are independent)."""
+    module, func = {
+        "pack": ("packing", "pack_stage"),
+        "mesh": ("meshing", "mesh_stage"),
+        "load": ("loading", "load_stage"),
+        "probe": ("probing", "probe_all"),
+        "measure": ("measure", "measure_stage"),
+        "report": ("report", "report_stage"),
+    }[name]
+    return getattr(importlib.import_module(f"cemgran.{module}"), func)
+
+
+def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = False,
+                 stages: tuple[str, ...] | None = None,
+                 reporter: Reporter | None = None) -> dict[str, str]:
+    """Run every stage that is not up to date.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        A validated configuration.
+    out : path-like
+        The run directory (created).
+    jobs : int
+        Probes run side by side.
+    resume : bool
+        Let the loading stage continue from its last checkpoint.
+    stages : tuple of str, optional
+        Run only up to these stages (default: all).
+    reporter : Reporter, optional
+        Where progress goes (default: the terminal and ``DIR/run.log``).
+
+    Returns
+    -------
+    dict
+        Stage name → ``"ran"`` or ``"cached"`` (or ``"skipped"`` for pack on a block).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = reporter or Reporter(out / "run.log")
+    atomic_write_text(out / "config.toml", cfg.to_toml())
+    keys = stage_keys(cfg)
+    done = _read_done(out)
+    status: dict[str, str] = {}
+    wanted = stages or STAGE_NAMES
+    t_run = time.monotonic()
+    upstream_ran = False
+    for stage in STAGES:
+        if stage.name not in wanted:
+            continue
+        if stage.name == "pack" and cfg.packing.kind == "block":
+            status[stage.name] = "skipped"
+            continue
+        outputs_ok = all((out / o).exists() for o in stage.outputs)
+        if not upstream_ran and done.get(stage.name) == keys[stage.name] and outputs_ok:
+            status[stage.name] = "cached"
+            rep.info(f"{stage.name}: up to date (key {keys[stage.name]}), skipped")
+            continue
+        rep.info(f"{stage.name}: running")
+        rep.start(stage.name)
+        # A stage that re-runs invalidates every later one, whatever its key says.
+        done.pop(stage.name, None)
+        for later in STAGE_NAMES[STAGE_NAMES.index(stage.name):]:
+            done.pop(later, None)
+        _record_done(out, done)
+        try:
+            _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep)
+        except KeyboardInterrupt:
+            rep.info(f"{stage.name}: interrupted; continue with the same command and --resume")
+            raise
+        except Exception as exc:  # noqa: BLE001 - reported with the stage and the resume hint
+            rep.info(f"{stage.name}: FAILED: {exc}")
+            with open(out / "run.log", "a") as f:
+                f.write(traceback.format_exc())
+            raise StageError(
+                f"stage '{stage.name}' failed: {exc}\n"
+                f"The run directory {out} is kept (log: {out / 'run.log'}). After fixing the "
+                f"cause, resume with: cemgran run --config {out / 'config.toml'} --out {out} "
+                f"--resume") from exc
+        done[stage.name] = keys[stage.name]
+        _record_done(out, done)
+        status[stage.name] = "ran"
+        upstream_ran = True
+        rep.info(f"{stage.name}: done in {format_duration(rep.elapsed(stage.name))}")
+    rep.info(f"run: finished in {format_duration(time.monotonic() - t_run)}; "
+             f"report in {out / 'report'}")
+    return status
+
+
+def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
+                reporter: Reporter) -> None:
+    func = _stage_function(name)
+    if name == "load":
+        total = cfg.loading.final_strain
+        func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
+    elif name == "probe":
+        func(cfg, out, jobs=jobs, progress=lambda fields: reporter.progress("probe", fields))
+    elif name in ("measure", "report"):
+        func(cfg, out, reporter=reporter)
+    else:
+        func(cfg, out)

@@ -1,0 +1,114 @@
+"""Pipeline: stage cache keys, skipping, invalidation, failure messages, resume."""
+
+import json
+
+import pytest
+
+from cemgran import pipeline
+from cemgran.config import load_config
+from cemgran.progress import Reporter, eta, format_duration
+
+
+@pytest.fixture
+def fake_stages(monkeypatch):
+    calls = []
+
+    def make(name, outputs):
+        def stage(cfg, out, **kw):
+            calls.append((name, kw.get("resume")))
+            for o in outputs:
+                p = out / o
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.write_text(name)
+        return stage
+
+    table = {s.name: make(s.name, s.outputs) for s in pipeline.STAGES}
+    monkeypatch.setattr(pipeline, "_stage_function", lambda name: table[name])
+    return calls, table
+
+
+def quiet(tmp_path):
+    return Reporter(tmp_path / "run.log", stream=None)
+
+
+def test_second_identical_run_is_all_cached(tmp_path, fake_stages):
+    calls, _ = fake_stages
+    cfg = load_config("small")
+    first = pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    assert set(first.values()) == {"ran"}
+    n = len(calls)
+    second = pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    assert set(second.values()) == {"cached"}
+    assert len(calls) == n
+    assert (tmp_path / "config.toml").read_text() == cfg.to_toml()
+
+
+def test_changed_probe_section_reruns_probe_and_later_only(tmp_path, fake_stages):
+    calls, _ = fake_stages
+    pipeline.run_pipeline(load_config("small"), tmp_path, reporter=quiet(tmp_path))
+    calls.clear()
+    cfg2 = load_config("small", overrides=["probe.n_receivers=100"])
+    status = pipeline.run_pipeline(cfg2, tmp_path, reporter=quiet(tmp_path))
+    assert [c[0] for c in calls] == ["probe", "measure", "report"]
+    assert status["pack"] == status["mesh"] == status["load"] == "cached"
+
+
+def test_missing_output_reruns_stage_and_everything_after(tmp_path, fake_stages):
+    calls, _ = fake_stages
+    cfg = load_config("small")
+    pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    (tmp_path / "mesh" / "wave.msh").unlink()
+    calls.clear()
+    pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    assert [c[0] for c in calls] == ["mesh", "load", "probe", "measure", "report"]
+
+
+def test_failure_names_stage_keeps_dir_and_says_how_to_resume(tmp_path, fake_stages,
+                                                              monkeypatch):
+    calls, table = fake_stages
+
+    def broken(cfg, out, **kw):
+        calls.append(("load", kw.get("resume")))
+        raise RuntimeError("step 12 did not converge")
+
+    table["load"] = broken
+    cfg = load_config("small")
+    with pytest.raises(pipeline.StageError) as err:
+        pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    msg = str(err.value)
+    assert "stage 'load' failed" in msg and "step 12" in msg and "--resume" in msg
+    done = json.loads((tmp_path / "stages.json").read_text())
+    assert set(done) == {"pack", "mesh"}  # the failed stage is not recorded as done
+    assert "FAILED" in (tmp_path / "run.log").read_text()
+    # After the fix, --resume reaches the loading stage with resume=True, skipping pack/mesh.
+    calls.clear()
+
+    def fixed(cfg, out, **kw):
+        calls.append(("load", kw.get("resume")))
+        (out / "loading.h5").write_text("ok")
+
+    table["load"] = fixed
+    pipeline.run_pipeline(cfg, tmp_path, resume=True, reporter=quiet(tmp_path))
+    assert calls[0] == ("load", True)
+    assert [c[0] for c in calls] == ["load", "probe", "measure", "report"]
+
+
+def test_block_skips_packing(tmp_path, fake_stages):
+    status = pipeline.run_pipeline(load_config("block"), tmp_path, reporter=quiet(tmp_path))
+    assert status["pack"] == "skipped" and status["mesh"] == "ran"
+
+
+def test_keys_chain_through_stages():
+    a = pipeline.stage_keys(load_config("small"))
+    b = pipeline.stage_keys(load_config("small", overrides=["packing.seed=9"]))
+    assert all(a[s] != b[s] for s in pipeline.STAGE_NAMES)
+    c = pipeline.stage_keys(load_config("small", overrides=["dvv.mwcs_step_us=0.5"]))
+    assert [s for s in pipeline.STAGE_NAMES if a[s] != c[s]] == ["measure", "report"]
+
+
+def test_durations_and_eta():
+    assert format_duration(4.24) == "4.2s"
+    assert format_duration(65) == "1m05s"
+    assert format_duration(3725) == "1h02m"
+    assert eta(10.0, 0.25) == pytest.approx(30.0)
+    assert format_duration(eta(1.0, 0.0)) == "?"
