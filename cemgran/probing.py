@@ -1,0 +1,686 @@
+"""Elastic wave probing of a stored state (section 3 of the paper, x/y probing of section 4).
+
+A state of the sample (the undamaged initial mesh, or a deformed, damaged snapshot of the
+loading stage) is re-meshed uniformly, given the linear elastic properties
+
+    ρ* = ρ_g, λ* = λ_g, μ* = μ_g in the grains;  ρ* = ρ_b, λ* = (1−d)λ_b, μ* = (1−d)μ_b in the bonds,
+
+and probed by a single-sine normal traction pulse σ(t) = A sin(2πft), 0 ≤ t ≤ 1/f, on the
+emitting wall (``y``: top, label 3; ``x``: left, label 4). The opposite wall is rigid and
+frictionless (normal displacement 0) and the normal stress on it (σ_yy, resp. σ_xx) is
+recorded at ``probe.n_receivers`` points; the lateral walls are frictionless. Time stepping is
+implicit Newmark (β = 1/4, γ = 1/2) with the matrix M + β dt² K factorised once
+(``templates/wave.edp.j2``, ``edp/newmark.idp``).
+
+Sign convention: continuum mechanics, tension positive. The source is the applied normal
+stress σ_nn on the emitting wall; with A > 0 its first lobe is tensile, and the direct
+wave arrives on the rigid receiving wall with the same polarity and twice the amplitude.
+
+Output: ``DIR/probes/<state>-<f>-<dir>/probe.h5`` (see :func:`probe_stage`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import resource
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import ConfigError, Material, RunConfig, state_name
+from .freefem import render, run
+from .store import atomic_h5, provenance, require_file
+
+BOND_TAG0 = 100001
+WALL_LABELS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
+# direction → (emitting wall, receiving wall, lateral walls)
+DIRECTION_LABELS = {"y": (3, 1, (2, 4)), "x": (4, 2, (1, 3))}
+STEPS_PER_PERIOD = 40          # auto dt = 1/(40 f)
+TRANSITS = 3                   # auto duration = 3 transits at the slowest speed + the pulse
+MAX_SNAPSHOTS = 20
+
+Progress = Callable[[dict], None]
+
+
+# ----------------------------------------------------------------------------- numerics
+
+
+def pulse(t: np.ndarray, frequency_MHz: float, amplitude_MPa: float = 1.0) -> np.ndarray:
+    """The single-sine overstress pulse A sin(2πft) on 0 ≤ t ≤ 1/f, zero elsewhere (MPa)."""
+    t = np.asarray(t, dtype=float)
+    on = (t >= 0) & (t <= 1.0 / frequency_MHz)
+    return np.where(on, amplitude_MPa * np.sin(2 * np.pi * frequency_MHz * t), 0.0)
+
+
+def auto_dt(frequency_MHz: float) -> float:
+    """Default time step 1/(40 f), µs: 40 steps per period keeps Newmark's period error ≈ 0.2 %."""
+    return 1.0 / (STEPS_PER_PERIOD * frequency_MHz)
+
+
+def auto_duration(thickness_mm: float, slowest_speed: float, frequency_MHz: float) -> float:
+    """Default record length: 3 transits at the slowest P speed plus the pulse, µs."""
+    return TRANSITS * thickness_mm / slowest_speed + 1.0 / frequency_MHz
+
+
+@dataclass(frozen=True)
+class WaveMaterials:
+    """Elastic properties of the two phases, MPa and kg/m³ (bond values undamaged)."""
+
+    rho_grain: float
+    lambda_grain: float
+    mu_grain: float
+    rho_bond: float
+    lambda_bond: float
+    mu_bond: float
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig) -> "WaveMaterials":
+        """Glass beads and cement bonds of the configuration (Table 1)."""
+        return cls.of(cfg.beads, cfg.bonds)
+
+    @classmethod
+    def of(cls, grain: Material, bond: Material) -> "WaveMaterials":
+        """From two :class:`cemgran.config.Material` objects."""
+        return cls(grain.rho, grain.lame_lambda, grain.lame_mu,
+                   bond.rho, bond.lame_lambda, bond.lame_mu)
+
+    @classmethod
+    def uniform(cls, material: Material) -> "WaveMaterials":
+        """One material in both phases (e.g. a glass block for verification)."""
+        return cls.of(material, material)
+
+    @property
+    def cp_grain(self) -> float:
+        """P speed of the grains, mm/µs."""
+        return math.sqrt((self.lambda_grain + 2 * self.mu_grain) / self.rho_grain)
+
+    @property
+    def cp_bond(self) -> float:
+        """P speed of the undamaged bonds, mm/µs."""
+        return math.sqrt((self.lambda_bond + 2 * self.mu_bond) / self.rho_bond)
+
+
+@dataclass
+class WaveResult:
+    """What one FreeFEM wave run returns (arrays in MPa, µs, mm).
+
+    Attributes
+    ----------
+    time : (nt,) array
+        Sample times, µs (t = 0 is the start of the pulse).
+    source : (nt,) array
+        Applied normal stress on the emitting wall, MPa.
+    traces : (n_receivers, nt) array
+        Normal stress at the receivers, MPa.
+    receiver_position : (n_receivers,) array
+        Position along the receiving wall from its lower/left end, mm.
+    receiver_xy : (n_receivers, 2) array
+        Coordinates of the receivers, mm.
+    receiver_region : (n_receivers,) int array
+        Region tag under each receiver (0 where it falls in a void).
+    summary : dict
+        Sizes and timings written by the program (``ndof``, ``factor_s``, ``solve_s``,
+        ``step_s``, ``thickness_mm``, ...).
+    energy : (n, 2) array or None
+        Time and discrete energy 1/2 v'Mv + 1/2 u'Ku (MPa mm²) when requested.
+    snapshots : list of (t, values)
+        P0 normal-stress fields (one value per triangle of ``mesh_file``).
+    work_dir : Path
+        The directory of the run (program, inputs, raw outputs).
+    program_sha256 : str
+        Hash of the rendered program and its libraries.
+    """
+
+    time: np.ndarray
+    source: np.ndarray
+    traces: np.ndarray
+    receiver_position: np.ndarray
+    receiver_xy: np.ndarray
+    receiver_region: np.ndarray
+    summary: dict
+    energy: np.ndarray | None
+    snapshots: list = field(default_factory=list)
+    work_dir: Path | None = None
+    program_sha256: str = ""
+
+    @property
+    def receiver_bead(self) -> np.ndarray:
+        """Bead index (0-based, tag − 1) under each receiver; −1 on bonds and voids."""
+        return receiver_bead(self.receiver_region)
+
+
+def receiver_bead(region: np.ndarray, bond_tag0: int = BOND_TAG0) -> np.ndarray:
+    """Bead index (region tag − 1) under each receiver; −1 on a bond or in a void."""
+    region = np.asarray(region, dtype=np.int64)
+    return np.where((region >= 1) & (region < bond_tag0), region - 1, -1)
+
+
+def _read_summary(path: Path) -> dict:
+    out = {}
+    for line in path.read_text().splitlines():
+        key, sep, value = line.partition("=")
+        if sep:
+            try:
+                out[key.strip()] = float(value) if re.search(r"[.eE]", value) else int(value)
+            except ValueError:
+                out[key.strip()] = value.strip()
+    return out
+
+
+def _check_positive(name: str, value: float, unit: str) -> None:
+    if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
+        raise ConfigError(name, value, f"a finite number > 0 {unit}")
+
+
+def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMaterials,
+             frequency_MHz: float, direction: str = "y", dt_us: float | None = None,
+             nsteps: int | None = None, duration_us: float | None = None,
+             n_receivers: int = 100, amplitude_MPa: float = 1.0,
+             mesh_format: str | None = None, damage_file: str | Path | None = None,
+             remesh_h: float = 0.0, energy_every: int = 0, snapshot_steps: tuple = (),
+             solver: str = "MUMPS", timeout: float | None = None,
+             progress: Progress | None = None, state: str = "custom",
+             thickness_hint: float | None = None) -> WaveResult:
+    """Render and run ``wave.edp.j2`` on one mesh; read its outputs back.
+
+    Parameters
+    ----------
+    work_dir : path-like
+        Directory of the run (created; receives the program, a copy of the inputs and the
+        raw outputs).
+    mesh_file : path-like
+        The state's mesh: gmsh MSH 2.2 (``.msh`` from cemgran.meshing) or a FreeFEM
+        ``savemesh`` file (``mesh_format="freefem"``).
+    materials : WaveMaterials
+        Undamaged phase properties.
+    frequency_MHz : float
+        Pulse frequency f, MHz.
+    direction : {"y", "x"}
+        Probing axis: ``y`` top → bottom, ``x`` left → right.
+    dt_us : float, optional
+        Time step (default 1/(40 f)).
+    nsteps, duration_us : optional
+        Number of steps, or record length (default: 3 transits at the slowest speed of
+        ``materials`` across ``thickness_hint`` plus the pulse).
+    n_receivers : int
+        Receivers on the receiving wall.
+    amplitude_MPa : float
+        Pulse amplitude A.
+    mesh_format : {"gmsh", "freefem"}, optional
+        Guessed from the file's first line when omitted.
+    damage_file : path-like, optional
+        P1dc ``d[]`` on ``mesh_file`` (FreeFEM ``ofstream << d[]``); none means d = 0.
+    remesh_h : float
+        Re-mesh uniformly at this size with ``adaptmesh`` (0: use the mesh as is).
+    energy_every : int
+        Compute the discrete energy every this many steps (0: never).
+    snapshot_steps : tuple of int
+        Steps at which the P0 normal-stress field is written (Figure 9).
+    solver : {"MUMPS", "default"}
+        Sparse direct solver (MUMPS_seq, or FreeFEM's default sparsesolver).
+    timeout : float, optional
+        Seconds before the program is killed.
+    progress : callable, optional
+        Receives the parsed ``PROGRESS`` fields.
+    state : str
+        Name of the state (written in the program's header).
+    thickness_hint : float, optional
+        Sample extent along the probing axis used by the automatic duration, mm.
+
+    Returns
+    -------
+    WaveResult
+    """
+    if direction not in DIRECTION_LABELS:
+        raise ConfigError("direction", direction, '"x" or "y"')
+    _check_positive("frequency_MHz", frequency_MHz, "MHz")
+    _check_positive("amplitude_MPa", amplitude_MPa, "MPa")
+    if not isinstance(n_receivers, int) or n_receivers < 2:
+        raise ConfigError("n_receivers", n_receivers, "an integer >= 2")
+    if solver not in ("MUMPS", "default"):
+        raise ConfigError("solver", solver, '"MUMPS" or "default"')
+    if remesh_h < 0:
+        raise ConfigError("remesh_h", remesh_h, ">= 0 mm (0: no re-meshing)")
+    dt = auto_dt(frequency_MHz) if not dt_us else float(dt_us)
+    _check_positive("dt_us", dt, "µs")
+    if dt > 1 / (8 * frequency_MHz):
+        raise ConfigError("dt_us", dt, f"<= 1/(8 f) = {1 / (8 * frequency_MHz):.4g} µs")
+    if nsteps is None:
+        if not duration_us:
+            if thickness_hint is None:
+                raise ConfigError("duration_us", duration_us,
+                                  "> 0 µs, or give thickness_hint for the automatic length")
+            slowest = min(materials.cp_grain, materials.cp_bond)
+            duration_us = auto_duration(thickness_hint, slowest, frequency_MHz)
+        _check_positive("duration_us", duration_us, "µs")
+        nsteps = int(math.ceil(duration_us / dt - 1e-9))
+    if nsteps < 1:
+        raise ConfigError("nsteps", nsteps, ">= 1")
+    mesh_file = Path(require_file(mesh_file, "cemgran mesh / cemgran load"))
+    if mesh_format is None:
+        head = mesh_file.open().readline()
+        mesh_format = "gmsh" if head.startswith("$MeshFormat") else "freefem"
+    if mesh_format not in ("gmsh", "freefem"):
+        raise ConfigError("mesh_format", mesh_format, '"gmsh" or "freefem"')
+    snapshot_steps = tuple(sorted({int(s) for s in snapshot_steps if 0 < int(s) <= nsteps}))
+    if len(snapshot_steps) > MAX_SNAPSHOTS:
+        raise ConfigError("snapshot_steps", len(snapshot_steps), f"<= {MAX_SNAPSHOTS} snapshots")
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    for old in work.glob("snap_*.txt"):
+        old.unlink()
+    # The program reads its inputs from its own directory (reproducible by hand).
+    local_mesh = work / ("state_mesh.msh")
+    if mesh_file.resolve() != local_mesh.resolve():
+        shutil.copyfile(mesh_file, local_mesh)
+    local_damage = None
+    if damage_file is not None:
+        local_damage = work / "state_damage.txt"
+        src = Path(require_file(damage_file, "cemgran load"))
+        if src.resolve() != local_damage.resolve():
+            shutil.copyfile(src, local_damage)
+
+    nbvx = 0
+    if remesh_h > 0:
+        # Vertices of a uniform mesh of size h: area / (h² √3/2); the cell area is bounded by
+        # the mesh's bounding box. Generous margin: adaptmesh truncates silently otherwise.
+        xy = _mesh_bbox(local_mesh, mesh_format)
+        area = (xy[1] - xy[0]) * (xy[3] - xy[2])
+        nbvx = int(4 * area / (remesh_h ** 2 * math.sqrt(3) / 2)) + 20000
+
+    src_lab, rec_lab, lat = DIRECTION_LABELS[direction]
+    m = materials
+    context = dict(
+        state=state, frequency_MHz=float(frequency_MHz), amplitude_MPa=float(amplitude_MPa),
+        dt_us=float(dt), nsteps=int(nsteps), n_receivers=int(n_receivers),
+        direction=direction, label_source=src_lab, label_receiver=rec_lab,
+        label_lateral=list(lat), bond_tag0=BOND_TAG0,
+        progress_every=max(1, nsteps // 100), energy_every=int(energy_every),
+        snapshot_steps=list(snapshot_steps),
+        rho_grain=float(m.rho_grain), lambda_grain=float(m.lambda_grain),
+        mu_grain=float(m.mu_grain), rho_bond=float(m.rho_bond),
+        lambda_bond=float(m.lambda_bond), mu_bond=float(m.mu_bond),
+        mesh_format=mesh_format, mesh_file=local_mesh.name,
+        damage_file=local_damage.name if local_damage else "",
+        remesh_h=float(remesh_h), nbvx=nbvx, solver=solver,
+    )
+    program, sha = render("wave.edp.j2", work / "wave.edp", **context)
+    for name in ("traces.txt", "energy.txt", "summary.txt", "receivers.txt"):
+        (work / name).unlink(missing_ok=True)
+    run(program, timeout=timeout, progress=progress, log=work / "freefem.log")
+    return read_wave_outputs(work, program_sha256=sha)
+
+
+def _mesh_bbox(path: Path, fmt: str) -> tuple[float, float, float, float]:
+    """x/y bounds of the vertices of a gmsh MSH 2.2 or FreeFEM mesh file."""
+    lines = path.read_text().split("\n")
+    if fmt == "gmsh":
+        i = lines.index("$Nodes")
+        n = int(lines[i + 1])
+        xy = np.loadtxt(lines[i + 2:i + 2 + n], usecols=(1, 2), ndmin=2)
+    else:
+        nv = int(lines[0].split()[0])
+        xy = np.loadtxt(lines[1:1 + nv], usecols=(0, 1), ndmin=2)
+    return float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max())
+
+
+def read_wave_outputs(work: str | Path, program_sha256: str = "") -> WaveResult:
+    """Read the raw outputs of a finished wave program in ``work``."""
+    work = Path(work)
+    data = np.loadtxt(work / "traces.txt", ndmin=2)
+    rec = np.loadtxt(work / "receivers.txt", ndmin=2)
+    summary = _read_summary(work / "summary.txt")
+    energy = None
+    en = work / "energy.txt"
+    if en.is_file() and en.stat().st_size > 0:
+        energy = np.loadtxt(en, ndmin=2)
+    snaps = []
+    for k in range(MAX_SNAPSHOTS):
+        p = work / f"snap_{k}.txt"
+        if not p.is_file():
+            break
+        vals = np.array(p.read_text().split(), dtype=float)
+        snaps.append((float(vals[0]), vals[2:]))
+    region = np.rint(rec[:, 3]).astype(np.int64)
+    inside = rec[:, 4] > 0.5
+    region = np.where(inside, region, 0)
+    return WaveResult(time=data[:, 0], source=data[:, 1], traces=np.ascontiguousarray(data[:, 2:].T),
+                      receiver_position=rec[:, 0], receiver_xy=rec[:, 1:3],
+                      receiver_region=region, summary=summary, energy=energy,
+                      snapshots=snaps, work_dir=work, program_sha256=program_sha256)
+
+
+# ----------------------------------------------------------------------------- stage
+
+
+def state_strain(cfg: RunConfig, state: str) -> float:
+    """The macroscopic strain of a named state (``initial`` → 0, ``e0.0051`` → 0.0051)."""
+    if state == "initial":
+        return 0.0
+    for s in cfg.loading.states:
+        if state_name(s) == state:
+            return float(s)
+    m = re.fullmatch(r"e(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)", state)
+    if not m:
+        raise ConfigError("state", state, '"initial" or a stored state name such as "e0.0051"')
+    return float(m.group(1))
+
+
+def stored_states(out_dir: str | Path) -> list[str]:
+    """Names of the loading states stored in ``DIR/loading/states`` (with mesh and damage)."""
+    root = Path(out_dir) / "loading" / "states"
+    if not root.is_dir():
+        return []
+    names = [p.name for p in root.iterdir()
+             if (p / "mesh.msh").is_file() and (p / "damage.txt").is_file()]
+    return sorted(names, key=lambda n: (n != "initial", n))
+
+
+@dataclass(frozen=True)
+class StateInput:
+    """Where the wave program finds a state: mesh, format, damage, re-meshing size."""
+
+    mesh_file: Path
+    mesh_format: str
+    damage_file: Path | None
+    remesh_h: float
+
+
+def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
+                mesh_source: str = "auto") -> StateInput:
+    """Locate the files of ``state`` in the run directory.
+
+    Parameters
+    ----------
+    mesh_source : {"auto", "wave", "loading"}
+        For ``initial``: ``auto``/``wave`` uses ``DIR/mesh/wave.msh`` (uniform, d = 0) as is;
+        ``loading`` re-meshes ``DIR/mesh/loading.msh`` uniformly with adaptmesh, exactly as a
+        loading state is (isolates the bias of the re-meshing). Other states always come from
+        ``DIR/loading/states/<state>/{mesh.msh,damage.txt}`` re-meshed at ``mesh.h_wave``.
+    """
+    out = Path(out_dir)
+    h = cfg.mesh.h_wave
+    if mesh_source not in ("auto", "wave", "loading"):
+        raise ConfigError("mesh_source", mesh_source, '"auto", "wave" or "loading"')
+    if state == "initial":
+        if mesh_source == "loading":
+            return StateInput(require_file(out / "mesh" / "loading.msh", "cemgran mesh"),
+                              "gmsh", None, h)
+        return StateInput(require_file(out / "mesh" / "wave.msh", "cemgran mesh"), "gmsh",
+                          None, 0.0)
+    sdir = out / "loading" / "states" / state
+    return StateInput(require_file(sdir / "mesh.msh", "cemgran load"), "freefem",
+                      require_file(sdir / "damage.txt", "cemgran load"), h)
+
+
+def probe_dir(out_dir: str | Path, state: str, frequency_MHz: float, direction: str) -> Path:
+    """``DIR/probes/<state>-<f>-<dir>`` (f printed without trailing zeros, e.g. 0.15, 1.5)."""
+    return Path(out_dir) / "probes" / f"{state}-{frequency_MHz:g}-{direction}"
+
+
+def _thickness_hint(cfg: RunConfig, strain: float, direction: str) -> float:
+    size = cfg.cell.height if direction == "y" else cfg.cell.width
+    return size * (1 - strain) if direction == cfg.loading.axis else size
+
+
+def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
+                   frequency_MHz: float | None = None, direction: str | None = None,
+                   out: str | Path | None = None):
+    """Render the wave program of one probe without running it (``cemgran render``).
+
+    Returns
+    -------
+    (Path, str)
+        The program and its sha256.
+    """
+    f = frequency_MHz if frequency_MHz is not None else cfg.probe.frequencies_MHz[0]
+    d = direction or cfg.probe.directions[0]
+    work = probe_dir(run_dir, state, f, d) if out is None else Path(out).parent
+    ctx = _stage_context(cfg, run_dir, state, f, d, work)
+    prog = Path(out) if out is not None else work / "wave.edp"
+    return render("wave.edp.j2", prog, **ctx)
+
+
+def _stage_context(cfg, run_dir, state, f, d, work) -> dict:
+    """Template context of a stage probe (inputs copied into ``work``)."""
+    si = state_input(cfg, run_dir, state)
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(si.mesh_file, work / "state_mesh.msh")
+    if si.damage_file:
+        shutil.copyfile(si.damage_file, work / "state_damage.txt")
+    dt = cfg.probe.dt_us or auto_dt(f)
+    m = WaveMaterials.from_config(cfg)
+    dur = cfg.probe.duration_us or auto_duration(
+        _thickness_hint(cfg, state_strain(cfg, state), d), min(m.cp_grain, m.cp_bond), f)
+    nsteps = int(math.ceil(dur / dt - 1e-9))
+    src, rec, lat = DIRECTION_LABELS[d]
+    nbvx = 0
+    if si.remesh_h > 0:
+        nbvx = int(4 * cfg.cell.width * cfg.cell.height / (si.remesh_h ** 2 * 0.866)) + 20000
+    return dict(state=state, frequency_MHz=float(f), amplitude_MPa=cfg.probe.amplitude_MPa,
+                dt_us=float(dt), nsteps=nsteps, n_receivers=cfg.probe.n_receivers,
+                direction=d, label_source=src, label_receiver=rec, label_lateral=list(lat),
+                bond_tag0=BOND_TAG0, progress_every=max(1, nsteps // 100), energy_every=0,
+                snapshot_steps=[], rho_grain=m.rho_grain, lambda_grain=m.lambda_grain,
+                mu_grain=m.mu_grain, rho_bond=m.rho_bond, lambda_bond=m.lambda_bond,
+                mu_bond=m.mu_bond, mesh_format=si.mesh_format, mesh_file="state_mesh.msh",
+                damage_file="state_damage.txt" if si.damage_file else "",
+                remesh_h=float(si.remesh_h), nbvx=nbvx, solver="MUMPS")
+
+
+def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: float,
+                direction: str, progress: Progress | None = None, *,
+                materials: WaveMaterials | None = None, mesh_source: str = "auto",
+                snapshots_us: tuple[float, ...] = (), energy_every: int = 0,
+                state_files: StateInput | None = None, tag: str = "") -> Path:
+    """Probe one state at one frequency along one axis; write ``probe.h5``.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        Run configuration (``probe``, ``mesh.h_wave``, materials).
+    out_dir : path-like
+        The run directory.
+    state : str
+        ``initial`` or a stored loading state (``e0.0051``...).
+    frequency_MHz : float
+        Pulse frequency, MHz.
+    direction : {"y", "x"}
+        Probing axis.
+    progress : callable, optional
+        Receives dicts ``{"step", "t", "nt", "state", "frequency", "direction", ...}``.
+    materials : WaveMaterials, optional
+        Override the phase properties (e.g. a glass block for verification).
+    mesh_source : {"auto", "wave", "loading"}
+        See :func:`state_input` (``loading`` measures the re-meshing bias on ``initial``).
+    snapshots_us : tuple of float
+        Times at which the normal-stress field is saved (Figure 9).
+    energy_every : int
+        Record the discrete energy every this many steps (0: off).
+    state_files : StateInput, optional
+        Bypass the run-directory lookup (tests, foreign meshes).
+    tag : str
+        Suffix of the output directory (e.g. ``"-loadingmesh"``).
+
+    Returns
+    -------
+    Path
+        ``DIR/probes/<state>-<f>-<dir><tag>/probe.h5`` with datasets ``traces``
+        (n_receivers × nt, MPa), ``time`` (µs), ``receiver_position`` (mm along the wall),
+        ``receiver_bead`` (bead index or −1), ``receiver_region``, ``source`` (MPa),
+        optional ``energy`` and ``snapshots/``; attributes ``frequency_MHz``,
+        ``direction``, ``state``, ``strain``, ``thickness_mm``, sizes, timings, provenance.
+    """
+    if direction not in DIRECTION_LABELS:
+        raise ConfigError("direction", direction, '"x" or "y"')
+    _check_positive("frequency_MHz", frequency_MHz, "MHz")
+    strain = state_strain(cfg, state)
+    si = state_files or state_input(cfg, out_dir, state, mesh_source)
+    mats = materials or WaveMaterials.from_config(cfg)
+    f = float(frequency_MHz)
+    dt = cfg.probe.dt_us or auto_dt(f)
+    hint = _thickness_hint(cfg, strain, direction)
+    duration = cfg.probe.duration_us or auto_duration(hint, min(mats.cp_grain, mats.cp_bond), f)
+    nsteps = int(math.ceil(duration / dt - 1e-9))
+    snap_steps = tuple(int(round(t / dt)) for t in snapshots_us)
+    pdir = probe_dir(out_dir, state, f, direction)
+    pdir = pdir.with_name(pdir.name + tag)
+    label = {"state": state, "frequency": f"{f:g}", "direction": direction}
+
+    def _progress(fields: dict) -> None:
+        if progress:
+            progress({**label, **fields})
+
+    t0 = time.perf_counter()
+    res = run_wave(pdir, si.mesh_file, materials=mats, frequency_MHz=f, direction=direction,
+                   dt_us=dt, nsteps=nsteps, n_receivers=cfg.probe.n_receivers,
+                   amplitude_MPa=cfg.probe.amplitude_MPa, mesh_format=si.mesh_format,
+                   damage_file=si.damage_file, remesh_h=si.remesh_h,
+                   energy_every=energy_every, snapshot_steps=snap_steps,
+                   timeout=cfg.probe.timeout_s, progress=_progress, state=state)
+    wall = time.perf_counter() - t0
+    peak_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0  # MiB (Linux: kB)
+    return write_probe(pdir / "probe.h5", res, cfg=cfg, state=state, strain=strain,
+                       frequency_MHz=f, direction=direction, wall_s=wall, peak_rss_MiB=peak_rss,
+                       mesh_source=mesh_source, state_mesh=str(si.mesh_file))
+
+
+def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, state: str,
+                strain: float, frequency_MHz: float, direction: str, wall_s: float = float("nan"),
+                peak_rss_MiB: float = float("nan"), **extra) -> Path:
+    """Write a :class:`WaveResult` as ``probe.h5`` (atomically, with provenance)."""
+    s = res.summary
+    prov = provenance(cfg, program_hash=res.program_sha256)
+    with atomic_h5(path, prov) as h:
+        h.create_dataset("traces", data=res.traces.astype(np.float64), compression="gzip",
+                         shuffle=True)
+        h["traces"].attrs["unit"] = "MPa"
+        h["traces"].attrs["quantity"] = f"sigma_{direction}{direction} (tension > 0)"
+        h["time"] = res.time
+        h["time"].attrs["unit"] = "us"
+        h["source"] = res.source
+        h["source"].attrs["unit"] = "MPa"
+        h["receiver_position"] = res.receiver_position
+        h["receiver_position"].attrs["unit"] = "mm along the receiving wall"
+        h["receiver_xy"] = res.receiver_xy
+        h["receiver_bead"] = res.receiver_bead
+        h["receiver_region"] = res.receiver_region
+        if res.energy is not None:
+            h["energy"] = res.energy
+            h["energy"].attrs["columns"] = "t_us, energy_MPa_mm2"
+        if res.snapshots:
+            g = h.create_group("snapshots")
+            g.attrs["mesh"] = "wave_mesh.msh (FreeFEM savemesh, beside this file)"
+            for k, (t, vals) in enumerate(res.snapshots):
+                ds = g.create_dataset(f"{k}", data=vals, compression="gzip")
+                ds.attrs["t_us"] = t
+        a = h.attrs
+        a["frequency_MHz"] = float(frequency_MHz)
+        a["direction"] = direction
+        a["state"] = state
+        a["strain"] = float(strain)
+        a["thickness_mm"] = float(s.get("thickness_mm", float("nan")))
+        a["dt_us"] = float(s.get("dt_us", res.time[1] - res.time[0]))
+        a["n_receivers"] = int(res.traces.shape[0])
+        a["sign_convention"] = "continuum mechanics: tension > 0; source = applied sigma_nn"
+        a["wall_s"] = float(wall_s)
+        a["peak_rss_MiB"] = float(peak_rss_MiB)
+        for key, value in s.items():
+            a[f"fem_{key}"] = value
+        for key, value in extra.items():
+            a[key] = value if isinstance(value, (int, float, str)) else json.dumps(value)
+    return Path(path)
+
+
+def read_probe(path: str | Path) -> dict:
+    """A ``probe.h5`` as a dict of arrays plus ``attrs``."""
+    import h5py
+
+    with h5py.File(path, "r") as h:
+        out = {k: h[k][()] for k in h.keys() if k != "snapshots"}
+        out["attrs"] = {k: (v.item() if isinstance(v, np.generic) else v)
+                        for k, v in h.attrs.items()}
+        if "snapshots" in h:
+            out["snapshots"] = [(float(h["snapshots"][k].attrs["t_us"]), h["snapshots"][k][()])
+                                for k in sorted(h["snapshots"].keys(), key=int)]
+    return out
+
+
+# ----------------------------------------------------------------------------- many probes
+
+
+def probe_tasks(cfg: RunConfig, out_dir: str | Path) -> list[tuple[str, float, str]]:
+    """(state, frequency, direction) of every probe the configuration asks for.
+
+    ``probe.states`` empty means every stored loading state, plus ``initial`` (from
+    ``DIR/mesh/wave.msh``) when the loading stage stored none for strain 0.
+    """
+    states = list(cfg.probe.states)
+    if not states:
+        states = stored_states(out_dir)
+        if "initial" not in states:
+            states.insert(0, "initial")
+    return [(s, float(f), d) for s in states for f in cfg.probe.frequencies_MHz
+            for d in cfg.probe.directions]
+
+
+def _probe_worker(args) -> str:
+    cfg, out_dir, state, f, d = args
+    return str(probe_stage(cfg, out_dir, state, f, d, progress=_worker_progress))
+
+
+def _worker_progress(fields: dict) -> None:
+    # Workers cannot call the parent's callback: print lines the parent's terminal shows.
+    if "step" in fields:
+        print(f"PROGRESS probe state={fields.get('state')} f={fields.get('frequency')} "
+              f"dir={fields.get('direction')} step={fields['step']} nt={fields.get('nt')}",
+              flush=True)
+
+
+def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
+              progress: Progress | None = None) -> list[Path]:
+    """Run every probe of the configuration, ``jobs`` of them side by side.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+    out_dir : path-like
+        Run directory.
+    jobs : int
+        Worker processes (each runs one single-threaded FreeFEM program at a time).
+    progress : callable, optional
+        With ``jobs == 1``: every progress dict; with a pool: one dict per finished probe
+        (``{"done": k, "of": n, "state", "frequency", "direction"}``).
+
+    Returns
+    -------
+    list of Path
+        The ``probe.h5`` files in task order.
+    """
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError("jobs", jobs, "an integer >= 1")
+    tasks = probe_tasks(cfg, out_dir)
+    if jobs == 1 or len(tasks) == 1:
+        return [probe_stage(cfg, out_dir, s, f, d, progress=progress) for s, f, d in tasks]
+    results: dict[int, Path] = {}
+    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
+        futs = {pool.submit(_probe_worker, (cfg, str(out_dir), s, f, d)): i
+                for i, (s, f, d) in enumerate(tasks)}
+        for k, fut in enumerate(as_completed(futs), 1):
+            i = futs[fut]
+            results[i] = Path(fut.result())
+            if progress:
+                s, f, d = tasks[i]
+                progress({"done": str(k), "of": str(len(tasks)), "state": s,
+                          "frequency": f"{f:g}", "direction": d})
+    return [results[i] for i in range(len(tasks))]
+
