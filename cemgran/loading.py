@@ -1,0 +1,556 @@
+"""Quasi-static edometric loading: render and run the FreeFEM program, store loading.h5.
+
+The FreeFEM side (``templates/quasistatic.edp.j2`` with ``edp/mechanics.idp``,
+``edp/remesh.idp``, ``edp/loading_io.idp``) integrates the paper's model (section 2.3
+and the Appendix): hypo-elastic Jaumann-rate grains, von Mises plastic bonds with
+Lemaitre damage d = dp(εp), updated on a mesh that moves with the material (ALE) and is
+re-meshed with ``adaptmesh`` on the plastic strain rate. This module renders it, runs it
+through :func:`cemgran.freefem.run`, parses what it writes and stores ``DIR/loading.h5``:
+
+``curve/strain, stress, d_ave, packing_fraction, n_plastic_bonds, n_damaged_bonds, area``
+    one row per load step (σ_macro = F/L in MPa, compression positive);
+``states/<name>``
+    the deformed mesh with its regions, P1dc damage, plastic strain and stress, and the
+    damage integral of every bond; beside it ``DIR/loading/states/<name>/{mesh.msh,
+    damage.txt}`` (the wave stage's input) and a ``.vtu`` for ParaView.
+
+It also holds :func:`oedometer_analytic`, the analytic plane-strain oedometric response
+of a homogeneous block of bond material that the FreeFEM integration is verified against.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import RunConfig, state_name, validate
+from .store import atomic_h5, atomic_write_text, provenance, require_file
+
+BOND_TAG0 = 100001
+TEMPLATE = "quasistatic.edp.j2"
+PROGRAM = "quasistatic.edp"
+
+# Columns of the curve rows the FreeFEM program appends to loading/curve.txt.
+CURVE_COLUMNS = ("step", "strain", "stress", "d_ave", "packing_fraction", "n_plastic_bonds",
+                 "n_damaged_bonds", "area", "nt", "nv", "ndof", "iterations", "residual",
+                 "remeshed", "contact_length", "d_int_remesh_change", "bead_area",
+                 "d_int", "ep_max", "substeps", "wall_time")
+
+
+# ----------------------------------------------------------------------------- analytic
+
+
+def yield_radius_factor(von_mises: str) -> float:
+    """Factor c of the yield test |σᴰ| ≤ c·k·(1−d) for a von Mises convention.
+
+    ``"sqrt3/2"``: the standard σ_eq = √(3/2)|σᴰ|, so c = √(2/3);
+    ``"sqrt2/3"``: the paper's printed σ_eq = √(2/3)|σᴰ|, so c = √(3/2).
+    """
+    if von_mises == "sqrt3/2":
+        return math.sqrt(2 / 3)
+    if von_mises == "sqrt2/3":
+        return math.sqrt(3 / 2)
+    raise ValueError(f"von_mises = {von_mises!r} is invalid; allowed: 'sqrt3/2' or 'sqrt2/3'")
+
+
+def damage_law(eps_p, eps_act: float, eps_max: float, d_max: float):
+    """The paper's piecewise linear d = dp(εp): 0 below εp_act, d_max beyond εp_max."""
+    eps_p = np.asarray(eps_p, dtype=float)
+    return np.minimum(d_max, d_max / (eps_max - eps_act) * np.maximum(eps_p - eps_act, 0.0))
+
+
+def oedometer_analytic(strain, lam: float, mu: float, k: float, von_mises: str = "sqrt3/2",
+                       damage: bool = False, eps_act: float = 0.02, eps_max: float = 0.2,
+                       d_max: float = 0.8, substeps: int = 20000) -> dict[str, np.ndarray]:
+    """Plane-strain oedometric compression of a homogeneous hypo-elastic-plastic block.
+
+    The block is compressed along y between frictionless walls (D = diag(0, −ė, 0),
+    D_zz = 0); the Jaumann rate equals the material rate (no spin), so the hypo-elastic
+    law integrates in the logarithmic strain e = ln(l0/l) = −ln(1 − ε_macro). Elastic:
+    σ_yy = −(λ+2μ)e, σ_xx = σ_zz = −λe, |σᴰ| = (2√6/3)μe. Yield when |σᴰ| = c·k (c from
+    :func:`yield_radius_factor`), i.e. e_y = 3ck/(2√6 μ) (= k/2μ for the standard
+    convention). Beyond, the deviator stays on the yield circle |σᴰ| = c·k(1−d) along
+    N = diag(1, −2, 1)/√6 and the mean stress grows with the damaged bulk modulus:
+    dσ_m/de = −K(1−d), K = λ + 2μ/3. The plastic multiplier obeys
+    2μ(1−d)(√6/3 − γ') = −c·k·d'(εp)·√(2/3)·γ', with εp' = √(2/3)γ' and d = dp(εp).
+
+    Parameters
+    ----------
+    strain : array_like
+        Macroscopic (engineering) strains Δl/l0, increasing from 0, fractions.
+    lam, mu : float
+        Undamaged Lamé coefficients, MPa.
+    k : float
+        Yield limit, MPa.
+    von_mises : str
+        ``"sqrt3/2"`` or ``"sqrt2/3"``.
+    damage : bool
+        Whether d = dp(εp) (else d = 0: perfect plasticity).
+    eps_act, eps_max, d_max : float
+        The damage law.
+    substeps : int
+        RK4 steps over the strain range (the damage phase is integrated numerically).
+
+    Returns
+    -------
+    dict
+        Arrays at ``strain``: ``stress`` (σ_macro = −σ_yy, MPa, compression positive),
+        ``sxx``, ``syy``, ``szz`` (MPa, tension positive), ``q`` (|σᴰ|), ``eps_p``, ``d``,
+        and the scalars ``strain_yield`` and ``strain_damage`` (macro strains).
+    """
+    eps = np.asarray(strain, dtype=float)
+    if np.any(eps < 0) or np.any(eps >= 1):
+        raise ValueError("strain must lie in [0, 1)")
+    c = yield_radius_factor(von_mises)
+    K = lam + 2 * mu / 3
+    e = -np.log1p(-eps)
+    e_y = 3 * c * k / (2 * math.sqrt(6) * mu)
+    slope = d_max / (eps_max - eps_act) if damage else 0.0
+
+    def dlaw(ep):
+        return float(damage_law(ep, eps_act, eps_max, d_max)) if damage else 0.0
+
+    def rates(ep):
+        """(dεp/de, dσ_m/de) on the plastic branch."""
+        d = dlaw(ep)
+        dprime = slope if (damage and eps_act <= ep < eps_max) else 0.0
+        a = 2 * mu * (1 - d)
+        gp = a * math.sqrt(6) / 3 / (a - c * k * dprime * math.sqrt(2 / 3))
+        return math.sqrt(2 / 3) * gp, -K * (1 - d)
+
+    # Integrate the plastic branch on a fine grid of e from e_y, then interpolate.
+    e_end = max(float(e.max()), e_y) + 1e-12
+    grid = np.linspace(e_y, e_end, max(substeps, 2))
+    h = grid[1] - grid[0]
+    ep_g = np.zeros_like(grid)
+    sm_g = np.zeros_like(grid)
+    sm_g[0] = -K * e_y
+    for i in range(1, len(grid)):
+        y0 = np.array([ep_g[i - 1], sm_g[i - 1]])
+
+        def f(y):
+            return np.array(rates(y[0]))
+
+        k1 = f(y0)
+        k2 = f(y0 + 0.5 * h * k1)
+        k3 = f(y0 + 0.5 * h * k2)
+        k4 = f(y0 + h * k3)
+        y1 = y0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        ep_g[i], sm_g[i] = y1
+    plastic = e > e_y
+    ep = np.where(plastic, np.interp(e, grid, ep_g), 0.0)
+    sm = np.where(plastic, np.interp(e, grid, sm_g), -K * e)
+    d = damage_law(ep, eps_act, eps_max, d_max) if damage else np.zeros_like(ep)
+    q = np.where(plastic, c * k * (1 - d), 2 * math.sqrt(6) / 3 * mu * e)
+    n_yy, n_xx = -2 / math.sqrt(6), 1 / math.sqrt(6)
+    syy = sm + n_yy * q
+    sxx = sm + n_xx * q
+    # Damage starts where εp reaches εp_act: on the undamaged branch εp = (2/3)(e − e_y).
+    e_d = e_y + 1.5 * eps_act if damage else math.inf
+    return {"stress": -syy, "sxx": sxx, "syy": syy, "szz": sxx.copy(), "q": q,
+            "eps_p": ep, "d": d, "strain_yield": 1 - math.exp(-e_y),
+            "strain_damage": (1 - math.exp(-e_d)) if damage else math.inf}
+
+
+# ----------------------------------------------------------------------------- rendering
+
+
+def state_steps(cfg: RunConfig) -> list[tuple[int, str, float]]:
+    """The load steps at which the configured states are stored: ``(step, name, strain)``.
+
+    Raises
+    ------
+    ValueError
+        When a state strain is not a whole number of load steps (``loading.states``
+        against ``loading.final_strain / loading.n_steps``).
+    """
+    ld = cfg.loading
+    inc = ld.final_strain / ld.n_steps
+    out = []
+    for s in ld.states:
+        step = int(round(s / inc))
+        if abs(step * inc - s) > 1e-6 * max(ld.final_strain, 1e-12) + 0.01 * inc:
+            raise ValueError(f"config: loading.states contains {s}, not a multiple of the "
+                             f"strain increment {inc:.6g} (final_strain / n_steps); allowed: "
+                             f"multiples of {inc:.6g}")
+        out.append((step, state_name(s), s))
+    return out
+
+
+def _labels(run_dir: Path) -> dict:
+    path = run_dir / "mesh" / "labels.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    return {"bonds": [BOND_TAG0], "bond_tag0": BOND_TAG0}
+
+
+def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
+                     adapt_frac: float = 0.1, distort_ratio: float = 0.1,
+                     max_cuts: int = 4, penalty_factor: float = 100.0) -> dict:
+    """Every value the quasi-static template bakes in, from the configuration.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+    run_dir : path-like
+        The run directory (``mesh/loading.msh`` is read from it).
+    tangent : str
+        ``"consistent"`` (algorithmic tangent of the radial return, reassembled and
+        factorised every iteration) or ``"elastic"`` (damaged elastic stiffness,
+        factorised once per step).
+    adapt_frac : float
+        |Dᵖ| level (fraction of its maximum) above which the adapted mesh is fully refined.
+    distort_ratio : float
+        A move that shrinks the smallest triangle below this fraction triggers a remesh.
+    max_cuts : int
+        Halvings of a load step before the run stops with an error.
+    penalty_factor : float
+        Grain-wall contact penalty, in units of E_beads / h_fine.
+    """
+    if tangent not in ("consistent", "elastic"):
+        raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent' or 'elastic'")
+    if not 0 < adapt_frac <= 1:
+        raise ValueError(f"adapt_frac = {adapt_frac!r} is invalid; allowed: 0 < value <= 1")
+    if not 0 < distort_ratio < 1:
+        raise ValueError(f"distort_ratio = {distort_ratio!r} is invalid; allowed: 0 < value < 1")
+    run_dir = Path(run_dir).resolve()
+    ld, b, g = cfg.loading, cfg.bonds, cfg.beads
+    steps = state_steps(cfg)
+    labels = _labels(run_dir)
+    return dict(
+        run_name=cfg.name,
+        work_dir=str(run_dir / "loading"),
+        mesh_file=str(run_dir / "mesh" / "loading.msh"),
+        width=float(cfg.cell.width), height=float(cfg.cell.height),
+        axis_y=1 if ld.axis == "y" else 0,
+        final_strain=float(ld.final_strain), n_steps=int(ld.n_steps),
+        lam_g=float(g.lame_lambda), mu_g=float(g.lame_mu),
+        lam_b=float(b.lame_lambda), mu_b=float(b.lame_mu),
+        yield_MPa=float(b.yield_MPa), eps_act=float(b.eps_p_activation),
+        eps_max=float(b.eps_p_max), d_max=float(b.d_max), damage=bool(b.damage),
+        vm_radius=yield_radius_factor(ld.von_mises), von_mises=ld.von_mises,
+        bond_tag0=int(labels.get("bond_tag0", BOND_TAG0)),
+        n_bonds=int(len(labels.get("bonds", [BOND_TAG0]))),
+        tangent_consistent=1 if tangent == "consistent" else 0,
+        max_iterations=int(ld.max_iterations), tolerance=float(ld.tolerance),
+        max_cuts=int(max_cuts), adapt_every=int(ld.adapt_every),
+        adapt_ratio=float(ld.adapt_ratio), adapt_frac=float(adapt_frac),
+        h_floor=float(0.5 * ld.adapt_ratio * cfg.mesh.h_fine),
+        distort_ratio=float(distort_ratio), checkpoint_every=int(ld.checkpoint_every),
+        penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
+        state_steps=[s for s, _, _ in steps] or [-1],
+        state_names=[n for _, n, _ in steps] or ["none"],
+    )
+
+
+def render_program(cfg: RunConfig, run_dir: str | Path, out: str | Path | None = None,
+                   **options) -> tuple[Path, str]:
+    """Render ``templates/quasistatic.edp.j2`` into ``DIR/loading/quasistatic.edp``.
+
+    Returns the program path and its sha256 (program and included libraries).
+    ``options`` go to :func:`template_context`.
+    """
+    from .freefem import render
+
+    run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / "loading" / PROGRAM
+    return render(TEMPLATE, out, **template_context(cfg, run_dir, **options))
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+def read_curve(path: str | Path) -> dict[str, np.ndarray]:
+    """The curve rows written by the program; a repeated step keeps its last row."""
+    rows: dict[int, list[float]] = {}
+    for line in Path(path).read_text().splitlines():
+        if not line.strip() or line.startswith("#"):
+            continue
+        vals = [float(v) for v in line.split()]
+        if len(vals) != len(CURVE_COLUMNS):
+            continue  # a row cut by a kill
+        rows[int(vals[0])] = vals
+    steps = sorted(rows)
+    data = np.array([rows[s] for s in steps], dtype=float).reshape(-1, len(CURVE_COLUMNS))
+    return {name: data[:, i] for i, name in enumerate(CURVE_COLUMNS)}
+
+
+def truncate_curve(path: Path, last_step: int) -> None:
+    """Keep the header and the rows of steps <= ``last_step`` (before a resume)."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            keep.append(line)
+            continue
+        parts = line.split()
+        if len(parts) == len(CURVE_COLUMNS) and int(float(parts[0])) <= last_step:
+            keep.append(line)
+    atomic_write_text(path, "\n".join(keep) + "\n")
+
+
+@dataclass
+class StateFields:
+    """One stored state as written by ``WriteSnapshot`` (fields.txt)."""
+
+    strain: float
+    vertices: np.ndarray      # (nv, 2) mm
+    vertex_label: np.ndarray  # (nv,)
+    triangles: np.ndarray     # (nt, 3) 0-based
+    region: np.ndarray        # (nt,)
+    damage: np.ndarray        # (nt, 3) P1dc dofs
+    eps_p: np.ndarray         # (nt, 3)
+    stress: np.ndarray        # (nt, 3, 4): sxx, syy, sxy, szz (MPa)
+    bond_damage: np.ndarray   # (M,) ∫ d over each bond, mm²
+    bond_eps_p_max: np.ndarray
+    bond_d_max: np.ndarray
+
+
+def read_state_fields(path: str | Path) -> StateFields:
+    """Parse ``states/<name>/fields.txt``; refuse an incomplete file."""
+    text = Path(path).read_text().split("\n")
+    if "END" not in (t.strip() for t in text[-3:]):
+        raise ValueError(f"{path} is incomplete (no END marker)")
+    strain = float(text[0].split()[1])
+    h = text[1].split()
+    nv, nt, nb = int(h[1]), int(h[3]), int(h[5])
+    pos = 2
+    v = np.loadtxt(text[pos:pos + nv], ndmin=2)
+    pos += nv
+    t = np.loadtxt(text[pos:pos + nt], ndmin=2).astype(np.int64)
+    pos += nt
+    ndof = int(text[pos].split()[1])
+    pos += 1
+    f = np.loadtxt(text[pos:pos + ndof], ndmin=2)
+    pos += ndof
+    if ndof != 3 * nt:
+        raise ValueError(f"{path}: {ndof} P1dc dofs for {nt} triangles")
+    pos += 1  # "bonds"
+    b = np.loadtxt(text[pos:pos + nb], ndmin=2) if nb else np.zeros((0, 3))
+    f = f.reshape(nt, 3, 6)
+    return StateFields(strain=strain, vertices=v[:, :2], vertex_label=v[:, 2].astype(int),
+                       triangles=t[:, :3], region=t[:, 3], damage=f[:, :, 0],
+                       eps_p=f[:, :, 1], stress=f[:, :, 2:6],
+                       bond_damage=b[:, 0], bond_eps_p_max=b[:, 1], bond_d_max=b[:, 2])
+
+
+def latest_checkpoint(work: Path) -> int | None:
+    """The last complete checkpoint step in ``work/ckpt`` (its state ends with END)."""
+    best = None
+    for d in (work / "ckpt").glob("step_*"):
+        st = d / "state.txt"
+        if not (st.is_file() and (d / "mesh.msh").is_file()):
+            continue
+        with open(st, "rb") as fh:
+            fh.seek(max(0, st.stat().st_size - 8))
+            if b"END" not in fh.read():
+                continue
+        try:
+            step = int(d.name.split("_", 1)[1])
+        except ValueError:
+            continue
+        best = step if best is None else max(best, step)
+    return best
+
+
+# ----------------------------------------------------------------------------- results
+
+
+def first_strain(strain: np.ndarray, count: np.ndarray) -> float:
+    """The strain of the first step where ``count`` > 0 (NaN if never)."""
+    idx = np.nonzero(count > 0)[0]
+    return float(strain[idx[0]]) if len(idx) else float("nan")
+
+
+def initial_modulus(strain: np.ndarray, stress: np.ndarray, n_plastic: np.ndarray,
+                    max_points: int = 10) -> float:
+    """M0 in MPa: least-squares slope through the origin of the elastic start of the curve.
+
+    Uses the steps before the first plastic bond (at most ``max_points``, at least 2).
+    """
+    elastic = np.nonzero(n_plastic <= 0)[0]
+    n = int(min(max_points, max(len(elastic), 2), len(strain)))
+    e, s = strain[:n], stress[:n]
+    return float(np.dot(e, s) / np.dot(e, e))
+
+
+def write_vtu(path: Path, st: StateFields) -> Path:
+    """A ParaView ``.vtu`` of a state: triangles with cell data (centroid values)."""
+    nv, nt = len(st.vertices), len(st.triangles)
+    pts = np.column_stack([st.vertices, np.zeros(nv)])
+    cell = {"region": st.region.astype(float), "damage": st.damage.mean(axis=1),
+            "eps_p": st.eps_p.mean(axis=1)}
+    s = st.stress.mean(axis=1)
+    cell.update(sxx=s[:, 0], syy=s[:, 1], sxy=s[:, 2], szz=s[:, 3],
+                mean_stress=(s[:, 0] + s[:, 1] + s[:, 3]) / 3, von_mises=von_mises(s))
+
+    def arr(a, fmt="%.9g"):
+        return " ".join(fmt % x for x in np.ravel(a))
+
+    parts = ['<?xml version="1.0"?>',
+             '<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian">',
+             "<UnstructuredGrid>", f'<Piece NumberOfPoints="{nv}" NumberOfCells="{nt}">',
+             "<Points>", '<DataArray type="Float64" NumberOfComponents="3" format="ascii">',
+             arr(pts), "</DataArray>", "</Points>", "<Cells>",
+             '<DataArray type="Int64" Name="connectivity" format="ascii">',
+             arr(st.triangles, "%d"), "</DataArray>",
+             '<DataArray type="Int64" Name="offsets" format="ascii">',
+             arr(3 * np.arange(1, nt + 1), "%d"), "</DataArray>",
+             '<DataArray type="UInt8" Name="types" format="ascii">',
+             arr(np.full(nt, 5), "%d"), "</DataArray>", "</Cells>", "<CellData>"]
+    for name, a in cell.items():
+        parts += [f'<DataArray type="Float64" Name="{name}" format="ascii">', arr(a),
+                  "</DataArray>"]
+    parts += ["</CellData>", "</Piece>", "</UnstructuredGrid>", "</VTKFile>", ""]
+    return atomic_write_text(path, "\n".join(parts))
+
+
+def von_mises(s: np.ndarray) -> np.ndarray:
+    """Standard von Mises stress √(3/2)|σᴰ| of (..., 4) arrays sxx, syy, sxy, szz (MPa)."""
+    sxx, syy, sxy, szz = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
+    return np.sqrt(0.5 * ((sxx - syy) ** 2 + (syy - szz) ** 2 + (szz - sxx) ** 2)
+                   + 3 * sxy ** 2)
+
+
+def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
+                     extra_attrs: dict | None = None) -> Path:
+    """Parse ``DIR/loading`` (curve, states) and write ``DIR/loading.h5`` atomically."""
+    work = run_dir / "loading"
+    curve = read_curve(work / "curve.txt")
+    if len(curve["step"]) == 0:
+        raise RuntimeError(f"{work / 'curve.txt'} holds no load step")
+    strain = np.concatenate([[0.0], curve["strain"]])
+
+    def col(name, first=0.0):
+        return np.concatenate([[first], curve[name]])
+
+    area0 = cfg.cell.width * cfg.cell.height
+    bead0 = curve["bead_area"][0] if len(curve["bead_area"]) else 0.0
+    pf0 = bead0 / area0 if cfg.packing.kind != "block" else 0.0
+    stress = col("stress")
+    n_pl = col("n_plastic_bonds")
+    n_dm = col("n_damaged_bonds")
+    m0 = initial_modulus(strain[1:], stress[1:], n_pl[1:])
+    path = run_dir / "loading.h5"
+    attrs = provenance(cfg, program_hash, **(extra_attrs or {}))
+    with atomic_h5(path, attrs) as f:
+        f.attrs["M0_GPa"] = m0 / 1e3
+        f.attrs["strain_first_plastic"] = first_strain(strain, n_pl)
+        f.attrs["strain_first_damage"] = first_strain(strain, n_dm)
+        f.attrs["axis"] = cfg.loading.axis
+        f.attrs["von_mises"] = cfg.loading.von_mises
+        f.attrs["n_remeshes"] = int(curve["remeshed"].sum())
+        g = f.create_group("curve")
+        g["strain"] = strain
+        g["stress"] = stress
+        g["stress"].attrs["units"] = "MPa (F/L, compression positive)"
+        g["d_ave"] = col("d_ave")
+        g["packing_fraction"] = col("packing_fraction", pf0)
+        g["n_plastic_bonds"] = n_pl.astype(np.int64)
+        g["n_damaged_bonds"] = n_dm.astype(np.int64)
+        g["area"] = col("area", area0)
+        for extra in ("nt", "ndof", "iterations", "residual", "remeshed", "contact_length",
+                      "d_int_remesh_change", "ep_max", "substeps", "wall_time"):
+            g[extra] = curve[extra]
+        sg = f.create_group("states")
+        for step, name, s in state_steps(cfg):
+            fields = work / "states" / name / "fields.txt"
+            if not fields.is_file():
+                continue
+            st = read_state_fields(fields)
+            h = sg.create_group(name)
+            h.attrs["strain"] = s
+            h.attrs["step"] = step
+            h.attrs["width_mm"] = float(np.ptp(st.vertices[:, 0]))
+            h.attrs["height_mm"] = float(np.ptp(st.vertices[:, 1]))
+            h.attrs["p1dc_layout"] = ("(nt, 3): dof j of triangle k sits 1% inside "
+                                      "towards vertex j from the centroid")
+            h["vertices"] = st.vertices
+            h["vertex_label"] = st.vertex_label
+            h["triangles"] = st.triangles
+            h["region"] = st.region
+            h["damage"] = st.damage
+            h["eps_p"] = st.eps_p
+            h["stress"] = st.stress
+            h["stress"].attrs["components"] = "sxx, syy, sxy, szz (MPa, tension positive)"
+            h["bond_damage"] = st.bond_damage
+            h["bond_damage"].attrs["units"] = "mm² (integral of d over each bond)"
+            h["bond_eps_p_max"] = st.bond_eps_p_max
+            h.attrs["vtu"] = str(write_vtu(work / "states" / name / "state.vtu", st))
+    return path
+
+
+# ----------------------------------------------------------------------------- stage
+
+
+def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
+               progress: Callable[[dict], None] | None = None, tangent: str = "consistent",
+               echo: Callable[[str], None] | None = None, **options) -> Path:
+    """Run the quasi-static loading of ``DIR`` and write ``DIR/loading.h5``.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The run configuration (sections cell, beads, bonds, mesh, loading).
+    out_dir : path-like
+        The run directory; it must hold ``mesh/loading.msh`` (``cemgran mesh``).
+    resume : bool
+        Continue from the last complete checkpoint of ``DIR/loading/ckpt`` (if the
+        program is unchanged), else start over.
+    progress : callable, optional
+        Called with the fields of every ``PROGRESS`` line (one per load step).
+    tangent : str
+        ``"consistent"`` or ``"elastic"`` (see :func:`template_context`).
+    echo : callable, optional
+        Receives FreeFEM's other output lines.
+    **options
+        More :func:`template_context` options.
+
+    Returns
+    -------
+    Path
+        ``DIR/loading.h5``.
+    """
+    from .freefem import run
+
+    validate(cfg)
+    run_dir = Path(out_dir)
+    require_file(run_dir / "mesh" / "loading.msh", "cemgran mesh")
+    work = run_dir / "loading"
+    program, sha = render_program(cfg, run_dir, tangent=tangent, **options)
+    stamp = work / "ckpt" / "program.sha256"
+    start = None
+    if resume and stamp.is_file() and stamp.read_text().strip() == sha:
+        start = latest_checkpoint(work)
+    if start is None:
+        for sub in ("ckpt", "states"):
+            shutil.rmtree(work / sub, ignore_errors=True)
+        (work / "curve.txt").unlink(missing_ok=True)
+        (work / "ckpt").mkdir(parents=True, exist_ok=True)
+        atomic_write_text(stamp, sha + "\n")
+        args: tuple[str, ...] = ()
+    else:
+        truncate_curve(work / "curve.txt", start)
+        args = ("-restart", str(start))
+    t0 = time.monotonic()
+    run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
+        log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"})
+    elapsed = time.monotonic() - t0
+    return write_loading_h5(cfg, run_dir, sha, {"resumed_from_step": start if start else 0,
+                                                "freefem_seconds": round(elapsed, 2)})
+
+
+__all__ = ["oedometer_analytic", "damage_law", "yield_radius_factor", "render_program",
+           "template_context", "load_stage", "read_curve", "read_state_fields",
+           "write_loading_h5", "latest_checkpoint", "state_steps", "initial_modulus",
+           "von_mises", "write_vtu"]
+
