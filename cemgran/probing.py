@@ -27,10 +27,10 @@ import re
 import resource
 import shutil
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -81,18 +81,18 @@ class WaveMaterials:
     mu_bond: float
 
     @classmethod
-    def from_config(cls, cfg: RunConfig) -> "WaveMaterials":
+    def from_config(cls, cfg: RunConfig) -> WaveMaterials:
         """Glass beads and cement bonds of the configuration (Table 1)."""
         return cls.of(cfg.beads, cfg.bonds)
 
     @classmethod
-    def of(cls, grain: Material, bond: Material) -> "WaveMaterials":
+    def of(cls, grain: Material, bond: Material) -> WaveMaterials:
         """From two :class:`cemgran.config.Material` objects."""
         return cls(grain.rho, grain.lame_lambda, grain.lame_mu,
                    bond.rho, bond.lame_lambda, bond.lame_mu)
 
     @classmethod
-    def uniform(cls, material: Material) -> "WaveMaterials":
+    def uniform(cls, material: Material) -> WaveMaterials:
         """One material in both phases (e.g. a glass block for verification)."""
         return cls.of(material, material)
 
@@ -179,6 +179,96 @@ def _check_positive(name: str, value: float, unit: str) -> None:
         raise ConfigError(name, value, f"a finite number > 0 {unit}")
 
 
+def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMaterials,
+                 frequency_MHz: float, direction: str = "y", dt_us: float | None = None,
+                 nsteps: int | None = None, duration_us: float | None = None,
+                 n_receivers: int = 100, amplitude_MPa: float = 1.0,
+                 mesh_format: str | None = None, damage_file: str | Path | None = None,
+                 remesh_h: float = 0.0, energy_every: int = 0, snapshot_steps: tuple = (),
+                 solver: str = "MUMPS", state: str = "custom",
+                 thickness_hint: float | None = None) -> tuple[Path, str]:
+    """Validate the inputs, copy them into ``work_dir`` and render ``wave.edp`` there.
+
+    Parameters are those of :func:`run_wave` (without the run controls).
+
+    Returns
+    -------
+    (Path, str)
+        The rendered program and its sha256.
+    """
+    if direction not in DIRECTION_LABELS:
+        raise ConfigError("direction", direction, '"x" or "y"')
+    _check_positive("frequency_MHz", frequency_MHz, "MHz")
+    _check_positive("amplitude_MPa", amplitude_MPa, "MPa")
+    if not isinstance(n_receivers, int) or n_receivers < 2:
+        raise ConfigError("n_receivers", n_receivers, "an integer >= 2")
+    if solver not in ("MUMPS", "default"):
+        raise ConfigError("solver", solver, '"MUMPS" or "default"')
+    if remesh_h < 0:
+        raise ConfigError("remesh_h", remesh_h, ">= 0 mm (0: no re-meshing)")
+    dt = float(dt_us) if dt_us else auto_dt(frequency_MHz)
+    _check_positive("dt_us", dt, "µs")
+    if dt > 1 / (8 * frequency_MHz):
+        raise ConfigError("dt_us", dt, f"<= 1/(8 f) = {1 / (8 * frequency_MHz):.4g} µs")
+    if nsteps is None:
+        if not duration_us:
+            if thickness_hint is None:
+                raise ConfigError("duration_us", duration_us,
+                                  "> 0 µs, or give thickness_hint for the automatic length")
+            slowest = min(materials.cp_grain, materials.cp_bond)
+            duration_us = auto_duration(thickness_hint, slowest, frequency_MHz)
+        _check_positive("duration_us", duration_us, "µs")
+        nsteps = math.ceil(duration_us / dt - 1e-9)
+    if nsteps < 1:
+        raise ConfigError("nsteps", nsteps, ">= 1")
+    mesh_file = Path(require_file(mesh_file, "cemgran mesh / cemgran load"))
+    if mesh_format is None:
+        with mesh_file.open() as fh:
+            mesh_format = "gmsh" if fh.readline().startswith("$MeshFormat") else "freefem"
+    if mesh_format not in ("gmsh", "freefem"):
+        raise ConfigError("mesh_format", mesh_format, '"gmsh" or "freefem"')
+    snapshot_steps = tuple(sorted({int(s) for s in snapshot_steps if 0 < int(s) <= nsteps}))
+    if len(snapshot_steps) > MAX_SNAPSHOTS:
+        raise ConfigError("snapshot_steps", len(snapshot_steps), f"<= {MAX_SNAPSHOTS} snapshots")
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    # The program reads its inputs from its own directory (rerunnable by hand).
+    local_mesh = work / "state_mesh.msh"
+    if mesh_file.resolve() != local_mesh.resolve():
+        shutil.copyfile(mesh_file, local_mesh)
+    local_damage = None
+    if damage_file is not None:
+        local_damage = work / "state_damage.txt"
+        src = Path(require_file(damage_file, "cemgran load"))
+        if src.resolve() != local_damage.resolve():
+            shutil.copyfile(src, local_damage)
+    nbvx = 0
+    if remesh_h > 0:
+        # Vertices of a uniform mesh of size h: area / (h² √3/2), the area bounded by the
+        # bounding box; a generous margin, since adaptmesh truncates silently at nbvx.
+        x0, x1, y0, y1 = _mesh_bbox(local_mesh, mesh_format)
+        nbvx = int(4 * (x1 - x0) * (y1 - y0) / (remesh_h ** 2 * math.sqrt(3) / 2)) + 20000
+
+    src_lab, rec_lab, lat = DIRECTION_LABELS[direction]
+    m = materials
+    context = {
+        "state": state, "frequency_MHz": float(frequency_MHz),
+        "amplitude_MPa": float(amplitude_MPa), "dt_us": dt, "nsteps": int(nsteps),
+        "n_receivers": int(n_receivers), "direction": direction, "label_source": src_lab,
+        "label_receiver": rec_lab, "label_lateral": list(lat), "bond_tag0": BOND_TAG0,
+        "progress_every": max(1, nsteps // 100), "energy_every": int(energy_every),
+        "snapshot_steps": list(snapshot_steps),
+        "rho_grain": float(m.rho_grain), "lambda_grain": float(m.lambda_grain),
+        "mu_grain": float(m.mu_grain), "rho_bond": float(m.rho_bond),
+        "lambda_bond": float(m.lambda_bond), "mu_bond": float(m.mu_bond),
+        "mesh_format": mesh_format, "mesh_file": local_mesh.name,
+        "damage_file": local_damage.name if local_damage else "",
+        "remesh_h": float(remesh_h), "nbvx": nbvx, "solver": solver,
+    }
+    return render("wave.edp.j2", work / "wave.edp", **context)
+
+
 def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMaterials,
              frequency_MHz: float, direction: str = "y", dt_us: float | None = None,
              nsteps: int | None = None, duration_us: float | None = None,
@@ -196,8 +286,8 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         Directory of the run (created; receives the program, a copy of the inputs and the
         raw outputs).
     mesh_file : path-like
-        The state's mesh: gmsh MSH 2.2 (``.msh`` from cemgran.meshing) or a FreeFEM
-        ``savemesh`` file (``mesh_format="freefem"``).
+        The state's mesh: gmsh MSH 2.2 (from cemgran.meshing) or a FreeFEM ``savemesh``
+        file (a loading state).
     materials : WaveMaterials
         Undamaged phase properties.
     frequency_MHz : float
@@ -238,83 +328,17 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
     -------
     WaveResult
     """
-    if direction not in DIRECTION_LABELS:
-        raise ConfigError("direction", direction, '"x" or "y"')
-    _check_positive("frequency_MHz", frequency_MHz, "MHz")
-    _check_positive("amplitude_MPa", amplitude_MPa, "MPa")
-    if not isinstance(n_receivers, int) or n_receivers < 2:
-        raise ConfigError("n_receivers", n_receivers, "an integer >= 2")
-    if solver not in ("MUMPS", "default"):
-        raise ConfigError("solver", solver, '"MUMPS" or "default"')
-    if remesh_h < 0:
-        raise ConfigError("remesh_h", remesh_h, ">= 0 mm (0: no re-meshing)")
-    dt = auto_dt(frequency_MHz) if not dt_us else float(dt_us)
-    _check_positive("dt_us", dt, "µs")
-    if dt > 1 / (8 * frequency_MHz):
-        raise ConfigError("dt_us", dt, f"<= 1/(8 f) = {1 / (8 * frequency_MHz):.4g} µs")
-    if nsteps is None:
-        if not duration_us:
-            if thickness_hint is None:
-                raise ConfigError("duration_us", duration_us,
-                                  "> 0 µs, or give thickness_hint for the automatic length")
-            slowest = min(materials.cp_grain, materials.cp_bond)
-            duration_us = auto_duration(thickness_hint, slowest, frequency_MHz)
-        _check_positive("duration_us", duration_us, "µs")
-        nsteps = int(math.ceil(duration_us / dt - 1e-9))
-    if nsteps < 1:
-        raise ConfigError("nsteps", nsteps, ">= 1")
-    mesh_file = Path(require_file(mesh_file, "cemgran mesh / cemgran load"))
-    if mesh_format is None:
-        head = mesh_file.open().readline()
-        mesh_format = "gmsh" if head.startswith("$MeshFormat") else "freefem"
-    if mesh_format not in ("gmsh", "freefem"):
-        raise ConfigError("mesh_format", mesh_format, '"gmsh" or "freefem"')
-    snapshot_steps = tuple(sorted({int(s) for s in snapshot_steps if 0 < int(s) <= nsteps}))
-    if len(snapshot_steps) > MAX_SNAPSHOTS:
-        raise ConfigError("snapshot_steps", len(snapshot_steps), f"<= {MAX_SNAPSHOTS} snapshots")
-
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    for old in work.glob("snap_*.txt"):
-        old.unlink()
-    # The program reads its inputs from its own directory (reproducible by hand).
-    local_mesh = work / ("state_mesh.msh")
-    if mesh_file.resolve() != local_mesh.resolve():
-        shutil.copyfile(mesh_file, local_mesh)
-    local_damage = None
-    if damage_file is not None:
-        local_damage = work / "state_damage.txt"
-        src = Path(require_file(damage_file, "cemgran load"))
-        if src.resolve() != local_damage.resolve():
-            shutil.copyfile(src, local_damage)
-
-    nbvx = 0
-    if remesh_h > 0:
-        # Vertices of a uniform mesh of size h: area / (h² √3/2); the cell area is bounded by
-        # the mesh's bounding box. Generous margin: adaptmesh truncates silently otherwise.
-        xy = _mesh_bbox(local_mesh, mesh_format)
-        area = (xy[1] - xy[0]) * (xy[3] - xy[2])
-        nbvx = int(4 * area / (remesh_h ** 2 * math.sqrt(3) / 2)) + 20000
-
-    src_lab, rec_lab, lat = DIRECTION_LABELS[direction]
-    m = materials
-    context = dict(
-        state=state, frequency_MHz=float(frequency_MHz), amplitude_MPa=float(amplitude_MPa),
-        dt_us=float(dt), nsteps=int(nsteps), n_receivers=int(n_receivers),
-        direction=direction, label_source=src_lab, label_receiver=rec_lab,
-        label_lateral=list(lat), bond_tag0=BOND_TAG0,
-        progress_every=max(1, nsteps // 100), energy_every=int(energy_every),
-        snapshot_steps=list(snapshot_steps),
-        rho_grain=float(m.rho_grain), lambda_grain=float(m.lambda_grain),
-        mu_grain=float(m.mu_grain), rho_bond=float(m.rho_bond),
-        lambda_bond=float(m.lambda_bond), mu_bond=float(m.mu_bond),
-        mesh_format=mesh_format, mesh_file=local_mesh.name,
-        damage_file=local_damage.name if local_damage else "",
-        remesh_h=float(remesh_h), nbvx=nbvx, solver=solver,
-    )
-    program, sha = render("wave.edp.j2", work / "wave.edp", **context)
-    for name in ("traces.txt", "energy.txt", "summary.txt", "receivers.txt"):
-        (work / name).unlink(missing_ok=True)
+    program, sha = prepare_wave(
+        work_dir, mesh_file, materials=materials, frequency_MHz=frequency_MHz,
+        direction=direction, dt_us=dt_us, nsteps=nsteps, duration_us=duration_us,
+        n_receivers=n_receivers, amplitude_MPa=amplitude_MPa, mesh_format=mesh_format,
+        damage_file=damage_file, remesh_h=remesh_h, energy_every=energy_every,
+        snapshot_steps=snapshot_steps, solver=solver, state=state,
+        thickness_hint=thickness_hint)
+    work = program.parent
+    for old in [*work.glob("snap_*.txt"), *(work / n for n in (
+            "traces.txt", "energy.txt", "summary.txt", "receivers.txt", "wave_mesh.msh"))]:
+        old.unlink(missing_ok=True)
     run(program, timeout=timeout, progress=progress, log=work / "freefem.log")
     return read_wave_outputs(work, program_sha256=sha)
 
@@ -433,8 +457,11 @@ def _thickness_hint(cfg: RunConfig, strain: float, direction: str) -> float:
 
 def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
                    frequency_MHz: float | None = None, direction: str | None = None,
-                   out: str | Path | None = None):
+                   out: str | Path | None = None) -> tuple[Path, str]:
     """Render the wave program of one probe without running it (``cemgran render``).
+
+    The program and copies of its inputs go to ``out``'s directory (default: the probe's
+    directory ``DIR/probes/<state>-<f>-<dir>``), where ``FreeFem++ -nw wave.edp`` runs it.
 
     Returns
     -------
@@ -444,37 +471,27 @@ def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
     f = frequency_MHz if frequency_MHz is not None else cfg.probe.frequencies_MHz[0]
     d = direction or cfg.probe.directions[0]
     work = probe_dir(run_dir, state, f, d) if out is None else Path(out).parent
-    ctx = _stage_context(cfg, run_dir, state, f, d, work)
-    prog = Path(out) if out is not None else work / "wave.edp"
-    return render("wave.edp.j2", prog, **ctx)
+    program, sha = prepare_wave(work, **_stage_arguments(cfg, run_dir, state, f, d))
+    if out is not None and Path(out).resolve() != program.resolve():
+        shutil.copyfile(program, out)
+        program = Path(out)
+    return program, sha
 
 
-def _stage_context(cfg, run_dir, state, f, d, work) -> dict:
-    """Template context of a stage probe (inputs copied into ``work``)."""
-    si = state_input(cfg, run_dir, state)
-    work = Path(work)
-    work.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(si.mesh_file, work / "state_mesh.msh")
-    if si.damage_file:
-        shutil.copyfile(si.damage_file, work / "state_damage.txt")
+def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, d: str,
+                     materials: WaveMaterials | None = None, mesh_source: str = "auto",
+                     state_files: StateInput | None = None) -> dict:
+    """Keyword arguments of :func:`prepare_wave` for one probe of the run."""
+    si = state_files or state_input(cfg, run_dir, state, mesh_source)
+    mats = materials or WaveMaterials.from_config(cfg)
     dt = cfg.probe.dt_us or auto_dt(f)
-    m = WaveMaterials.from_config(cfg)
-    dur = cfg.probe.duration_us or auto_duration(
-        _thickness_hint(cfg, state_strain(cfg, state), d), min(m.cp_grain, m.cp_bond), f)
-    nsteps = int(math.ceil(dur / dt - 1e-9))
-    src, rec, lat = DIRECTION_LABELS[d]
-    nbvx = 0
-    if si.remesh_h > 0:
-        nbvx = int(4 * cfg.cell.width * cfg.cell.height / (si.remesh_h ** 2 * 0.866)) + 20000
-    return dict(state=state, frequency_MHz=float(f), amplitude_MPa=cfg.probe.amplitude_MPa,
-                dt_us=float(dt), nsteps=nsteps, n_receivers=cfg.probe.n_receivers,
-                direction=d, label_source=src, label_receiver=rec, label_lateral=list(lat),
-                bond_tag0=BOND_TAG0, progress_every=max(1, nsteps // 100), energy_every=0,
-                snapshot_steps=[], rho_grain=m.rho_grain, lambda_grain=m.lambda_grain,
-                mu_grain=m.mu_grain, rho_bond=m.rho_bond, lambda_bond=m.lambda_bond,
-                mu_bond=m.mu_bond, mesh_format=si.mesh_format, mesh_file="state_mesh.msh",
-                damage_file="state_damage.txt" if si.damage_file else "",
-                remesh_h=float(si.remesh_h), nbvx=nbvx, solver="MUMPS")
+    hint = _thickness_hint(cfg, state_strain(cfg, state), d)
+    duration = cfg.probe.duration_us or auto_duration(hint, min(mats.cp_grain, mats.cp_bond), f)
+    return {"mesh_file": si.mesh_file, "materials": mats, "frequency_MHz": float(f),
+            "direction": d, "dt_us": dt, "nsteps": math.ceil(duration / dt - 1e-9),
+            "n_receivers": cfg.probe.n_receivers, "amplitude_MPa": cfg.probe.amplitude_MPa,
+            "mesh_format": si.mesh_format, "damage_file": si.damage_file,
+            "remesh_h": si.remesh_h, "state": state}
 
 
 def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: float,
@@ -524,14 +541,11 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         raise ConfigError("direction", direction, '"x" or "y"')
     _check_positive("frequency_MHz", frequency_MHz, "MHz")
     strain = state_strain(cfg, state)
-    si = state_files or state_input(cfg, out_dir, state, mesh_source)
-    mats = materials or WaveMaterials.from_config(cfg)
     f = float(frequency_MHz)
-    dt = cfg.probe.dt_us or auto_dt(f)
-    hint = _thickness_hint(cfg, strain, direction)
-    duration = cfg.probe.duration_us or auto_duration(hint, min(mats.cp_grain, mats.cp_bond), f)
-    nsteps = int(math.ceil(duration / dt - 1e-9))
-    snap_steps = tuple(int(round(t / dt)) for t in snapshots_us)
+    kwargs = _stage_arguments(cfg, out_dir, state, f, direction, materials, mesh_source,
+                              state_files)
+    dt = kwargs["dt_us"]
+    snap_steps = tuple(round(t / dt) for t in snapshots_us)
     pdir = probe_dir(out_dir, state, f, direction)
     pdir = pdir.with_name(pdir.name + tag)
     label = {"state": state, "frequency": f"{f:g}", "direction": direction}
@@ -541,17 +555,13 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
             progress({**label, **fields})
 
     t0 = time.perf_counter()
-    res = run_wave(pdir, si.mesh_file, materials=mats, frequency_MHz=f, direction=direction,
-                   dt_us=dt, nsteps=nsteps, n_receivers=cfg.probe.n_receivers,
-                   amplitude_MPa=cfg.probe.amplitude_MPa, mesh_format=si.mesh_format,
-                   damage_file=si.damage_file, remesh_h=si.remesh_h,
-                   energy_every=energy_every, snapshot_steps=snap_steps,
-                   timeout=cfg.probe.timeout_s, progress=_progress, state=state)
+    res = run_wave(pdir, **kwargs, energy_every=energy_every, snapshot_steps=snap_steps,
+                   timeout=cfg.probe.timeout_s, progress=_progress)
     wall = time.perf_counter() - t0
     peak_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0  # MiB (Linux: kB)
     return write_probe(pdir / "probe.h5", res, cfg=cfg, state=state, strain=strain,
                        frequency_MHz=f, direction=direction, wall_s=wall, peak_rss_MiB=peak_rss,
-                       mesh_source=mesh_source, state_mesh=str(si.mesh_file))
+                       mesh_source=mesh_source, state_mesh=str(kwargs["mesh_file"]))
 
 
 def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, state: str,
@@ -606,7 +616,7 @@ def read_probe(path: str | Path) -> dict:
     import h5py
 
     with h5py.File(path, "r") as h:
-        out = {k: h[k][()] for k in h.keys() if k != "snapshots"}
+        out = {k: h[k][()] for k in h if k != "snapshots"}
         out["attrs"] = {k: (v.item() if isinstance(v, np.generic) else v)
                         for k, v in h.attrs.items()}
         if "snapshots" in h:
