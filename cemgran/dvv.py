@@ -1,0 +1,1172 @@
+"""Velocity-change measurement: time of flight, stretching, moving-window cross-spectrum.
+
+Pure numerics on numpy arrays (any consistent unit system: give the sampling rate in
+1/time-unit and every time in that unit; cemgran uses µs and MHz), batch versions that
+vectorise across traces, and thin wrappers on obspy ``Trace`` objects (seconds and Hz).
+
+Conventions (checked both ways by the tests)
+-------------------------------------------
+* ``dvv`` is the relative velocity change of the *current* medium with respect to the
+  *reference*, a fraction, **positive when the current medium is faster** (its waveform
+  arrives earlier).
+* Stretching model: ``cur(t) = ref(t (1 + eps))``; a homogeneous velocity change
+  ``v_cur = v_ref (1 + eps)`` compresses every arrival time by ``1/(1 + eps)``, so
+  ``dvv = eps`` exactly (no first-order approximation).
+* MWCS: ``dt = t_cur - t_ref`` (positive when the current arrives later);
+  ``a = dt/t`` is the slope of the regression through the origin of ``dt`` on the
+  window-centre lapse time (the midpoint of the reference and current arrival times);
+  ``dvv = -2a / (2 + a)``, the exact inverse of that midpoint convention (``≈ -a``).
+* Times are *acoustic* lapse times, zero at the excitation: ``t0`` is the time of the
+  first sample. Stretching is about that origin, not about the first sample.
+
+Reference-tool pitfalls avoided here (DESIGN.md, each has a test in ``tests/test_dvv.py``):
+the phase is unwrapped only inside ``[fmin, fmax]`` and its 2π offset chosen by the fit
+through the origin (MSNoise unwrapped from DC: cycle slips); one weight vector
+``w = 1/σ²`` (up to a constant) is used for the slope *and* its error (MSNoise mixed
+``1/σ`` and ``1/σ²``); window centres come from the actual sample indices (wrong when
+``step·fs`` is not an integer); ``dt`` and its error are in time units, never samples;
+the final error propagates the per-window errors and is only *inflated* by the scatter
+(``obspy.signal.regression.linear_regression`` scales by the residuals alone, giving zero
+on noise-free data).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import scipy.fft as sfft
+import scipy.ndimage as ndi
+import scipy.signal
+import scipy.sparse as sps
+
+__all__ = [
+    "DvvResult", "time_of_flight", "first_peak_times", "tof_statistics", "velocity",
+    "weaver_error", "stretching", "stretching_batch", "mwcs", "mwcs_batch",
+    "measure_pair", "doublet_series", "dt_over_t_to_dvv",
+]
+
+# ----------------------------------------------------------------------------- results
+
+
+def _jsonable(value: Any) -> Any:
+    """numpy scalars/arrays → Python; NaN/inf → None (JSON has neither)."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    return value
+
+
+@dataclass
+class DvvResult:
+    """One dv/v measurement with its provenance.
+
+    Attributes
+    ----------
+    dvv : float
+        Relative velocity change (fraction), positive when the current medium is faster.
+    error : float
+        One-sigma error of ``dvv`` (stretching: Weaver et al. 2011; MWCS: propagated
+        regression error).
+    method : str
+        ``"stretching"`` or ``"mwcs"``.
+    cc : float or None
+        Correlation coefficient after stretching (stretching only).
+    coherence : float or None
+        Mean coherence of the windows used (MWCS only).
+    params : dict
+        Every parameter of the measurement, with its unit.
+    details : dict
+        Method-specific arrays: stretching ``eps_grid``, ``cc_grid``; MWCS ``times``,
+        ``dt``, ``dt_error``, ``window_coherence``, ``used``, ``dt_over_t``.
+    """
+
+    dvv: float
+    error: float
+    method: str
+    cc: float | None = None
+    coherence: float | None = None
+    params: dict = field(default_factory=dict)
+    details: dict = field(default_factory=dict)
+
+    def to_dict(self, details: bool = True) -> dict:
+        """A JSON-ready dict (numpy → Python, non-finite → None)."""
+        d = {"dvv": self.dvv, "error": self.error, "method": self.method}
+        if self.cc is not None:
+            d["cc"] = self.cc
+        if self.coherence is not None:
+            d["coherence"] = self.coherence
+        d["params"] = self.params
+        if details:
+            d["details"] = self.details
+        return _jsonable(d)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _as_traces(x: Any, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2:
+        raise ValueError(f"{name}: expected a 1-D trace or a 2-D array (traces × samples), "
+                         f"got shape {a.shape}")
+    if a.shape[1] < 2:
+        raise ValueError(f"{name}: needs at least 2 samples, got {a.shape[1]}")
+    if not np.all(np.isfinite(a)):
+        bad = int(np.count_nonzero(~np.isfinite(a)))
+        raise ValueError(f"{name}: contains {bad} NaN/inf sample(s); allowed: finite values")
+    return a
+
+
+def _as_pair(ref: Any, cur: Any) -> tuple[np.ndarray, np.ndarray]:
+    R = _as_traces(ref, "ref")
+    C = _as_traces(cur, "cur")
+    if R.shape[1] != C.shape[1]:
+        raise ValueError(f"ref and cur have different lengths ({R.shape[1]} vs {C.shape[1]} "
+                         "samples); allowed: equal lengths")
+    if R.shape[0] != C.shape[0]:
+        if R.shape[0] == 1:
+            R = np.broadcast_to(R, C.shape)
+        else:
+            raise ValueError(f"ref has {R.shape[0]} traces and cur {C.shape[0]}; allowed: "
+                             "equal counts or a single reference")
+    return R, C
+
+
+def _positive(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} = {value!r} is invalid; allowed: a positive number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} = {value!r} is invalid; allowed: a positive finite number")
+    return v
+
+
+def _check_band(fmin: float | None, fmax: float | None, fs: float,
+                required: bool) -> tuple[float | None, float | None]:
+    if fmin is None and fmax is None and not required:
+        return None, None
+    if fmin is None or fmax is None:
+        raise ValueError(f"fmin = {fmin!r}, fmax = {fmax!r}: give both band edges")
+    fmin, fmax = float(fmin), float(fmax)
+    nyq = fs / 2
+    if not (math.isfinite(fmin) and math.isfinite(fmax)):
+        raise ValueError(f"band [{fmin}, {fmax}] is invalid; allowed: finite values")
+    if fmin < 0:
+        raise ValueError(f"fmin = {fmin} is invalid; allowed: 0 <= fmin < fmax")
+    if fmax <= fmin:
+        raise ValueError(f"fmin = {fmin} >= fmax = {fmax}; allowed: fmin < fmax")
+    if fmax > nyq * (1 + 1e-12):
+        raise ValueError(f"fmax = {fmax} is above the Nyquist frequency {nyq} "
+                         f"(sampling rate {fs}); allowed: fmax <= {nyq}")
+    return fmin, fmax
+
+
+def _window_indices(tmin: float, tmax: float, t0: float, fs: float, n: int) -> tuple[int, int]:
+    """First and last sample index inside [tmin, tmax]."""
+    if not tmin < tmax:
+        raise ValueError(f"tmin = {tmin} >= tmax = {tmax}; allowed: tmin < tmax")
+    i0 = max(0, math.ceil((tmin - t0) * fs - 1e-9))
+    i1 = min(n - 1, math.floor((tmax - t0) * fs + 1e-9))
+    if i1 - i0 + 1 < 8:
+        raise ValueError(f"empty window: [tmin, tmax] = [{tmin}, {tmax}] holds {max(0, i1 - i0 + 1)} "
+                         f"samples of the record [{t0}, {t0 + (n - 1) / fs}]; allowed: >= 8")
+    return i0, i1
+
+
+# ----------------------------------------------------------------------------- time of flight
+
+
+def _parabolic_peak(y: np.ndarray, i: np.ndarray) -> np.ndarray:
+    """Sub-sample offset of an extremum at index i (rows of y), from a parabola."""
+    n = y.shape[1]
+    rows = np.arange(y.shape[0])
+    inner = (i > 0) & (i < n - 1)
+    ii = np.clip(i, 1, n - 2)
+    ym, y0, yp = y[rows, ii - 1], y[rows, ii], y[rows, ii + 1]
+    den = ym - 2 * y0 + yp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.where(den != 0, 0.5 * (ym - yp) / den, 0.0)
+    off = np.clip(off, -0.5, 0.5)
+    return np.where(inner, off, 0.0)
+
+
+def _uniform_step(time: np.ndarray, name: str = "time_us") -> tuple[float, float]:
+    t = np.asarray(time, dtype=float)
+    if t.ndim != 1 or t.size < 3:
+        raise ValueError(f"{name}: expected a 1-D array of >= 3 times, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{name}: contains NaN/inf")
+    d = np.diff(t)
+    dt = float(np.mean(d))
+    if dt <= 0 or np.max(np.abs(d - dt)) > 1e-6 * dt:
+        raise ValueError(f"{name}: samples must be uniformly spaced and increasing "
+                         f"(steps range {d.min()}..{d.max()})")
+    return float(t[0]), dt
+
+
+def first_peak_times(traces: Any, time_us: Any, threshold: float = 0.5) -> np.ndarray:
+    """Time of the first peak of each trace: first extremum with |x| >= threshold·max|x|.
+
+    Parameters
+    ----------
+    traces : array (nt,) or (n, nt)
+    time_us : array (nt,)
+        Uniform sample times.
+    threshold : float
+        Fraction of each trace's maximum |amplitude| in (0, 1].
+
+    Returns
+    -------
+    ndarray (n,)
+        Peak times with parabolic sub-sample refinement; NaN for an all-zero trace.
+    """
+    X = _as_traces(traces, "traces")
+    t0, dt = _uniform_step(time_us)
+    if X.shape[1] != len(time_us):
+        raise ValueError(f"traces have {X.shape[1]} samples but time_us has {len(time_us)}")
+    if not (0 < threshold <= 1):
+        raise ValueError(f"threshold = {threshold} is invalid; allowed: 0 < threshold <= 1")
+    A = np.abs(X)
+    amax = A.max(axis=1)
+    left = np.empty_like(A, dtype=bool)
+    right = np.empty_like(A, dtype=bool)
+    left[:, 0] = True
+    left[:, 1:] = A[:, 1:] >= A[:, :-1]
+    right[:, -1] = True
+    right[:, :-1] = A[:, :-1] > A[:, 1:]
+    cand = left & right & (A >= threshold * amax[:, None]) & (A > 0)
+    has = cand.any(axis=1)
+    i = np.argmax(cand, axis=1)
+    rows = np.arange(X.shape[0])
+    sgn = np.sign(X[rows, i])
+    off = _parabolic_peak(X * sgn[:, None], i)
+    out = t0 + (i + off) * dt
+    return np.where(has & (amax > 0), out, np.nan)
+
+
+def time_of_flight(trace: Any, time_us: Any, source: Any = None,
+                   threshold: float = 0.5) -> float:
+    """Time of flight from the first peak, µs.
+
+    Parameters
+    ----------
+    trace : array (nt,)
+        Received signal (e.g. the summed trace along the reception wall).
+    time_us : array (nt,)
+        Sample times, µs (uniform).
+    source : array (nt,), optional
+        Emitted pulse on the same time axis; its first peak is subtracted.
+    threshold : float
+        The first peak is the first extremum whose |amplitude| exceeds
+        ``threshold × max|trace|`` (same rule on the source).
+
+    Returns
+    -------
+    float
+        ``t_peak(trace) - t_peak(source)`` (or ``t_peak(trace)``), µs, sub-sample
+        (parabolic refinement).
+    """
+    x = np.asarray(trace, dtype=float)
+    if x.ndim != 1:
+        raise ValueError(f"trace: expected 1-D, got shape {x.shape}")
+    tp = first_peak_times(x, time_us, threshold)[0]
+    if not np.isfinite(tp):
+        raise ValueError("trace is identically zero: no first peak")
+    if source is not None:
+        s = np.asarray(source, dtype=float)
+        if s.shape != x.shape:
+            raise ValueError(f"source shape {s.shape} differs from trace shape {x.shape}")
+        ts = first_peak_times(s, time_us, threshold)[0]
+        if not np.isfinite(ts):
+            raise ValueError("source is identically zero: no first peak")
+        tp -= ts
+    return float(tp)
+
+
+def tof_statistics(traces: Any, time_us: Any, source: Any = None,
+                   threshold: float = 0.5) -> dict:
+    """Time-of-flight statistics over receivers.
+
+    All-zero traces (receivers where the wall meets no bead) are left out.
+
+    Returns
+    -------
+    dict
+        ``mean``, ``std`` (sample standard deviation), ``n`` (receivers used),
+        ``sem`` (std/√n), ``tof`` (per-receiver array, NaN where left out), µs.
+    """
+    X = _as_traces(traces, "traces")
+    tp = first_peak_times(X, time_us, threshold)
+    if source is not None:
+        ts = time_of_flight(np.asarray(source, float), time_us, None, threshold)
+        tp = tp - ts
+    ok = np.isfinite(tp)
+    n = int(ok.sum())
+    if n == 0:
+        raise ValueError("tof_statistics: every trace is identically zero")
+    mean = float(np.mean(tp[ok]))
+    std = float(np.std(tp[ok], ddof=1)) if n > 1 else 0.0
+    return {"mean": mean, "std": std, "n": n, "sem": std / math.sqrt(n), "tof": tp}
+
+
+def velocity(thickness: Any, tof: Any) -> np.ndarray | float:
+    """Velocity = thickness / time of flight (mm/µs = km/s with mm and µs)."""
+    th = np.asarray(thickness, float)
+    tf = np.asarray(tof, float)
+    if np.any(tf <= 0) or np.any(th <= 0):
+        raise ValueError("velocity: thickness and time of flight must be positive")
+    v = th / tf
+    return float(v) if v.ndim == 0 else v
+
+
+# ----------------------------------------------------------------------------- interpolation
+
+
+def _keys_weights(f: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Keys (a = -1/2, Catmull-Rom) cubic convolution weights for taps i-1..i+2."""
+    f2, f3 = f * f, f * f * f
+    return ((-f3 + 2 * f2 - f) / 2, (3 * f3 - 5 * f2 + 2) / 2,
+            (-3 * f3 + 4 * f2 + f) / 2, (f3 - f2) / 2)
+
+
+def _keys_matrix(x: np.ndarray, n: int) -> sps.csr_matrix:
+    """Sparse (len(x) × n) matrix evaluating a sampled signal at fractional indices x."""
+    i = np.floor(x).astype(np.int64)
+    f = x - i
+    w = _keys_weights(f)
+    rows = np.repeat(np.arange(len(x)), 4)
+    cols = np.clip(np.stack([i - 1, i, i + 1, i + 2], axis=1), 0, n - 1).ravel()
+    data = np.stack(w, axis=1).ravel()
+    return sps.csr_matrix((data, (rows, cols)), shape=(len(x), n))
+
+
+def _keys_gather(y: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Catmull-Rom interpolation of rows y (n, m) at fractional positions p (n, k)."""
+    m = y.shape[1]
+    i = np.floor(p).astype(np.int64)
+    f = p - i
+    rows = np.arange(y.shape[0])[:, None]
+    out = np.zeros(p.shape)
+    for w, d in zip(_keys_weights(f), (-1, 0, 1, 2)):
+        out += w * y[rows, np.clip(i + d, 0, m - 1)]
+    return out
+
+
+def _mirror(idx: np.ndarray, n: int) -> np.ndarray:
+    idx = np.abs(idx)
+    return np.where(idx > n - 1, 2 * (n - 1) - idx, idx)
+
+
+def _bspline3(coef: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Evaluate cubic B-spline interpolants (coefficients per row) at positions x (rows, ...)."""
+    n = coef.shape[1]
+    i = np.floor(x).astype(np.int64)
+    f = x - i
+    f2, f3 = f * f, f * f * f
+    w = ((1 - f) ** 3 / 6, (3 * f3 - 6 * f2 + 4) / 6, (-3 * f3 + 3 * f2 + 3 * f + 1) / 6, f3 / 6)
+    rows = np.arange(coef.shape[0]).reshape((-1,) + (1,) * (x.ndim - 1))
+    out = np.zeros(x.shape)
+    for wk, d in zip(w, (-1, 0, 1, 2)):
+        out += wk * coef[rows, _mirror(i + d, n)]
+    return out
+
+
+# ----------------------------------------------------------------------------- stretching
+
+
+def weaver_error(cc: Any, tmin: float, tmax: float, fc: Any, bandwidth: Any) -> np.ndarray:
+    """Stretching error of Weaver et al. (2011), a fraction.
+
+    ``rms(eps) = sqrt(1 - X²)/(2X) · sqrt(6 sqrt(π/2) T / (ωc² (t2³ - t1³)))`` with
+    ``X = cc``, ``T = 1/bandwidth``, ``ωc = 2π fc``, ``[t1, t2] = [tmin, tmax]`` (lapse
+    times from the origin). It assumes a Gaussian power spectrum
+    ``exp(-π² T² (f - fc)²)``; ``bandwidth = fmax - fmin`` is the usual choice.
+    Returns inf where ``cc <= 0``.
+    """
+    X = np.clip(np.asarray(cc, float), -1.0, 1.0)
+    T = 1.0 / np.asarray(bandwidth, float)
+    wc = 2 * np.pi * np.asarray(fc, float)
+    t1, t2 = min(tmin, tmax), max(tmin, tmax)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = (np.sqrt(1 - X ** 2) / (2 * X)
+             * np.sqrt(6 * np.sqrt(np.pi / 2) * T / (wc ** 2 * (t2 ** 3 - t1 ** 3))))
+    return np.where(X > 0, e, np.inf)
+
+
+def _spectral_centroid(W: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray]:
+    """Power-weighted centre frequency and Weaver-equivalent bandwidth of windowed rows.
+
+    For a Gaussian power spectrum of standard deviation σ_f the Weaver T is
+    1/(√2 π σ_f); the returned bandwidth is √2 π σ_f, so that T = 1/bandwidth.
+    """
+    W = W - W.mean(axis=1, keepdims=True)
+    P = np.abs(sfft.rfft(W * np.hanning(W.shape[1]), n=4 * W.shape[1], axis=1)) ** 2
+    f = np.arange(P.shape[1]) * fs / (4 * W.shape[1])
+    tot = P.sum(axis=1)
+    fc = (P * f).sum(axis=1) / tot
+    var = (P * (f[None, :] - fc[:, None]) ** 2).sum(axis=1) / tot
+    return fc, np.sqrt(2) * np.pi * np.sqrt(var)
+
+
+def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
+                     tmax: float | None = None, max_stretch: float = 0.05,
+                     n_stretch: int = 1001, fmin: float | None = None,
+                     fmax: float | None = None, t0: float = 0.0, refine: bool = True,
+                     oversample: float = 1.0, log_ratio: float = 16.0,
+                     chunk: int = 256) -> dict:
+    """Stretching on many trace pairs at once (vectorised across traces).
+
+    Model ``cur(t) = ref(t (1 + eps))``; ``dvv = eps``. For every pair the normalised
+    correlation coefficient (Pearson, over the lapse-time window ``[tmin, tmax]`` of the
+    current trace) is evaluated at ``n_stretch`` trial values evenly spaced in
+    ``[-max_stretch, max_stretch]``; the best trial is then refined to a continuous
+    maximum by two parabolic steps on the correlation of the current trace with the
+    reference evaluated by cubic B-spline interpolation.
+
+    Grid stage: in log time ``u = ln t`` a stretch is a shift, so the correlation at all
+    trial stretches is a cross-correlation computed by FFT for every trace at once
+    (cost independent of ``n_stretch``). Both traces are resampled onto a uniform
+    ``u`` grid by one sparse Keys-cubic matrix applied to all traces; the integrals
+    carry the Jacobian ``dt = e^u du``; the grid correlation, sampled at steps ``du``,
+    is interpolated (Catmull-Rom) to the trial values. The grid stage starts the window
+    at ``max(tmin, tmax/log_ratio)`` (early lapse times barely constrain a stretch);
+    the refinement and the reported ``cc`` use the full window.
+
+    Parameters
+    ----------
+    ref, cur : array (nt,) or (n, nt)
+        Reference and current traces (a single reference is broadcast).
+    fs : float
+        Sampling rate (1/time unit).
+    tmin, tmax : float, optional
+        Lapse-time window (same unit as 1/fs), ``0 <= tmin < tmax``. Defaults: the
+        longest window whose stretched reference stays inside the record.
+    max_stretch : float
+        Largest |eps| searched, in (0, 0.5).
+    n_stretch : int
+        Number of trial stretches (>= 3).
+    fmin, fmax : float, optional
+        Band used by the Weaver error (``fc = (fmin+fmax)/2``, ``T = 1/(fmax-fmin)``);
+        default: centroid and width of each reference's power spectrum in the window.
+    t0 : float
+        Lapse time of the first sample.
+    refine : bool
+        Refine the grid maximum (otherwise ``dvv`` is the best trial value).
+    oversample : float
+        Log-grid density: the ``u`` step at ``tmax`` is ``1/(fs·oversample)`` in time.
+    log_ratio : float
+        The grid stage uses ``[max(tmin, tmax/log_ratio), tmax]``.
+    chunk : int
+        Traces processed together (memory bound).
+
+    Returns
+    -------
+    dict
+        ``dvv``, ``error``, ``cc`` (after stretching), ``cc0`` (before), ``at_bound``
+        (grid maximum on the edge of the search range), ``fc``, ``bandwidth``,
+        ``eps_grid``, ``cc_grid`` (n × n_stretch), ``params``.
+    """
+    R, C = _as_pair(ref, cur)
+    fs = _positive("fs", fs)
+    ntr, n = C.shape
+    max_stretch = float(max_stretch)
+    if not (0 < max_stretch < 0.5):
+        raise ValueError(f"max_stretch = {max_stretch} is invalid; allowed: 0 < max_stretch < 0.5")
+    n_stretch = int(n_stretch)
+    if n_stretch < 3:
+        raise ValueError(f"n_stretch = {n_stretch} is invalid; allowed: >= 3")
+    fmin, fmax = _check_band(fmin, fmax, fs, required=False)
+    t0 = float(t0)
+    t_last = t0 + (n - 1) / fs
+    if tmin is None:
+        tmin = max(t0, 0.0) / (1 - max_stretch)
+    if tmax is None:
+        tmax = (t_last - 2 / fs) / (1 + max_stretch)
+    tmin, tmax = float(tmin), float(tmax)
+    if tmin < 0:
+        raise ValueError(f"tmin = {tmin} is invalid; allowed: tmin >= 0 (lapse time from "
+                         "the origin; stretching is about t = 0)")
+    if tmax * (1 + max_stretch) > t_last + 1e-9 / fs:
+        raise ValueError(f"tmax = {tmax} with max_stretch = {max_stretch} needs the reference "
+                         f"up to {tmax * (1 + max_stretch)} but the record ends at {t_last}; "
+                         f"allowed: tmax <= {t_last / (1 + max_stretch)}")
+    if tmin * (1 - max_stretch) < t0 - 1e-9 / fs:
+        raise ValueError(f"tmin = {tmin} with max_stretch = {max_stretch} needs the reference "
+                         f"from {tmin * (1 - max_stretch)} but the record starts at {t0}; "
+                         f"allowed: tmin >= {t0 / (1 - max_stretch)}")
+    i0, i1 = _window_indices(tmin, tmax, t0, fs, n)
+    tw = t0 + np.arange(i0, i1 + 1) / fs
+    eps_grid = np.linspace(-max_stretch, max_stretch, n_stretch)
+
+    # ---- log-time grid (shared by all traces)
+    t_lo = max(tmin, tmax / float(log_ratio), tw[0], 1.0 / fs)
+    u1, u2 = math.log(t_lo), math.log(tmax)
+    du = 1.0 / (fs * tmax * float(oversample))
+    m_lo = math.floor(math.log(1 - max_stretch) / du) - 2
+    m_hi = math.ceil(math.log(1 + max_stretch) / du) + 2
+    nj_win = math.floor((u2 - u1) / du) + 1          # u samples inside the window
+    L = nj_win + (m_hi - m_lo)                         # u samples of the reference
+    u = u1 + (np.arange(L) + m_lo) * du               # u[j] for j in [0, L)
+    jw = slice(-m_lo, -m_lo + nj_win)                  # window part of the grid
+    xr = (np.exp(u) - t0) * fs                         # fractional sample index
+    M = _keys_matrix(np.clip(xr, 0, n - 1), n)
+    Mw = M[jw]
+    q = np.zeros(L)
+    q[jw] = np.exp(u[jw]) * du                         # quadrature weight dt = e^u du
+    nfft = sfft.next_fast_len(L)
+    Fq = np.conj(sfft.rfft(q, nfft))
+    Q = q.sum()
+    shifts = np.arange(m_lo, m_hi + 1)
+    sidx = np.where(shifts >= 0, shifts, nfft + shifts)
+    pos = np.log1p(eps_grid) / du - m_lo             # fractional index into shifts
+
+    # ---- window quantities for the direct (refined) correlation
+    Cw = C[:, i0:i1 + 1]
+    Cc = Cw - Cw.mean(axis=1, keepdims=True)
+    cnorm = np.sqrt((Cc * Cc).sum(axis=1))
+    if np.any(cnorm == 0):
+        raise ValueError("cur is constant (zero variance) in the window [tmin, tmax]")
+    Rw0 = R[:, i0:i1 + 1]
+    Rc0 = Rw0 - Rw0.mean(axis=1, keepdims=True)
+    rnorm0 = np.sqrt((Rc0 * Rc0).sum(axis=1))
+    if np.any(rnorm0 == 0):
+        raise ValueError("ref is constant (zero variance) in the window [tmin, tmax]")
+    cc0 = (Rc0 * Cc).sum(axis=1) / (rnorm0 * cnorm)
+
+    cc_grid = np.empty((ntr, n_stretch))
+    eps = np.empty(ntr)
+    cc = np.empty(ntr)
+    for a in range(0, ntr, chunk):
+        b = min(ntr, a + chunk)
+        Rt = (M @ R[a:b].T).T                           # reference on the u grid
+        Ct = np.zeros_like(Rt)
+        Ct[:, jw] = (Mw @ C[a:b].T).T
+        Ac = Ct * q
+        Sc = Ac.sum(axis=1)
+        Scc = (Ac * Ct).sum(axis=1)
+        Fr = sfft.rfft(Rt, nfft, axis=1)
+        Fr2 = sfft.rfft(Rt * Rt, nfft, axis=1)
+        Scr = sfft.irfft(np.conj(sfft.rfft(Ac, nfft, axis=1)) * Fr, nfft, axis=1)[:, sidx]
+        Sr = sfft.irfft(Fq * Fr, nfft, axis=1)[:, sidx]
+        Srr = sfft.irfft(Fq * Fr2, nfft, axis=1)[:, sidx]
+        cov = Scr - Sc[:, None] * Sr / Q
+        var_r = np.maximum(Srr - Sr * Sr / Q, 1e-300)
+        var_c = np.maximum(Scc - Sc * Sc / Q, 1e-300)
+        ccs = cov / np.sqrt(var_r * var_c[:, None])
+        cg = _keys_gather(ccs, np.broadcast_to(pos, (b - a, n_stretch)))
+        cc_grid[a:b] = cg
+        k = np.argmax(cg, axis=1)
+        e = eps_grid[k]
+        if refine:
+            coef = ndi.spline_filter1d(R[a:b], order=3, axis=1, mode="mirror")
+            h = eps_grid[1] - eps_grid[0]
+            for hh in (h, h / 8):
+                trial = e[:, None] + np.array([-hh, 0.0, hh])[None, :]
+                y = _direct_cc(coef, Cc[a:b], cnorm[a:b], tw, trial, t0, fs)
+                den = y[:, 0] - 2 * y[:, 1] + y[:, 2]
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    d = np.where(den < 0, 0.5 * hh * (y[:, 0] - y[:, 2]) / den, 0.0)
+                e = e + np.clip(d, -hh, hh)
+            e = np.clip(e, -max_stretch, max_stretch)
+            cc[a:b] = _direct_cc(coef, Cc[a:b], cnorm[a:b], tw, e[:, None], t0, fs)[:, 0]
+        else:
+            cc[a:b] = cg[np.arange(b - a), k]
+        eps[a:b] = e
+    kbest = np.argmax(cc_grid, axis=1)
+    at_bound = (kbest == 0) | (kbest == n_stretch - 1)
+    if fmin is not None:
+        fc = np.full(ntr, 0.5 * (fmin + fmax))
+        bw = np.full(ntr, fmax - fmin)
+    else:
+        fc, bw = _spectral_centroid(Rw0, fs)
+    err = weaver_error(cc, tmin, tmax, fc, bw)
+    params = {"method": "stretching", "fs": fs, "tmin": tmin, "tmax": tmax,
+              "max_stretch": max_stretch, "n_stretch": n_stretch, "fmin": fmin, "fmax": fmax,
+              "t0": t0, "refine": bool(refine), "oversample": float(oversample),
+              "log_ratio": float(log_ratio), "model": "cur(t) = ref(t(1+eps)), dvv = eps",
+              "error": "Weaver et al. (2011)"}
+    return {"dvv": eps, "error": err, "cc": cc, "cc0": cc0, "at_bound": at_bound,
+            "fc": fc, "bandwidth": bw, "eps_grid": eps_grid, "cc_grid": cc_grid,
+            "params": params}
+
+
+def _direct_cc(coef: np.ndarray, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
+               eps: np.ndarray, t0: float, fs: float) -> np.ndarray:
+    """Pearson correlation of centred current windows with ref(t(1+eps)), eps (n, k)."""
+    x = ((tw[None, None, :] * (1 + eps[:, :, None])) - t0) * fs
+    r = _bspline3(coef, x)
+    r -= r.mean(axis=2, keepdims=True)
+    num = np.einsum("nkw,nw->nk", r, Cc)
+    return num / (np.sqrt(np.einsum("nkw,nkw->nk", r, r)) * cnorm[:, None])
+
+
+def stretching(ref: Any, cur: Any, fs: float, tmin: float | None = None,
+               tmax: float | None = None, max_stretch: float = 0.05, n_stretch: int = 1001,
+               fmin: float | None = None, fmax: float | None = None, t0: float = 0.0,
+               **kwargs: Any) -> DvvResult:
+    """Stretching on one pair of traces; see :func:`stretching_batch` for the parameters.
+
+    Returns
+    -------
+    DvvResult
+        ``dvv = eps`` (``cur(t) = ref(t(1+eps))``), ``error`` (Weaver et al. 2011),
+        ``cc`` after stretching; details ``eps_grid``, ``cc_grid``, ``cc0``, ``fc``,
+        ``bandwidth``, ``at_bound``. Warns when the maximum is on the search bound.
+    """
+    if np.ndim(ref) != 1 or np.ndim(cur) != 1:
+        raise ValueError("stretching: ref and cur must be 1-D (use stretching_batch for 2-D)")
+    out = stretching_batch(ref, cur, fs, tmin, tmax, max_stretch, n_stretch, fmin, fmax, t0,
+                           **kwargs)
+    if out["at_bound"][0]:
+        warnings.warn(f"stretching: correlation maximum on the search bound ±{max_stretch}; "
+                      "increase max_stretch", RuntimeWarning, stacklevel=2)
+    return DvvResult(
+        dvv=float(out["dvv"][0]), error=float(out["error"][0]), method="stretching",
+        cc=float(out["cc"][0]), params=out["params"],
+        details={"eps_grid": out["eps_grid"], "cc_grid": out["cc_grid"][0],
+                 "cc0": float(out["cc0"][0]), "fc": float(out["fc"][0]),
+                 "bandwidth": float(out["bandwidth"][0]), "at_bound": bool(out["at_bound"][0])})
+
+
+# ----------------------------------------------------------------------------- MWCS
+
+
+def dt_over_t_to_dvv(a: Any) -> np.ndarray:
+    """dv/v from the slope a = dt/t of MWCS (midpoint lapse-time convention): -2a/(2+a)."""
+    a = np.asarray(a, float)
+    return -2 * a / (2 + a)
+
+
+def _wls_origin(x: np.ndarray, y: np.ndarray, w: np.ndarray, axis: int = -1
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least squares through the origin, y = m x, weights w = 1/σ² (any scale).
+
+    Returns slope, Σ w r² and Σ w x² (the caller turns them into an error).
+    """
+    swx2 = (w * x * x).sum(axis=axis)
+    m = (w * x * y).sum(axis=axis) / swx2
+    r = y - np.expand_dims(m, axis) * x
+    return m, (w * r * r).sum(axis=axis), swx2
+
+
+def _hann_kernel(h: int) -> np.ndarray:
+    k = np.hanning(2 * h + 3)[1:-1]                  # 2h+1 strictly positive taps
+    return k / k.sum()
+
+
+def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs: float,
+                  fmin: float, fmax: float, smoothing: int, taper: float, pad: int,
+                  cycles: int) -> tuple[np.ndarray, ...]:
+    """δt, its error, the mean coherence and the lapse-time offset (samples) of every
+    window of every trace."""
+    nfft = sfft.next_fast_len(pad * nw)
+    f = np.arange(nfft // 2 + 1) * fs / nfft
+    band = np.nonzero((f >= fmin - 1e-12 * fs) & (f <= fmax + 1e-12 * fs))[0]
+    if band.size < 3:
+        raise ValueError(f"band [{fmin}, {fmax}] holds {band.size} frequency bins of the "
+                         f"{nw}-sample window (bin {fs / nfft}); allowed: >= 3 (widen the band "
+                         "or lengthen the window)")
+    h = int(smoothing)
+    lo, hi = max(0, band[0] - h), min(len(f) - 1, band[-1] + h)
+    sub = band - lo
+    tap = scipy.signal.windows.tukey(nw, taper)
+    xc = np.arange(nw) - (nw - 1) / 2
+    # segments (ntr, K, nw): linear detrend then taper
+    idx = starts[:, None] + np.arange(nw)[None, :]
+    dtap = np.gradient(tap) * fs                      # taper derivative (1/time unit)
+    fsub = f[lo:hi + 1]
+    out = []
+    fre = []
+    g = np.zeros(R.shape[:1] + idx.shape)
+    for X in (R, C):
+        S = X[:, idx]
+        S = S - S.mean(axis=2, keepdims=True)
+        S = S - ((S * xc).sum(axis=2, keepdims=True) / (xc * xc).sum()) * xc
+        F = sfft.rfft(S * tap, nfft, axis=2)[:, :, lo:hi + 1]
+        Fd = sfft.rfft(S * dtap, nfft, axis=2)[:, :, lo:hi + 1]
+        out.append(F)
+        # reassigned frequency (Auger & Flandrin 1995): the taper smears the spectrum, so
+        # the phase of bin f carries the delay at f̂ = f - Im(F_w' F_w*)/(2π|F_w|²), not
+        # at f; fitting against f biases |δt| low by 1-2 % (a pure shift shows it)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fr = fsub - (Fd * np.conj(F)).imag / (2 * np.pi * np.abs(F) ** 2)
+        fre.append(np.where(np.isfinite(fr), fr, fsub))
+        g += np.gradient(S, axis=2) ** 2
+    Fr, Fc = out
+    fhat = 0.5 * (fre[0] + fre[1])
+    # lapse time the window's delay refers to: centroid of the tapered derivative energy
+    # (a delay estimate weights local delays by w² s'²); the geometric centre is biased
+    # when the coda decays inside the window
+    g *= tap ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        toff = (g * np.arange(nw)).sum(axis=2) / g.sum(axis=2)
+    toff = np.where(np.isfinite(toff), toff, (nw - 1) / 2)
+    X = Fr * np.conj(Fc)                             # phase = 2π f δt, δt = t_cur - t_ref
+    Pr = (Fr * np.conj(Fr)).real
+    Pc = (Fc * np.conj(Fc)).real
+    if h > 0:
+        k = _hann_kernel(h)
+
+        def sm(a: np.ndarray) -> np.ndarray:
+            return ndi.convolve1d(a, k, axis=2, mode="reflect")
+
+        A = np.abs(X)
+        # the phase of a smoothed cross spectrum is that of its amplitude-weighted mean
+        # frequency, pulled towards the spectral peak: fit against that frequency, not
+        # the bin's (fitting against the bin biases |δt| low by a few per cent)
+        fx = sm(A * fhat) / np.maximum(sm(A), 1e-300)
+        X = sm(X.real) + 1j * sm(X.imag)
+        Pr = sm(Pr)
+        Pc = sm(Pc)
+        fx = fx[:, :, sub]
+    else:
+        fx = fhat[:, :, sub]
+    X, Pr, Pc = X[:, :, sub], Pr[:, :, sub], Pc[:, :, sub]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        coh = np.where(Pr * Pc > 0, np.abs(X) / np.sqrt(Pr * Pc), 0.0)
+    coh = np.clip(coh, 0.0, 1.0)
+    mcoh = coh.mean(axis=2)
+    # inverse phase variance (Clarke et al. 2011 form), capped where coherence -> 1
+    c2 = np.minimum(coh, 0.99) ** 2
+    w = c2 / (1 - c2)
+    w = np.maximum(w, 1e-12)
+    omega = 2 * np.pi * fx
+    phi = np.unwrap(np.angle(X), axis=2)             # unwrapped inside the band only
+    # 2π offset of the in-band phase: the one best fitting a line through the origin
+    best = None
+    for kc in range(-cycles, cycles + 1):
+        y = phi + 2 * np.pi * kc
+        m, ssr, swx2 = _wls_origin(omega, y, w)
+        if best is None:
+            best = [m, ssr, swx2]
+        else:
+            better = ssr < best[1]
+            best[0] = np.where(better, m, best[0])
+            best[1] = np.where(better, ssr, best[1])
+    m, ssr, swx2 = best
+    # residual-scaled error; neighbouring bins are correlated (zero padding, taper,
+    # smoothing), so the degrees of freedom are the independent bins in the band
+    df_nat = fs / ((tap ** 2).sum() ** 2 / (tap ** 4).sum())
+    kk = _hann_kernel(h) if h > 0 else np.ones(1)
+    df_smooth = (kk.sum() ** 2 / (kk ** 2).sum()) * fs / nfft
+    df_corr = math.hypot(df_nat, df_smooth)
+    n_eff = float(np.clip(band.size * (fs / nfft) / df_corr, 2.0, band.size))
+    err = np.sqrt(ssr / ((n_eff - 1) * swx2))
+    return m, err, mcoh, toff
+
+
+def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float,
+               fmax: float, smoothing: int = 5, min_coherence: float = 0.5,
+               tmin: float | None = None, tmax: float | None = None, t0: float = 0.0,
+               taper: float = 0.85, pad: int = 4, max_dt: float | None = None,
+               intercept: bool = False, cycles: int = 2, time_reference: str = "energy",
+               chunk: int = 32) -> dict:
+    """Moving-window cross-spectrum (doublet) on many trace pairs at once.
+
+    Per window (length ``window``, advanced by ``step``; centres from the actual sample
+    indices): linear detrend, Tukey (cosine) taper of fraction ``taper``, zero padding to
+    ``pad × window``, cross spectrum ``X = F_ref conj(F_cur)`` and auto spectra smoothed
+    by a Hann kernel of ``2·smoothing+1`` bins, coherence ``|X|/sqrt(P_ref P_cur)``, phase
+    unwrapped inside ``[fmin, fmax]`` only (its 2π offset the one that best fits a line
+    through the origin, searched over ``±cycles``), and the weighted fit ``φ = 2π f δt``
+    with weights ``c²/(1-c²)`` (inverse phase variance). The δt error is the residual
+    scatter with the degrees of freedom of the independent bins in the band.
+
+    Then ``δt(t) = a t`` (or ``a t + b`` with ``intercept``) is fitted with weights
+    ``1/σ_δt²`` over the windows whose mean coherence is >= ``min_coherence`` (and
+    ``|δt| <= max_dt``); the error of ``a`` propagates the window errors and is inflated
+    by ``sqrt(χ²/dof)`` when the scatter exceeds them (never deflated).
+
+    Parameters
+    ----------
+    ref, cur : array (nt,) or (n, nt)
+    fs : float
+        Sampling rate (1/time unit).
+    window, step : float
+        Window length and step (time unit).
+    fmin, fmax : float
+        Band of the phase fit (frequency unit = 1/time unit), ``0 <= fmin < fmax <= fs/2``.
+    smoothing : int
+        Half-width, in bins of the padded spectrum, of the Hann smoothing (0: none;
+        then the coherence is identically 1).
+    min_coherence : float
+        Windows below this mean coherence are left out of the δt(t) regression.
+    tmin, tmax : float, optional
+        Lapse-time range covered by the windows (default: the whole record).
+    t0 : float
+        Lapse time of the first sample.
+    taper : float
+        Tukey taper fraction in [0, 1].
+    pad : int
+        Zero padding factor (>= 1).
+    max_dt : float, optional
+        Windows with |δt| above this are left out.
+    intercept : bool
+        Fit ``δt = a t + b`` instead of ``a t``.
+    cycles : int
+        Range of 2π offsets tried for the in-band phase.
+    time_reference : {"energy", "centre"}
+        Lapse time assigned to a window's δt: the centroid of its tapered derivative
+        energy (default; unbiased when the coda decays inside the window) or the
+        geometric centre (as MSNoise).
+    chunk : int
+        Traces processed together (memory bound).
+
+    Returns
+    -------
+    dict
+        ``dvv``, ``error``, ``dt_over_t`` (a), ``dt_over_t_error``, ``intercept`` (b),
+        ``coherence`` (mean over used windows), ``n_used``, ``times`` (K,, window
+        centres), ``lapse`` (n × K, the lapse times used in the fit), ``dt``,
+        ``dt_error``, ``window_coherence``, ``used`` (n × K), ``params``.
+    """
+    R, C = _as_pair(ref, cur)
+    fs = _positive("fs", fs)
+    window = _positive("window", window)
+    step = _positive("step", step)
+    fmin, fmax = _check_band(fmin, fmax, fs, required=True)
+    smoothing = int(smoothing)
+    if smoothing < 0:
+        raise ValueError(f"smoothing = {smoothing} is invalid; allowed: integer >= 0")
+    if not (0 <= min_coherence <= 1):
+        raise ValueError(f"min_coherence = {min_coherence} is invalid; allowed: [0, 1]")
+    if not (0 <= taper <= 1):
+        raise ValueError(f"taper = {taper} is invalid; allowed: [0, 1]")
+    pad = int(pad)
+    if pad < 1:
+        raise ValueError(f"pad = {pad} is invalid; allowed: integer >= 1")
+    ntr, n = C.shape
+    t0 = float(t0)
+    t_last = t0 + (n - 1) / fs
+    tmin = t0 if tmin is None else float(tmin)
+    tmax = t_last if tmax is None else float(tmax)
+    i0, i1 = _window_indices(tmin, tmax, t0, fs, n)
+    nw = int(round(window * fs))
+    if nw < 8:
+        raise ValueError(f"window = {window} is {nw} samples at fs = {fs}; allowed: >= 8 samples")
+    if nw > i1 - i0 + 1:
+        raise ValueError(f"empty window list: window = {window} is longer than [tmin, tmax] = "
+                         f"[{tmin}, {tmax}]")
+    nk = int(math.floor(((i1 - nw + 1) - i0) / (step * fs) + 1e-9)) + 1
+    starts = i0 + np.round(np.arange(nk) * step * fs).astype(np.int64)
+    starts = starts[starts + nw - 1 <= i1]
+    times = t0 + (starts + (nw - 1) / 2) / fs
+    K = len(starts)
+    dt = np.empty((ntr, K))
+    dterr = np.empty((ntr, K))
+    wcoh = np.empty((ntr, K))
+    toff = np.empty((ntr, K))
+    for a in range(0, ntr, chunk):
+        b = min(ntr, a + chunk)
+        dt[a:b], dterr[a:b], wcoh[a:b], toff[a:b] = _mwcs_windows(
+            R[a:b], C[a:b], starts, nw, fs, fmin, fmax, smoothing, taper, pad, int(cycles))
+    if time_reference == "energy":
+        T = t0 + (starts[None, :] + toff) / fs
+    elif time_reference == "centre":
+        T = np.broadcast_to(times, dt.shape)
+    else:
+        raise ValueError(f"time_reference = {time_reference!r} is invalid; allowed: "
+                         "'energy', 'centre'")
+    # floor the errors (noise-free data) so that the weights stay finite
+    floor = 1e-9 / fs
+    sig = np.maximum(dterr, floor)
+    used = (wcoh >= min_coherence) & np.isfinite(dt)
+    if max_dt is not None:
+        used &= np.abs(dt) <= float(max_dt)
+    if np.any(T[used] <= 0) and not intercept:
+        raise ValueError("window centres at lapse time <= 0 cannot enter a regression "
+                         "through the origin; set tmin > t0 or intercept=True")
+    W = np.where(used, 1.0 / sig ** 2, 0.0)
+    n_used = used.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if not intercept:
+            swt2 = (W * T * T).sum(axis=1)
+            a_ = (W * T * dt).sum(axis=1) / swt2
+            b_ = np.zeros(ntr)
+            chi2 = (W * (dt - a_[:, None] * T) ** 2).sum(axis=1)
+            dof = n_used - 1
+            ea = 1.0 / np.sqrt(swt2)
+        else:
+            s0 = W.sum(axis=1)
+            s1 = (W * T).sum(axis=1)
+            s2 = (W * T * T).sum(axis=1)
+            sy = (W * dt).sum(axis=1)
+            sty = (W * T * dt).sum(axis=1)
+            det = s0 * s2 - s1 * s1
+            a_ = (s0 * sty - s1 * sy) / det
+            b_ = (s2 * sy - s1 * sty) / det
+            chi2 = (W * (dt - a_[:, None] * T - b_[:, None]) ** 2).sum(axis=1)
+            dof = n_used - 2
+            ea = np.sqrt(s0 / det)
+        infl = np.where(dof > 0, np.sqrt(np.maximum(chi2 / np.maximum(dof, 1), 1.0)), 1.0)
+        ea = ea * infl
+        bad = n_used < (2 if intercept else 1)
+        a_ = np.where(bad, np.nan, a_)
+        ea = np.where(bad, np.nan, ea)
+        coh_used = np.where(n_used > 0, (wcoh * used).sum(axis=1) / np.maximum(n_used, 1), np.nan)
+    dvv = dt_over_t_to_dvv(a_)
+    err = ea * 4 / (2 + a_) ** 2                     # |d dvv / d a|
+    params = {"method": "mwcs", "fs": fs, "window": window, "step": step, "fmin": fmin,
+              "fmax": fmax, "smoothing": smoothing, "min_coherence": float(min_coherence),
+              "tmin": tmin, "tmax": tmax, "t0": t0, "taper": float(taper), "pad": pad,
+              "max_dt": None if max_dt is None else float(max_dt), "intercept": bool(intercept),
+              "cycles": int(cycles), "time_reference": time_reference, "window_samples": nw,
+              "model": "dt = t_cur - t_ref = a t (+ b); dvv = -2a/(2+a)"}
+    return {"dvv": dvv, "error": err, "dt_over_t": a_, "dt_over_t_error": ea, "intercept": b_,
+            "coherence": coh_used, "n_used": n_used, "times": times, "lapse": T, "dt": dt,
+            "dt_error": dterr, "window_coherence": wcoh, "used": used, "params": params}
+
+
+def mwcs(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float, fmax: float,
+         smoothing: int = 5, min_coherence: float = 0.5, tmin: float | None = None,
+         tmax: float | None = None, t0: float = 0.0, **kwargs: Any) -> DvvResult:
+    """MWCS on one pair of traces; see :func:`mwcs_batch` for the parameters.
+
+    Raises ValueError when no window passes ``min_coherence``.
+    """
+    if np.ndim(ref) != 1 or np.ndim(cur) != 1:
+        raise ValueError("mwcs: ref and cur must be 1-D (use mwcs_batch for 2-D)")
+    out = mwcs_batch(ref, cur, fs, window, step, fmin, fmax, smoothing, min_coherence, tmin,
+                     tmax, t0, **kwargs)
+    if not np.isfinite(out["dvv"][0]):
+        raise ValueError(f"mwcs: {int(out['n_used'][0])} of {len(out['times'])} windows pass "
+                         f"min_coherence = {min_coherence} (best mean coherence "
+                         f"{float(np.max(out['window_coherence'])):.3f}); lower it or check "
+                         "the band and the window")
+    return DvvResult(
+        dvv=float(out["dvv"][0]), error=float(out["error"][0]), method="mwcs",
+        coherence=float(out["coherence"][0]), params=out["params"],
+        details={"times": out["times"], "lapse": out["lapse"][0], "dt": out["dt"][0],
+                 "dt_error": out["dt_error"][0],
+                 "window_coherence": out["window_coherence"][0], "used": out["used"][0],
+                 "dt_over_t": float(out["dt_over_t"][0]),
+                 "dt_over_t_error": float(out["dt_over_t_error"][0]),
+                 "intercept": float(out["intercept"][0]), "n_used": int(out["n_used"][0])})
+
+
+# ----------------------------------------------------------------------------- obspy wrappers
+
+_TIME_KEYS = ("tmin", "tmax", "window", "step", "max_dt")
+_FREQ_KEYS = ("fmin", "fmax")
+
+
+def trace_t0(trace: Any, origin: Any = None) -> float:
+    """Lapse time (s) of a Trace's first sample.
+
+    ``stats.cemgran.t0_us`` (written by :mod:`cemgran.traces`) wins; else
+    ``starttime - origin`` with ``origin`` a UTCDateTime (default: the epoch, the
+    convention of :mod:`cemgran.traces`) when the start lies within a day of it;
+    else 0 (the first sample is the origin).
+    """
+    from obspy import UTCDateTime
+
+    cg = trace.stats.get("cemgran", None)
+    if origin is None and cg is not None and "t0_us" in cg:
+        return float(cg["t0_us"]) * 1e-6
+    o = UTCDateTime(0) if origin is None else UTCDateTime(origin)
+    d = (trace.stats.starttime.ns - o.ns) * 1e-9
+    if origin is None and abs(d) > 86400:
+        return 0.0
+    return d
+
+
+def measure_pair(ref_trace: Any, cur_trace: Any, method: str = "stretching",
+                 units: str = "s", origin: Any = None, **params: Any) -> DvvResult:
+    """dv/v between two obspy Traces.
+
+    Parameters
+    ----------
+    ref_trace, cur_trace : obspy.Trace
+        Same sampling rate, length and start time.
+    method : {"stretching", "mwcs"}
+    units : {"s", "us"}
+        Unit of the time parameters (``tmin``, ``tmax``, ``window``, ``step``,
+        ``max_dt``; frequencies in Hz or MHz accordingly).
+    origin : UTCDateTime, optional
+        Time of the excitation (lapse time 0); see :func:`trace_t0`.
+    **params
+        Passed to :func:`stretching` or :func:`mwcs`.
+
+    Returns
+    -------
+    DvvResult
+        ``params`` also records both trace ids, their processing history and ``units``.
+    """
+    if method not in ("stretching", "mwcs"):
+        raise ValueError(f"method = {method!r} is invalid; allowed: 'stretching', 'mwcs'")
+    if units not in ("s", "us"):
+        raise ValueError(f"units = {units!r} is invalid; allowed: 's', 'us'")
+    sr, sc = ref_trace.stats, cur_trace.stats
+    if abs(sr.sampling_rate - sc.sampling_rate) > 1e-9 * sr.sampling_rate:
+        raise ValueError(f"different sampling rates: ref {sr.sampling_rate} Hz, cur "
+                         f"{sc.sampling_rate} Hz; allowed: equal (resample one first)")
+    if sr.npts != sc.npts:
+        raise ValueError(f"different lengths: ref {sr.npts}, cur {sc.npts} samples; "
+                         "allowed: equal (trim first)")
+    t0r, t0c = trace_t0(ref_trace, origin), trace_t0(cur_trace, origin)
+    if abs(t0r - t0c) > 0.5 / sr.sampling_rate:
+        raise ValueError(f"different start times: ref {t0r} s, cur {t0c} s after the origin; "
+                         "allowed: aligned traces")
+    scale = 1e6 if units == "us" else 1.0
+    fs = sr.sampling_rate / scale
+    t0 = t0r * scale
+    ref = np.asarray(ref_trace.data, float)
+    cur = np.asarray(cur_trace.data, float)
+    if method == "stretching":
+        res = stretching(ref, cur, fs, t0=t0, **params)
+    else:
+        for key in ("window", "step", "fmin", "fmax"):
+            if key not in params:
+                raise ValueError(f"mwcs needs {key!r}")
+        res = mwcs(ref, cur, fs, t0=t0, **params)
+    res.params.update({
+        "units": {"time": "s" if units == "s" else "us",
+                  "frequency": "Hz" if units == "s" else "MHz"},
+        "ref_id": ref_trace.id, "cur_id": cur_trace.id,
+        "ref_processing": list(sr.get("processing", [])),
+        "cur_processing": list(sc.get("processing", [])),
+    })
+    return res
+
+
+# ----------------------------------------------------------------------------- doublet series
+
+
+def _measure_dt_over_t(ref: np.ndarray, cur: np.ndarray, fs: float, t0: float, method: str,
+                       params: dict) -> tuple[float, float, dict]:
+    """Relative travel-time change a = dt/t (and its error) between two states.
+
+    2-D inputs (receivers × samples) are measured per receiver and combined by an
+    inverse-variance weighted mean whose error is inflated by the scatter.
+    """
+    if method == "mwcs":
+        out = mwcs_batch(ref, cur, fs, t0=t0, **params)
+        a, ea = out["dt_over_t"], out["dt_over_t_error"]
+        extra = {"coherence": float(np.nanmean(out["coherence"]))}
+    elif method == "stretching":
+        out = stretching_batch(ref, cur, fs, t0=t0, **params)
+        eps, ee = out["dvv"], out["error"]
+        a = 1.0 / (1.0 + eps) - 1.0                  # travel times scale by 1/(1+eps)
+        ea = ee / (1.0 + eps) ** 2
+        extra = {"cc": float(np.mean(out["cc"]))}
+    else:
+        raise ValueError(f"method = {method!r} is invalid; allowed: 'mwcs', 'stretching'")
+    ok = np.isfinite(a) & np.isfinite(ea) & (ea > 0)
+    if not ok.any():
+        raise ValueError(f"doublet: no receiver gives a finite {method} measurement")
+    w = 1.0 / ea[ok] ** 2
+    am = float((w * a[ok]).sum() / w.sum())
+    e = float(1.0 / math.sqrt(w.sum()))
+    if ok.sum() > 1:
+        chi2 = float((w * (a[ok] - am) ** 2).sum() / (ok.sum() - 1))
+        e *= math.sqrt(max(chi2, 1.0))
+    extra["n_receivers"] = int(ok.sum())
+    return am, e, extra
+
+
+def doublet_series(traces_by_state: Sequence[Any] | Mapping[str, Any], strains: Sequence[float],
+                   thickness: float | Sequence[float], time_us: Any, method: str = "mwcs",
+                   accumulate: str = "quadrature", **params: Any) -> list[dict]:
+    """The paper's decomposition δv = δl − δt over consecutive states (Figure 14a/b).
+
+    For each consecutive pair (i−1, i) the relative travel-time change
+    ``δt_i = dt/t`` is measured (MWCS slope, or stretching converted to travel time) and
+    the relative thickness change ``δl_i = l_i/l_{i−1} − 1``; both are accumulated back to
+    state 0 (products of ratios), with the pair errors accumulated in quadrature (or
+    linearly, the conservative bound).
+
+    Parameters
+    ----------
+    traces_by_state : sequence or mapping of arrays
+        One entry per state, in loading order: a trace (nt,) (e.g. the summed trace) or
+        receivers × nt (measured per receiver, combined by a weighted mean).
+    strains : sequence of float
+        Macroscopic strain of each state (fraction).
+    thickness : float or sequence of float
+        Initial thickness l0 (then ``l_i = l0 (1 − ε_i)``), or each state's thickness, mm.
+    time_us : array (nt,)
+        Sample times (µs, acoustic lapse time).
+    method : {"mwcs", "stretching"}
+    accumulate : {"quadrature", "linear"}
+    **params
+        Passed to :func:`mwcs_batch` / :func:`stretching_batch` (µs, MHz).
+
+    Returns
+    -------
+    list of dict
+        Per state: ``index``, ``state``, ``strain``, ``thickness``, accumulated ``dl``,
+        ``dt``, ``dv`` (exact ``(1+dl)/(1+dt) − 1``), ``dv_linear`` (Σ(δl − δt), the
+        paper's first-order sum), ``error``; and the pair values ``pair_dl``, ``pair_dt``,
+        ``pair_dv``, ``pair_error`` (zero for state 0), plus ``params``.
+    """
+    if isinstance(traces_by_state, Mapping):
+        names = [str(k) for k in traces_by_state]
+        data = list(traces_by_state.values())
+    else:
+        data = list(traces_by_state)
+        names = [str(i) for i in range(len(data))]
+    ns = len(data)
+    if ns < 2:
+        raise ValueError(f"doublet_series needs >= 2 states, got {ns}")
+    strains = [float(s) for s in strains]
+    if len(strains) != ns:
+        raise ValueError(f"{len(strains)} strains for {ns} states")
+    if np.ndim(thickness) == 0:
+        l0 = _positive("thickness", thickness)
+        th = [l0 * (1 - s) for s in strains]
+    else:
+        th = [float(x) for x in thickness]
+        if len(th) != ns:
+            raise ValueError(f"{len(th)} thicknesses for {ns} states")
+    if any(x <= 0 for x in th):
+        raise ValueError(f"thickness must be positive, got {th}")
+    if accumulate not in ("quadrature", "linear"):
+        raise ValueError(f"accumulate = {accumulate!r} is invalid; allowed: 'quadrature', 'linear'")
+    t0, dtu = _uniform_step(time_us)
+    fs = 1.0 / dtu
+    arrays = [np.asarray(getattr(d, "data", d), float) for d in data]
+    if any(a.shape != arrays[0].shape for a in arrays):
+        raise ValueError("every state needs the same trace shape, got "
+                         + ", ".join(str(a.shape) for a in arrays))
+    rows = [{"index": 0, "state": names[0], "strain": strains[0], "thickness": th[0],
+             "dl": 0.0, "dt": 0.0, "dv": 0.0, "dv_linear": 0.0, "error": 0.0,
+             "pair_dl": 0.0, "pair_dt": 0.0, "pair_dv": 0.0, "pair_error": 0.0}]
+    cum_t, cum_lin, var, lin_err = 1.0, 0.0, 0.0, 0.0
+    for i in range(1, ns):
+        a, ea, extra = _measure_dt_over_t(arrays[i - 1], arrays[i], fs, t0, method, params)
+        dl = th[i] / th[i - 1] - 1.0
+        cum_t *= 1.0 + a
+        cum_lin += dl - a
+        var += ea ** 2
+        lin_err += ea
+        DL = th[i] / th[0] - 1.0
+        DT = cum_t - 1.0
+        rows.append({"index": i, "state": names[i], "strain": strains[i], "thickness": th[i],
+                     "dl": DL, "dt": DT, "dv": (1 + DL) / (1 + DT) - 1.0, "dv_linear": cum_lin,
+                     "error": math.sqrt(var) if accumulate == "quadrature" else lin_err,
+                     "pair_dl": dl, "pair_dt": a, "pair_dv": (1 + dl) / (1 + a) - 1.0,
+                     "pair_error": ea, **extra})
+    prm = {"method": method, "accumulate": accumulate, "units": {"time": "us", "frequency": "MHz"},
+           **{k: v for k, v in params.items()}}
+    for r in rows:
+        r["params"] = prm
+    return rows
+
+
