@@ -1,0 +1,282 @@
+"""Wave probing: unit tests and verification against analytic wave speeds.
+
+The verification cases are one-dimensional by construction (frictionless lateral walls, a
+uniform normal traction): the pulse travels at sqrt(M/ρ) and doubles on the rigid wall.
+Time of flight is measured on the receiver-averaged trace by a first-peak picker of this
+file (a least-squares parabola over ±1/8 period around the first peak, which averages out
+the high-frequency numerical ringing that a three-sample peak would follow).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cemgran.config import ConfigError, Material, preset, with_value
+from cemgran.freefem import run
+from cemgran.probing import (
+    WaveMaterials,
+    auto_dt,
+    auto_duration,
+    probe_dir,
+    probe_tasks,
+    pulse,
+    receiver_bead,
+    run_wave,
+    state_strain,
+)
+
+needs_freefem = pytest.mark.skipif(shutil.which("FreeFem++") is None, reason="no FreeFem++")
+EDP = Path(__file__).resolve().parent.parent / "edp"
+
+
+def first_peak_time(t: np.ndarray, s: np.ndarray, frequency_MHz: float,
+                    threshold: float = 0.5, half_window: float = 0.125) -> float:
+    """Time of the first peak above ``threshold``·max, refined by a windowed parabola, µs."""
+    t, s = np.asarray(t, float), np.asarray(s, float)
+    i = int(np.argmax(s > threshold * s.max()))
+    while i + 1 < len(s) and s[i + 1] >= s[i]:
+        i += 1
+    tc = t[i]
+    for _ in range(3):
+        m = np.abs(t - tc) <= half_window / frequency_MHz
+        p = np.polyfit(t[m] - tc, s[m], 2)
+        tc = tc - p[1] / (2 * p[0])
+    return float(tc)
+
+
+def time_of_flight(res, f: float) -> float:
+    """First-peak delay between the source and the mean receiver trace, µs."""
+    inside = res.receiver_region > 0
+    trace = res.traces[inside].mean(axis=0)
+    return first_peak_time(res.time, trace, f) - first_peak_time(res.time, res.source, f)
+
+
+def freefem_mesh(tmp: Path, name: str, body: str) -> Path:
+    """Write and run a tiny FreeFEM program that saves ``name.msh``; return the mesh."""
+    prog = tmp / f"{name}.edp"
+    prog.write_text(body + f'\nsavemesh(Th, "{name}.msh");\n')
+    run(prog)
+    return tmp / f"{name}.msh"
+
+
+def column(tmp: Path, H: float, ny: int, region: str = "100001", name: str = "col") -> Path:
+    """A thin column 0.1 mm wide, ``ny`` cells high (labels 1-4 as the contract)."""
+    return freefem_mesh(tmp, name, f"mesh Th = square(2, {ny}, [0.1*x, {H}*y]);\n"
+                                   f"Th = change(Th, fregion = {region});")
+
+
+# ----------------------------------------------------------------------------- unit
+
+
+def test_pulse_is_one_sine_period():
+    f = 1.5
+    t = np.linspace(-1, 2, 3001)
+    p = pulse(t, f, 2.0)
+    assert p[t < 0].max() == 0 and p[t > 1 / f].max() == 0
+    assert np.isclose(p.max(), 2.0, atol=1e-4)
+    assert np.isclose(t[np.argmax(p)], 1 / (4 * f), atol=2e-3)
+    assert np.isclose(t[np.argmin(p)], 3 / (4 * f), atol=2e-3)
+
+
+def test_auto_time_step_and_duration():
+    assert auto_dt(1.5) == pytest.approx(1 / 60)
+    # 3 transits of 10 mm at the bond speed plus the pulse
+    assert auto_duration(10.0, 2.0788, 0.15) == pytest.approx(30 / 2.0788 + 1 / 0.15)
+
+
+def test_material_speeds_are_the_papers():
+    cfg = preset("paper")
+    m = WaveMaterials.from_config(cfg)
+    assert m.cp_bond == pytest.approx(2.079, abs=5e-4)     # mm/µs = km/s
+    assert m.cp_grain == pytest.approx(5.215, abs=5e-4)
+    g = WaveMaterials.uniform(Material())
+    assert g.cp_bond == g.cp_grain == pytest.approx(5.215, abs=5e-4)
+
+
+def test_receiver_bead_index():
+    bead = receiver_bead(np.array([0, 1, 7, 100001, 100050, 382]))
+    assert bead.tolist() == [-1, 0, 6, -1, -1, 381]
+
+
+def test_state_names_and_probe_dir(tmp_path):
+    cfg = preset("paper")
+    assert state_strain(cfg, "initial") == 0
+    assert state_strain(cfg, "e0.0051") == pytest.approx(0.0051)
+    with pytest.raises(ConfigError, match="state"):
+        state_strain(cfg, "middle")
+    assert probe_dir(tmp_path, "initial", 0.15, "y").name == "initial-0.15-y"
+    assert probe_dir(tmp_path, "e0.0051", 1.5, "x").name == "e0.0051-1.5-x"
+
+
+def test_probe_tasks_cover_states_frequencies_directions(tmp_path):
+    cfg = preset("paper-x")
+    for name in ("e0.0040", "e0.0080"):
+        d = tmp_path / "loading" / "states" / name
+        d.mkdir(parents=True)
+        (d / "mesh.msh").write_text("0 0 0\n")
+        (d / "damage.txt").write_text("0\n")
+    tasks = probe_tasks(cfg, tmp_path)
+    assert [t[0] for t in tasks[::2]] == ["initial", "e0.0040", "e0.0080"]
+    assert {t[2] for t in tasks} == {"x", "y"} and {t[1] for t in tasks} == {0.15}
+
+
+def test_bad_inputs_are_rejected_before_running(tmp_path):
+    m = WaveMaterials.from_config(preset("block"))
+    mesh = tmp_path / "m.msh"
+    mesh.write_text("0 0 0\n")
+    with pytest.raises(ConfigError, match="direction"):
+        run_wave(tmp_path, mesh, materials=m, frequency_MHz=1.5, direction="z", nsteps=3)
+    with pytest.raises(ConfigError, match="frequency_MHz"):
+        run_wave(tmp_path, mesh, materials=m, frequency_MHz=-1, nsteps=3)
+    with pytest.raises(ConfigError, match="dt_us"):
+        run_wave(tmp_path, mesh, materials=m, frequency_MHz=1.5, dt_us=0.2, nsteps=3)
+    with pytest.raises(FileNotFoundError, match="cemgran"):
+        run_wave(tmp_path, tmp_path / "none.msh", materials=m, frequency_MHz=1.5, nsteps=3)
+
+
+def test_first_peak_picker_on_a_sampled_pulse():
+    f, t0 = 1.5, 0.4321
+    t = np.arange(0, 3, 1 / (40 * f))
+    s = 2 * pulse(t - t0, f) + 0.01 * np.sin(2 * np.pi * 17 * f * t)   # ringing
+    assert first_peak_time(t, s, f) == pytest.approx(t0 + 1 / (4 * f), abs=2e-3 / f)
+
+
+# ----------------------------------------------------------------------------- FreeFEM
+
+
+def _bond_and_glass():
+    cfg = preset("block")
+    return cfg, WaveMaterials.from_config(cfg), WaveMaterials.uniform(cfg.beads)
+
+
+@needs_freefem
+@pytest.mark.freefem
+@pytest.mark.parametrize("material, direction", [("bond", "y"), ("glass", "x")])
+def test_block_speed_is_sqrt_M_over_rho(tmp_path, material, direction):
+    from cemgran.meshing import mesh_stage
+
+    cfg, bond, glass = _bond_and_glass()
+    mesh_stage(cfg, tmp_path)
+    mats = bond if material == "bond" else glass
+    c = mats.cp_bond                        # 2.079 (bond) / 5.215 (glass) mm/µs
+    f = 1.5
+    L = cfg.cell.height if direction == "y" else cfg.cell.width
+    res = run_wave(tmp_path / "p", tmp_path / "mesh" / "wave.msh", materials=mats,
+                   frequency_MHz=f, direction=direction, duration_us=L / c + 1 / f,
+                   n_receivers=20)
+    assert res.summary["thickness_mm"] == pytest.approx(L)
+    assert res.traces.shape == (20, len(res.time))
+    assert np.all(res.receiver_region == 100001)
+    # the direct wave doubles on the rigid wall
+    assert res.traces.mean(0).max() == pytest.approx(2.0, rel=0.03)
+    assert L / time_of_flight(res, f) == pytest.approx(c, rel=0.005)
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_uniform_damage_scales_speed_as_sqrt_one_minus_d(tmp_path):
+    _, bond, _ = _bond_and_glass()
+    mesh = column(tmp_path, 1.0, 20)
+    f, speeds = 1.5, {}
+    for d in (0.0, 0.19, 0.64):
+        dmg = tmp_path / f"d{d}.txt"
+        run_prog = tmp_path / f"dmg{d}.edp"
+        run_prog.write_text(f'mesh Th = readmesh("col.msh");\nfespace Dh(Th, P1dc);\n'
+                            f'Dh d = {d};\n{{ ofstream o("d{d}.txt"); o << d[]; }}\n')
+        run(run_prog)
+        res = run_wave(tmp_path / f"p{d}", mesh, materials=bond, frequency_MHz=f,
+                       damage_file=dmg, duration_us=1.0 / (bond.cp_bond * 0.6) + 1 / f,
+                       n_receivers=4)
+        assert res.summary["damage_integral_mm2"] == pytest.approx(0.1 * d, rel=1e-9)
+        speeds[d] = 1.0 / time_of_flight(res, f)
+    assert speeds[0.0] == pytest.approx(bond.cp_bond, rel=0.005)
+    for d in (0.19, 0.64):
+        assert speeds[d] / speeds[0.0] == pytest.approx(math.sqrt(1 - d), rel=0.005)
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_energy_is_constant_after_the_pulse(tmp_path):
+    # A bead in a damaged bond matrix: heterogeneous, reflections everywhere, no absorption.
+    cfg, _, _ = _bond_and_glass()
+    mesh = freefem_mesh(tmp_path, "bead", """
+border b1(t=0, 2) { x=t; y=0; label=1; }
+border b2(t=0, 1) { x=2; y=t; label=2; }
+border b3(t=2, 0) { x=t; y=1; label=3; }
+border b4(t=1, 0) { x=0; y=t; label=4; }
+border bc(t=0, 2*pi) { x=1+0.3*cos(t); y=0.5+0.3*sin(t); label=5; }
+mesh Th = buildmesh(b1(30) + b2(15) + b3(30) + b4(15) + bc(30));
+Th = change(Th, fregion = ((x-1)^2 + (y-0.5)^2 < 0.09) ? 1 : 100001);""")
+    dmg = tmp_path / "d.txt"
+    (tmp_path / "d.edp").write_text('mesh Th = readmesh("bead.msh");\nfespace Dh(Th, P1dc);\n'
+                                    'Dh d = 0.5*y;\n{ ofstream o("d.txt"); o << d[]; }\n')
+    run(tmp_path / "d.edp")
+    f = 1.5
+    res = run_wave(tmp_path / "p", mesh, materials=WaveMaterials.from_config(cfg),
+                   frequency_MHz=f, direction="y", damage_file=dmg, nsteps=300,
+                   energy_every=1, n_receivers=10)
+    t, E = res.energy[:, 0], res.energy[:, 1]
+    after = E[t > 1 / f + 1e-9]
+    assert after.max() > 0
+    assert (after.max() - after.min()) / after.max() < 1e-6
+    # during the pulse the source does work: the energy grows from 0
+    assert E[t < 0.5 / f].max() < after.max()
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_arrival_time_converges_when_dt_and_h_are_halved(tmp_path):
+    from cemgran.meshing import mesh_stage
+
+    cfg, bond, _ = _bond_and_glass()
+    f, tofs = 1.5, []
+    for k, h in enumerate((0.05, 0.025)):
+        c = with_value(cfg, "mesh.h_wave", h)
+        mesh_stage(c, tmp_path / f"m{k}")
+        res = run_wave(tmp_path / f"p{k}", tmp_path / f"m{k}" / "mesh" / "wave.msh",
+                       materials=bond, frequency_MHz=f, dt_us=auto_dt(f) / 2 ** k,
+                       duration_us=1.0 / bond.cp_bond + 1 / f, n_receivers=10)
+        tofs.append(time_of_flight(res, f))
+    assert tofs[1] == pytest.approx(tofs[0], rel=0.002)
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_laminate_speed_is_the_layered_average(tmp_path):
+    # Glass / bond layers 0.05 mm thick (period 0.1 mm) stacked along y; at 0.5 MHz the
+    # wavelength is 45 periods: the coherent wave sees the Backus (harmonic-M) medium,
+    # 1/M = φ/M_g + (1-φ)/M_b with the mean density, far from the ray speed of the layers.
+    # Measured on two thicknesses (3 and 6 mm): ΔL/Δt removes the boundary-layer offset of
+    # the first peak (about 0.8 % on 3 mm), which is not a property of the medium.
+    cfg, _, _ = _bond_and_glass()
+    m = WaveMaterials.from_config(cfg)
+    Mg, Mb = m.lambda_grain + 2 * m.mu_grain, m.lambda_bond + 2 * m.mu_bond
+    c_backus = math.sqrt(1 / (0.5 / Mg + 0.5 / Mb) / (0.5 * (m.rho_grain + m.rho_bond)))
+    c_ray = 1 / (0.5 / m.cp_grain + 0.5 / m.cp_bond)
+    f, tof = 0.5, {}
+    for H, ny in ((3.0, 120), (6.0, 240)):
+        layers = "(int(floor(y/0.05 + 1e-9)) % 2 == 0) ? 1 : 100001"
+        mesh = column(tmp_path, H, ny, layers, name=f"lam{ny}")
+        res = run_wave(tmp_path / f"p{ny}", mesh, materials=m, frequency_MHz=f,
+                       duration_us=H / c_backus + 1 / f, n_receivers=2)
+        assert res.summary["bond_area_mm2"] == pytest.approx(0.05 * H, rel=1e-9)
+        tof[H] = time_of_flight(res, f)
+    c = 3.0 / (tof[6.0] - tof[3.0])
+    assert c == pytest.approx(c_backus, rel=0.01)
+    assert abs(c / c_ray - 1) > 0.2
+
+
+@needs_freefem
+@pytest.mark.freefem
+@pytest.mark.parametrize("program", ["verify_wave_block.edp", "verify_wave_energy.edp"])
+def test_verification_programs_pass(tmp_path, program):
+    # The stand-alone programs check themselves (assert → exit 6); run copies in tmp_path.
+    for name in (program, "newmark.idp"):
+        shutil.copyfile(EDP / name, tmp_path / name)
+    out = run(tmp_path / program, timeout=120)
+    assert "OK" in out
