@@ -20,14 +20,22 @@ Conventions (checked both ways by the tests)
   first sample. Stretching is about that origin, not about the first sample.
 
 Reference-tool pitfalls avoided here (DESIGN.md, each has a test in ``tests/test_dvv.py``):
-the phase is unwrapped only inside ``[fmin, fmax]`` and its 2π offset chosen by the fit
-through the origin (MSNoise unwrapped from DC: cycle slips); one weight vector
-``w = 1/σ²`` (up to a constant) is used for the slope *and* its error (MSNoise mixed
-``1/σ`` and ``1/σ²``); window centres come from the actual sample indices (wrong when
-``step·fs`` is not an integer); ``dt`` and its error are in time units, never samples;
-the final error propagates the per-window errors and is only *inflated* by the scatter
-(``obspy.signal.regression.linear_regression`` scales by the residuals alone, giving zero
-on noise-free data).
+the phase is never unwrapped from DC: each window's delay starts from the maximum of
+the weighted phase-only cross-correlation over the band bins (no free phase, i.e. the
+fit through the origin) and is refined by fitting the phase residual wrapped about the
+current model, inside ``[fmin, fmax]`` only (MSNoise unwrapped from DC: cycle slips);
+one weight vector ``w = 1/σ²`` (up to a constant) serves the slope *and* its error
+(MSNoise mixed ``1/σ`` and ``1/σ²``); window centres come from the actual sample indices
+(wrong when ``step·fs`` is not an integer); ``dt`` and its error are in time units, never
+samples; the final error propagates the per-window errors and is only *inflated* by the
+scatter (``obspy.signal.regression.linear_regression`` scales by the residuals alone,
+giving zero on noise-free data), and by the correlation of overlapping windows.
+
+Two biases of the textbook MWCS are removed (a pure shift shows them, 1-2 % low):
+the phase of a tapered, smoothed spectrum belongs to the power-weighted *reassigned*
+frequency of its bin (Auger & Flandrin 1995), not the bin frequency; and the delay of a
+window belongs to the centroid of its tapered derivative energy, not its geometric
+centre, when the coda decays inside it (``time_reference="centre"`` restores the latter).
 """
 
 from __future__ import annotations
@@ -369,23 +377,39 @@ def _keys_gather(y: np.ndarray, p: np.ndarray) -> np.ndarray:
     return out
 
 
-def _mirror(idx: np.ndarray, n: int) -> np.ndarray:
-    idx = np.abs(idx)
-    return np.where(idx > n - 1, 2 * (n - 1) - idx, idx)
+class _Spline3:
+    """Cubic B-spline interpolants of many rows, evaluated with derivatives.
 
+    Coefficients from ``scipy.ndimage.spline_filter1d`` (mirror boundaries), padded by
+    two mirrored samples so that evaluation inside the record needs no index checks.
+    """
 
-def _bspline3(coef: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Evaluate cubic B-spline interpolants (coefficients per row) at positions x (rows, ...)."""
-    n = coef.shape[1]
-    i = np.floor(x).astype(np.int64)
-    f = x - i
-    f2, f3 = f * f, f * f * f
-    w = ((1 - f) ** 3 / 6, (3 * f3 - 6 * f2 + 4) / 6, (-3 * f3 + 3 * f2 + 3 * f + 1) / 6, f3 / 6)
-    rows = np.arange(coef.shape[0]).reshape((-1,) + (1,) * (x.ndim - 1))
-    out = np.zeros(x.shape)
-    for wk, d in zip(w, (-1, 0, 1, 2)):
-        out += wk * coef[rows, _mirror(i + d, n)]
-    return out
+    PAD = 2
+
+    def __init__(self, Y: np.ndarray):
+        coef = ndi.spline_filter1d(Y, order=3, axis=1, mode="mirror")
+        self.c = np.pad(coef, ((0, 0), (self.PAD, self.PAD)), mode="reflect").ravel()
+        self.n = Y.shape[1]
+        self.stride = Y.shape[1] + 2 * self.PAD
+
+    def __call__(self, x: np.ndarray, deriv: int = 0) -> list[np.ndarray]:
+        """Values (and first/second derivatives, per sample) at positions x (rows, ...)."""
+        x = np.clip(x, 0.0, self.n - 1.0)
+        i = np.minimum(np.floor(x).astype(np.int64), self.n - 2)
+        f = x - i
+        base = (i + self.PAD - 1) + (np.arange(x.shape[0]) * self.stride).reshape(
+            (-1,) + (1,) * (x.ndim - 1))
+        c = [self.c[base + d] for d in range(4)]
+        g = 1 - f
+        f2 = f * f
+        out = [(g * g * g * c[0] + (3 * f2 * f - 6 * f2 + 4) * c[1]
+                + (-3 * f2 * f + 3 * f2 + 3 * f + 1) * c[2] + f2 * f * c[3]) / 6]
+        if deriv >= 1:
+            out.append((-g * g * c[0] + (3 * f2 - 4 * f) * c[1]
+                        + (-3 * f2 + 2 * f + 1) * c[2] + f2 * c[3]) / 2)
+        if deriv >= 2:
+            out.append(g * c[0] + (3 * f - 2) * c[1] + (1 - 3 * f) * c[2] + f * c[3])
+        return out
 
 
 # ----------------------------------------------------------------------------- stretching
@@ -417,8 +441,9 @@ def _spectral_centroid(W: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray
     1/(√2 π σ_f); the returned bandwidth is √2 π σ_f, so that T = 1/bandwidth.
     """
     W = W - W.mean(axis=1, keepdims=True)
-    P = np.abs(sfft.rfft(W * np.hanning(W.shape[1]), n=4 * W.shape[1], axis=1)) ** 2
-    f = np.arange(P.shape[1]) * fs / (4 * W.shape[1])
+    nf = sfft.next_fast_len(W.shape[1])
+    P = np.abs(sfft.rfft(W * np.hanning(W.shape[1]), n=nf, axis=1)) ** 2
+    f = np.arange(P.shape[1]) * fs / nf
     tot = P.sum(axis=1)
     fc = (P * f).sum(axis=1) / tot
     var = (P * (f[None, :] - fc[:, None]) ** 2).sum(axis=1) / tot
@@ -437,8 +462,8 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     correlation coefficient (Pearson, over the lapse-time window ``[tmin, tmax]`` of the
     current trace) is evaluated at ``n_stretch`` trial values evenly spaced in
     ``[-max_stretch, max_stretch]``; the best trial is then refined to a continuous
-    maximum by two parabolic steps on the correlation of the current trace with the
-    reference evaluated by cubic B-spline interpolation.
+    maximum by two Newton steps on the correlation of the current trace with the
+    reference evaluated by cubic B-spline interpolation (analytic derivatives).
 
     Grid stage: in log time ``u = ln t`` a stretch is a shift, so the correlation at all
     trial stretches is a cross-correlation computed by FFT for every trace at once
@@ -555,15 +580,16 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     cc = np.empty(ntr)
     for a in range(0, ntr, chunk):
         b = min(ntr, a + chunk)
-        Rt = (M @ R[a:b].T).T                           # reference on the u grid
-        Ct = np.zeros_like(Rt)
-        Ct[:, jw] = (Mw @ C[a:b].T).T
-        Ac = Ct * q
+        Rt = np.zeros((b - a, nfft))                    # reference on the u grid,
+        Rt[:, :L] = (M @ R[a:b].T).T                    # zero-padded to the FFT length
+        Ac = np.zeros((b - a, nfft))
+        Ct = (Mw @ C[a:b].T).T
+        Ac[:, jw] = Ct * q[jw]
         Sc = Ac.sum(axis=1)
-        Scc = (Ac * Ct).sum(axis=1)
-        Fr = sfft.rfft(Rt, nfft, axis=1)
-        Fr2 = sfft.rfft(Rt * Rt, nfft, axis=1)
-        Scr = sfft.irfft(np.conj(sfft.rfft(Ac, nfft, axis=1)) * Fr, nfft, axis=1)[:, sidx]
+        Scc = (Ac[:, jw] * Ct).sum(axis=1)
+        Fr = sfft.rfft(Rt, axis=1)
+        Fr2 = sfft.rfft(Rt * Rt, axis=1)
+        Scr = sfft.irfft(np.conj(sfft.rfft(Ac, axis=1)) * Fr, nfft, axis=1)[:, sidx]
         Sr = sfft.irfft(Fq * Fr, nfft, axis=1)[:, sidx]
         Srr = sfft.irfft(Fq * Fr2, nfft, axis=1)[:, sidx]
         cov = Scr - Sc[:, None] * Sr / Q
@@ -575,17 +601,16 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
         k = np.argmax(cg, axis=1)
         e = eps_grid[k]
         if refine:
-            coef = ndi.spline_filter1d(R[a:b], order=3, axis=1, mode="mirror")
+            # Newton steps on the exact correlation with analytic derivatives of the
+            # B-spline interpolant (quadratic convergence from the grid maximum)
+            spl = _Spline3(R[a:b])
             h = eps_grid[1] - eps_grid[0]
-            for hh in (h, h / 8):
-                trial = e[:, None] + np.array([-hh, 0.0, hh])[None, :]
-                y = _direct_cc(coef, Cc[a:b], cnorm[a:b], tw, trial, t0, fs)
-                den = y[:, 0] - 2 * y[:, 1] + y[:, 2]
+            for _ in range(2):
+                c0, c1, c2 = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs, deriv=2)
                 with np.errstate(invalid="ignore", divide="ignore"):
-                    d = np.where(den < 0, 0.5 * hh * (y[:, 0] - y[:, 2]) / den, 0.0)
-                e = e + np.clip(d, -hh, hh)
-            e = np.clip(e, -max_stretch, max_stretch)
-            cc[a:b] = _direct_cc(coef, Cc[a:b], cnorm[a:b], tw, e[:, None], t0, fs)[:, 0]
+                    d = np.where(c2 < 0, -c1 / c2, 0.0)
+                e = np.clip(e + np.clip(d, -h, h), -max_stretch, max_stretch)
+            cc[a:b] = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs)[0]
         else:
             cc[a:b] = cg[np.arange(b - a), k]
         eps[a:b] = e
@@ -607,14 +632,30 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
             "params": params}
 
 
-def _direct_cc(coef: np.ndarray, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
-               eps: np.ndarray, t0: float, fs: float) -> np.ndarray:
-    """Pearson correlation of centred current windows with ref(t(1+eps)), eps (n, k)."""
-    x = ((tw[None, None, :] * (1 + eps[:, :, None])) - t0) * fs
-    r = _bspline3(coef, x)
-    r -= r.mean(axis=2, keepdims=True)
-    num = np.einsum("nkw,nw->nk", r, Cc)
-    return num / (np.sqrt(np.einsum("nkw,nkw->nk", r, r)) * cnorm[:, None])
+def _direct_cc(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
+               eps: np.ndarray, t0: float, fs: float, deriv: int = 0) -> list[np.ndarray]:
+    """Pearson correlation of centred current windows with ref(t(1+eps)), eps (n,),
+    and its first and second derivatives with respect to eps when ``deriv = 2``."""
+    x = ((tw[None, :] * (1 + eps[:, None])) - t0) * fs
+    vals = spl(x, deriv=deriv)
+    r = vals[0] - vals[0].mean(axis=1, keepdims=True)
+    N = (r * Cc).sum(axis=1)
+    E = (r * r).sum(axis=1)
+    cc = N / (np.sqrt(E) * cnorm)
+    if deriv == 0:
+        return [cc]
+    tws = tw * fs                                      # d x / d eps
+    r1 = vals[1] * tws
+    r1 -= r1.mean(axis=1, keepdims=True)
+    r2 = vals[2] * tws * tws
+    r2 -= r2.mean(axis=1, keepdims=True)
+    N1, N2 = (r1 * Cc).sum(axis=1), (r2 * Cc).sum(axis=1)
+    E1 = 2 * (r * r1).sum(axis=1)
+    E2 = 2 * ((r1 * r1).sum(axis=1) + (r * r2).sum(axis=1))
+    g = E ** -0.5
+    g1 = -0.5 * E ** -1.5 * E1
+    g2 = 0.75 * E ** -2.5 * E1 * E1 - 0.5 * E ** -1.5 * E2
+    return [cc, (N1 * g + N * g1) / cnorm, (N2 * g + 2 * N1 * g1 + N * g2) / cnorm]
 
 
 def stretching(ref: Any, cur: Any, fs: float, tmin: float | None = None,
@@ -673,7 +714,7 @@ def _hann_kernel(h: int) -> np.ndarray:
 
 def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs: float,
                   fmin: float, fmax: float, smoothing: int, taper: float, pad: int,
-                  cycles: int) -> tuple[np.ndarray, ...]:
+                  search: float) -> tuple[np.ndarray, ...]:
     """δt, its error, the mean coherence and the lapse-time offset (samples) of every
     window of every trace."""
     nfft = sfft.next_fast_len(pad * nw)
@@ -693,7 +734,7 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     dtap = np.gradient(tap) * fs                      # taper derivative (1/time unit)
     fsub = f[lo:hi + 1]
     out = []
-    fre = []
+    fnum = 0.0
     g = np.zeros(R.shape[:1] + idx.shape)
     for X in (R, C):
         S = X[:, idx]
@@ -704,13 +745,11 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
         out.append(F)
         # reassigned frequency (Auger & Flandrin 1995): the taper smears the spectrum, so
         # the phase of bin f carries the delay at f̂ = f - Im(F_w' F_w*)/(2π|F_w|²), not
-        # at f; fitting against f biases |δt| low by 1-2 % (a pure shift shows it)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            fr = fsub - (Fd * np.conj(F)).imag / (2 * np.pi * np.abs(F) ** 2)
-        fre.append(np.where(np.isfinite(fr), fr, fsub))
+        # at f; fitting against f biases |δt| low by 1-2 % (a pure shift shows it).
+        # Accumulated power-weighted (numerator here, smoothed below): stable at nulls.
+        fnum = fnum + fsub * (F.real ** 2 + F.imag ** 2) - (Fd * np.conj(F)).imag / (2 * np.pi)
         g += np.gradient(S, axis=2) ** 2
     Fr, Fc = out
-    fhat = 0.5 * (fre[0] + fre[1])
     # lapse time the window's delay refers to: centroid of the tapered derivative energy
     # (a delay estimate weights local delays by w² s'²); the geometric centre is biased
     # when the coda decays inside the window
@@ -727,17 +766,16 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
         def sm(a: np.ndarray) -> np.ndarray:
             return ndi.convolve1d(a, k, axis=2, mode="reflect")
 
-        A = np.abs(X)
-        # the phase of a smoothed cross spectrum is that of its amplitude-weighted mean
-        # frequency, pulled towards the spectral peak: fit against that frequency, not
-        # the bin's (fitting against the bin biases |δt| low by a few per cent)
-        fx = sm(A * fhat) / np.maximum(sm(A), 1e-300)
+        # smoothing the cross spectrum also pulls each bin's phase towards the spectral
+        # peak: the power-weighted mean of the reassigned frequency over the kernel is
+        # the frequency the smoothed phase belongs to
+        fnum = sm(fnum)
         X = sm(X.real) + 1j * sm(X.imag)
         Pr = sm(Pr)
         Pc = sm(Pc)
-        fx = fx[:, :, sub]
-    else:
-        fx = fhat[:, :, sub]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fx = fnum / (Pr + Pc)
+    fx = np.where(np.isfinite(fx), fx, fsub)[:, :, sub]
     X, Pr, Pc = X[:, :, sub], Pr[:, :, sub], Pc[:, :, sub]
     with np.errstate(invalid="ignore", divide="ignore"):
         coh = np.where(Pr * Pc > 0, np.abs(X) / np.sqrt(Pr * Pc), 0.0)
@@ -748,46 +786,81 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     w = c2 / (1 - c2)
     w = np.maximum(w, 1e-12)
     omega = 2 * np.pi * fx
-    phi = np.unwrap(np.angle(X), axis=2)             # unwrapped inside the band only
-    # 2π offset of the in-band phase: the one best fitting a line through the origin
-    best = None
-    for kc in range(-cycles, cycles + 1):
-        y = phi + 2 * np.pi * kc
-        m, ssr, swx2 = _wls_origin(omega, y, w)
-        if best is None:
-            best = [m, ssr, swx2]
-        else:
-            better = ssr < best[1]
-            best[0] = np.where(better, m, best[0])
-            best[1] = np.where(better, ssr, best[1])
-    m, ssr, swx2 = best
-    # residual-scaled error; neighbouring bins are correlated (zero padding, taper,
-    # smoothing), so the degrees of freedom are the independent bins in the band
+    phi = np.angle(X)
+    # coarse delay: maximum of the weighted phase-only cross-correlation
+    # J(τ) = Re Σ w e^{i(φ - 2π f τ)} over the band bins (an FFT over the bin index); it
+    # has no free phase, so it is the fit through the origin, and no unwrapping is
+    # involved (unwrapping from DC, or even across a noisy band edge, slips cycles)
+    nb = band.size
+    dfb = fs / nfft
+    Mfft = sfft.next_fast_len(max(4 * nb, int(math.ceil(8 * fmax / dfb))))
+    Jf = sfft.fft(w * np.exp(1j * phi), Mfft, axis=2)
+    tau = np.fft.fftfreq(Mfft, d=dfb)                 # lags (time unit), ± 1/(2 dfb)
+    J = (Jf * np.exp(-2j * np.pi * f[band[0]] * tau)).real
+    J = np.where(np.abs(tau) <= search, J, -np.inf)
+    m = tau[np.argmax(J, axis=2)]
+    # refinement: weighted fit through the origin of the phase residual wrapped about
+    # the current model, against the reassigned frequencies (weights w = 1/σ² scale)
+    for _ in range(3):
+        res = np.angle(np.exp(1j * (phi - omega * m[..., None])))
+        dm, _, _ = _wls_origin(omega, res, w)
+        m = m + dm
+    res = np.angle(np.exp(1j * (phi - omega * m[..., None])))
+    _, ssr, swx2 = _wls_origin(omega, res, w)
+    # errors: neighbouring bins are correlated (zero padding, taper, smoothing), so the
+    # degrees of freedom are the independent bins in the band
     df_nat = fs / ((tap ** 2).sum() ** 2 / (tap ** 4).sum())
     kk = _hann_kernel(h) if h > 0 else np.ones(1)
     df_smooth = (kk.sum() ** 2 / (kk ** 2).sum()) * fs / nfft
     df_corr = math.hypot(df_nat, df_smooth)
     n_eff = float(np.clip(band.size * (fs / nfft) / df_corr, 2.0, band.size))
-    err = np.sqrt(ssr / ((n_eff - 1) * swx2))
+    err_res = np.sqrt(ssr / ((n_eff - 1) * swx2))
+    # coherence-based: var φ = (1 - c²)/(2 ν c²) = 1/(2 ν w) per bin, ν independent
+    # spectral estimates averaged by the smoothing, N/N_eff bins per independent one
+    nu = max(1.0, df_smooth / df_nat)
+    ce2 = np.minimum(coh, 1 - 1e-9) ** 2             # uncapped here: no error floor
+    swx2c = (ce2 / (1 - ce2) * omega * omega).sum(axis=2)
+    err_coh = np.sqrt((band.size / n_eff) / (2 * nu * swx2c))
+    # the residual estimate has ~N_eff - 1 degrees of freedom (few in a short window:
+    # heavy-tailed); the coherence estimate misses model errors; the larger is kept
+    err = np.maximum(err_res, err_coh)
     return m, err, mcoh, toff
+
+
+def _overlap_inflation(nw: int, starts: np.ndarray, taper: float) -> float:
+    """Variance inflation of a regression over overlapping windows.
+
+    The noise of windows k and k+j is correlated by the overlap of their squared tapers,
+    ρ_j = Σ w²(t) w²(t + s_j) / Σ w⁴; for slowly varying weights the variance of the slope
+    grows by 1 + 2 Σ_j ρ_j (1 for non-overlapping windows).
+    """
+    if len(starts) < 2:
+        return 1.0
+    w2 = scipy.signal.windows.tukey(nw, taper) ** 2
+    ac = np.correlate(w2, w2, mode="full")[nw - 1:] / (w2 * w2).sum()
+    lags = np.diff(starts).mean() * np.arange(1, len(starts))
+    lags = lags[lags < nw]
+    return 1.0 + 2.0 * float(np.interp(lags, np.arange(nw), ac).sum())
 
 
 def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float,
                fmax: float, smoothing: int = 5, min_coherence: float = 0.5,
                tmin: float | None = None, tmax: float | None = None, t0: float = 0.0,
                taper: float = 0.85, pad: int = 4, max_dt: float | None = None,
-               intercept: bool = False, cycles: int = 2, time_reference: str = "energy",
+               intercept: bool = False, time_reference: str = "energy",
                chunk: int = 32) -> dict:
     """Moving-window cross-spectrum (doublet) on many trace pairs at once.
 
     Per window (length ``window``, advanced by ``step``; centres from the actual sample
     indices): linear detrend, Tukey (cosine) taper of fraction ``taper``, zero padding to
     ``pad × window``, cross spectrum ``X = F_ref conj(F_cur)`` and auto spectra smoothed
-    by a Hann kernel of ``2·smoothing+1`` bins, coherence ``|X|/sqrt(P_ref P_cur)``, phase
-    unwrapped inside ``[fmin, fmax]`` only (its 2π offset the one that best fits a line
-    through the origin, searched over ``±cycles``), and the weighted fit ``φ = 2π f δt``
-    with weights ``c²/(1-c²)`` (inverse phase variance). The δt error is the residual
-    scatter with the degrees of freedom of the independent bins in the band.
+    by a Hann kernel of ``2·smoothing+1`` bins, coherence ``|X|/sqrt(P_ref P_cur)``,
+    weights ``w = c²/(1-c²)`` (inverse phase variance, c capped at 0.99). The delay is the
+    maximum of ``Re Σ w e^{i(φ - 2π f δt)}`` over ``|δt| <= max_dt`` (the fit through the
+    origin without unwrapping), refined by weighted fits of the phase residual wrapped
+    about the model, against the reassigned frequencies of the bins. Its error is the
+    larger of the residual estimate (with the independent bins as degrees of freedom)
+    and the coherence estimate ``var φ = (1-c²)/(2 ν c²)``.
 
     Then ``δt(t) = a t`` (or ``a t + b`` with ``intercept``) is fitted with weights
     ``1/σ_δt²`` over the windows whose mean coherence is >= ``min_coherence`` (and
@@ -817,11 +890,10 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     pad : int
         Zero padding factor (>= 1).
     max_dt : float, optional
-        Windows with |δt| above this are left out.
+        Largest |δt| searched in a window (default: window/4); windows whose δt is at
+        that bound are left out of the regression.
     intercept : bool
         Fit ``δt = a t + b`` instead of ``a t``.
-    cycles : int
-        Range of 2π offsets tried for the in-band phase.
     time_reference : {"energy", "centre"}
         Lapse time assigned to a window's δt: the centroid of its tapered derivative
         energy (default; unbiased when the coda decays inside the window) or the
@@ -861,6 +933,9 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     nw = int(round(window * fs))
     if nw < 8:
         raise ValueError(f"window = {window} is {nw} samples at fs = {fs}; allowed: >= 8 samples")
+    search = float(max_dt) if max_dt is not None else window / 4
+    if search <= 0:
+        raise ValueError(f"max_dt = {max_dt} is invalid; allowed: > 0")
     if nw > i1 - i0 + 1:
         raise ValueError(f"empty window list: window = {window} is longer than [tmin, tmax] = "
                          f"[{tmin}, {tmax}]")
@@ -876,7 +951,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     for a in range(0, ntr, chunk):
         b = min(ntr, a + chunk)
         dt[a:b], dterr[a:b], wcoh[a:b], toff[a:b] = _mwcs_windows(
-            R[a:b], C[a:b], starts, nw, fs, fmin, fmax, smoothing, taper, pad, int(cycles))
+            R[a:b], C[a:b], starts, nw, fs, fmin, fmax, smoothing, taper, pad, search)
     if time_reference == "energy":
         T = t0 + (starts[None, :] + toff) / fs
     elif time_reference == "centre":
@@ -888,8 +963,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     floor = 1e-9 / fs
     sig = np.maximum(dterr, floor)
     used = (wcoh >= min_coherence) & np.isfinite(dt)
-    if max_dt is not None:
-        used &= np.abs(dt) <= float(max_dt)
+    used &= np.abs(dt) < search * (1 - 1e-9)
     if np.any(T[used] <= 0) and not intercept:
         raise ValueError("window centres at lapse time <= 0 cannot enter a regression "
                          "through the origin; set tmin > t0 or intercept=True")
@@ -916,7 +990,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
             dof = n_used - 2
             ea = np.sqrt(s0 / det)
         infl = np.where(dof > 0, np.sqrt(np.maximum(chi2 / np.maximum(dof, 1), 1.0)), 1.0)
-        ea = ea * infl
+        ea = ea * infl * math.sqrt(_overlap_inflation(nw, starts, taper))
         bad = n_used < (2 if intercept else 1)
         a_ = np.where(bad, np.nan, a_)
         ea = np.where(bad, np.nan, ea)
@@ -927,7 +1001,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
               "fmax": fmax, "smoothing": smoothing, "min_coherence": float(min_coherence),
               "tmin": tmin, "tmax": tmax, "t0": t0, "taper": float(taper), "pad": pad,
               "max_dt": None if max_dt is None else float(max_dt), "intercept": bool(intercept),
-              "cycles": int(cycles), "time_reference": time_reference, "window_samples": nw,
+              "search": search, "time_reference": time_reference, "window_samples": nw,
               "model": "dt = t_cur - t_ref = a t (+ b); dvv = -2a/(2+a)"}
     return {"dvv": dvv, "error": err, "dt_over_t": a_, "dt_over_t_error": ea, "intercept": b_,
             "coherence": coh_used, "n_used": n_used, "times": times, "lapse": T, "dt": dt,
