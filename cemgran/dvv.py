@@ -42,8 +42,9 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.fft as sfft
@@ -52,9 +53,19 @@ import scipy.signal
 import scipy.sparse as sps
 
 __all__ = [
-    "DvvResult", "time_of_flight", "first_peak_times", "tof_statistics", "velocity",
-    "weaver_error", "stretching", "stretching_batch", "mwcs", "mwcs_batch",
-    "measure_pair", "doublet_series", "dt_over_t_to_dvv",
+    "DvvResult",
+    "doublet_series",
+    "dt_over_t_to_dvv",
+    "first_peak_times",
+    "measure_pair",
+    "mwcs",
+    "mwcs_batch",
+    "stretching",
+    "stretching_batch",
+    "time_of_flight",
+    "tof_statistics",
+    "velocity",
+    "weaver_error",
 ]
 
 # ----------------------------------------------------------------------------- results
@@ -606,7 +617,7 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
             spl = _Spline3(R[a:b])
             h = eps_grid[1] - eps_grid[0]
             for _ in range(2):
-                c0, c1, c2 = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs, deriv=2)
+                _c0, c1, c2 = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs, deriv=2)
                 with np.errstate(invalid="ignore", divide="ignore"):
                     d = np.where(c2 < 0, -c1 / c2, 0.0)
                 e = np.clip(e + np.clip(d, -h, h), -max_stretch, max_stretch)
@@ -793,7 +804,7 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     # involved (unwrapping from DC, or even across a noisy band edge, slips cycles)
     nb = band.size
     dfb = fs / nfft
-    Mfft = sfft.next_fast_len(max(4 * nb, int(math.ceil(8 * fmax / dfb))))
+    Mfft = sfft.next_fast_len(max(4 * nb, math.ceil(8 * fmax / dfb)))
     Jf = sfft.fft(w * np.exp(1j * phi), Mfft, axis=2)
     tau = np.fft.fftfreq(Mfft, d=dfb)                 # lags (time unit), ± 1/(2 dfb)
     J = (Jf * np.exp(-2j * np.pi * f[band[0]] * tau)).real
@@ -930,7 +941,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     tmin = t0 if tmin is None else float(tmin)
     tmax = t_last if tmax is None else float(tmax)
     i0, i1 = _window_indices(tmin, tmax, t0, fs, n)
-    nw = int(round(window * fs))
+    nw = round(window * fs)
     if nw < 8:
         raise ValueError(f"window = {window} is {nw} samples at fs = {fs}; allowed: >= 8 samples")
     search = float(max_dt) if max_dt is not None else window / 4
@@ -939,7 +950,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     if nw > i1 - i0 + 1:
         raise ValueError(f"empty window list: window = {window} is longer than [tmin, tmax] = "
                          f"[{tmin}, {tmax}]")
-    nk = int(math.floor(((i1 - nw + 1) - i0) / (step * fs) + 1e-9)) + 1
+    nk = math.floor(((i1 - nw + 1) - i0) / (step * fs) + 1e-9) + 1
     starts = i0 + np.round(np.arange(nk) * step * fs).astype(np.int64)
     starts = starts[starts + nw - 1 <= i1]
     times = t0 + (starts + (nw - 1) / 2) / fs
