@@ -162,6 +162,37 @@ def receiver_bead(region: np.ndarray, bond_tag0: int = BOND_TAG0) -> np.ndarray:
     return np.where((region >= 1) & (region < bond_tag0), region - 1, -1)
 
 
+def summed_trace(traces: np.ndarray, receiver_region: np.ndarray | None = None) -> np.ndarray:
+    """Sum of the traces of the receivers that touch the sample (Figure 10b).
+
+    The sum is what a transducer covering the whole reception wall records: the coherent
+    arrivals add up, the position-dependent coda tends to cancel. Receivers in a void
+    (region 0) record zero and are left out (it does not change the sum).
+    """
+    traces = np.asarray(traces, dtype=float)
+    if receiver_region is None:
+        return traces.sum(axis=0)
+    return traces[np.asarray(receiver_region) > 0].sum(axis=0)
+
+
+def bead_gathers(receiver_bead: np.ndarray) -> dict[int, np.ndarray]:
+    """Receiver indices grouped by the bead they sit on (Figure 10a), in wall order."""
+    receiver_bead = np.asarray(receiver_bead)
+    out: dict[int, np.ndarray] = {}
+    for b in np.unique(receiver_bead[receiver_bead >= 0]):
+        out[int(b)] = np.flatnonzero(receiver_bead == b)
+    return dict(sorted(out.items(), key=lambda kv: kv[1][0]))
+
+
+def read_freefem_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A FreeFEM ``savemesh`` file: vertices (nv, 2), triangles (nt, 3; 0-based), regions."""
+    lines = Path(path).read_text().splitlines()
+    nv, nt, _nbe = (int(v) for v in lines[0].split())
+    xy = np.array([ln.split()[:2] for ln in lines[1:1 + nv]], dtype=float)
+    tr = np.array([ln.split()[:4] for ln in lines[1 + nv:1 + nv + nt]], dtype=np.int64)
+    return xy, tr[:, :3] - 1, tr[:, 3]
+
+
 def _read_summary(path: Path) -> dict:
     out = {}
     for line in path.read_text().splitlines():
