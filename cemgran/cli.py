@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -80,8 +81,8 @@ def cmd_mesh(args) -> int:
 
     cfg = build_config(args)
     _save_config(cfg, args.out)
-    report = mesh_stage(cfg, args.out)
-    print(json.dumps(report, indent=2, default=str))
+    mesh_stage(cfg, args.out)
+    print(f"meshes written to {args.out / 'mesh'} (report: {args.out / 'mesh' / 'report.json'})")
     return 0
 
 
@@ -280,13 +281,11 @@ def main(argv: list[str] | None = None) -> int:
         print("cemgran: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - a failure is reported, not a traceback dump
-        from .freefem import FreeFemError
-        from .pipeline import StageError
-
-        if isinstance(exc, (FreeFemError, StageError, FileNotFoundError, ValueError)):
-            print(f"cemgran: {exc}", file=sys.stderr)
-            return 1
-        raise
+        if os.environ.get("CEMGRAN_TRACEBACK"):
+            raise
+        print(f"cemgran: {type(exc).__name__}: {exc}\n(set CEMGRAN_TRACEBACK=1 for the "
+              "traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -343,7 +343,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "cell.width": 6.0,
         "cell.height": 3.0,
         "packing.n_beads": 21,
-        "packing.n_bonds": 52,
+        "packing.n_bonds": 40,
         "mesh.h_fine": 0.03,
         "mesh.h_coarse": 0.15,
         "mesh.h_wave": 0.08,

@@ -1,0 +1,229 @@
+"""The measurement stage: velocities, macroscopic damage, doublet dv/v and anisotropy of a run.
+
+Reads the run directory (``loading.h5``, ``packing.h5``, ``probes/*/probe.h5``) and
+writes ``DIR/analysis.json``:
+
+- ``states``: per probed state at the lowest frequency (the paper's 0.15 MHz), along the
+  loading axis: time of flight of the summed trace (first peak, minus the source's first
+  peak), its statistics over the receivers, the thickness, V, dV/V against the initial
+  state, d_ave (from the loading curve), d_macro of eq. (1) and d_macro / d_ave;
+- ``doublet``: the δv = δl − δt series at the highest frequency (the paper's 1.5 MHz)
+  over consecutive states, accumulated back to the initial state (Figure 14);
+- ``anisotropy``: when both directions were probed, Vx, Vy and the average damage of the
+  x-bonds and y-bonds (section 4, Figures 15d and 16).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import damage, dvv
+from .config import RunConfig
+from .probing import read_probe
+from .store import atomic_write_text
+
+
+def discover_probes(out: Path) -> list[dict]:
+    """Every finished probe of the run: ``{path, state, frequency_MHz, direction, strain}``."""
+    found = []
+    for path in sorted((out / "probes").glob("*/probe.h5")):
+        with h5py.File(path, "r") as f:
+            a = f.attrs
+            found.append({"path": path, "state": str(a["state"]),
+                          "frequency_MHz": float(a["frequency_MHz"]),
+                          "direction": str(a["direction"]), "strain": float(a["strain"])})
+    return found
+
+
+def summed_trace(traces: np.ndarray, receiver_bead: np.ndarray) -> np.ndarray:
+    """The sum over receivers that touch a bead (the large transducer of Figure 10)."""
+    on = np.asarray(receiver_bead) >= 0
+    if not on.any():
+        on = np.any(traces != 0, axis=1)
+    return np.asarray(traces)[on].sum(axis=0)
+
+
+def probe_velocity(rec: dict, threshold: float = 0.5) -> dict:
+    """Time of flight and velocity of one probe, from the summed trace and per receiver.
+
+    Returns
+    -------
+    dict
+        ``tof_us`` (summed trace), ``tof_mean_us``, ``tof_std_us``, ``n_receivers``,
+        ``thickness_mm``, ``V_mps`` (summed), ``V_stats_mps`` (thickness / mean tof).
+    """
+    t, src = rec["time"], rec["source"]
+    th = float(rec["attrs"]["thickness_mm"])
+    summed = summed_trace(rec["traces"], rec["receiver_bead"])
+    tof = dvv.time_of_flight(summed, t, src, threshold)
+    on = np.any(rec["traces"] != 0, axis=1)
+    stats = dvv.tof_statistics(rec["traces"][on], t, src, threshold)
+    return {"tof_us": tof, "tof_mean_us": stats["mean"], "tof_std_us": stats["std"],
+            "n_receivers": stats["n"], "thickness_mm": th,
+            "V_mps": 1e3 * dvv.velocity(th, tof),
+            "V_stats_mps": 1e3 * dvv.velocity(th, stats["mean"])}
+
+
+def _loading_info(out: Path) -> dict:
+    """Curve and per-state data of ``loading.h5`` (empty when loading has not run)."""
+    path = out / "loading.h5"
+    if not path.is_file():
+        return {}
+    with h5py.File(path, "r") as f:
+        info = {k: f["curve"][k][()] for k in f["curve"]}
+        info["attrs"] = {k: (v.item() if isinstance(v, np.generic) else v)
+                         for k, v in f.attrs.items()}
+        info["states"] = {}
+        for name, g in f.get("states", {}).items():
+            info["states"][name] = {"strain": float(g.attrs["strain"]),
+                                    "bond_damage": g["bond_damage"][()]
+                                    if "bond_damage" in g else None}
+    return info
+
+
+def d_ave_at(info: dict, strain: float) -> float:
+    """d_ave of the loading curve at ``strain`` (linear interpolation; 0 without loading)."""
+    if not info:
+        return 0.0
+    return float(np.interp(strain, info["strain"], info["d_ave"]))
+
+
+def area_at(info: dict, strain: float, default: float) -> float:
+    """|D_t| of the loading curve at ``strain``, mm²."""
+    if not info or "area" not in info:
+        return default
+    return float(np.interp(strain, info["strain"], info["area"]))
+
+
+def _bond_angles(out: Path) -> np.ndarray | None:
+    path = out / "packing.h5"
+    if not path.is_file():
+        return None
+    with h5py.File(path, "r") as f:
+        return f["bonds/angle"][()] if "bonds/angle" in f else None
+
+
+def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
+                   frequency: float) -> list[dict]:
+    """Per state: V, dV/V, d_ave, d_macro (eq. 1) from the time of flight at ``frequency``."""
+    chosen = sorted((p for p in probes if p["direction"] == direction
+                     and math.isclose(p["frequency_MHz"], frequency)),
+                    key=lambda p: p["strain"])
+    rows = []
+    for p in chosen:
+        v = probe_velocity(read_probe(p["path"]))
+        rows.append({"name": p["state"], "strain": p["strain"],
+                     "d_ave": d_ave_at(info, p["strain"]), **v})
+    if rows and rows[0]["strain"] == 0:
+        v0, v0s = rows[0]["V_mps"], rows[0]["V_stats_mps"]
+        along = direction == cfg.loading.axis
+        for r in rows:
+            r["dV_over_V"] = r["V_mps"] / v0 - 1
+            r["dV_over_V_stats"] = r["V_stats_mps"] / v0s - 1
+            # Eq. (1) assumes the density rises as 1/(1-ε): true along the loading axis only.
+            eps = r["strain"] if along else 0.0
+            r["d_macro"] = float(damage.d_macro(r["V_mps"], v0, eps))
+            r["d_macro_over_d_ave"] = (r["d_macro"] / r["d_ave"] if r["d_ave"] > 0
+                                       else None)
+    return rows
+
+
+def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency: float
+                  ) -> list[dict]:
+    """The doublet (MWCS) δv = δl − δt series over consecutive states (Figure 14)."""
+    chosen = sorted((p for p in probes if p["direction"] == direction
+                     and math.isclose(p["frequency_MHz"], frequency)),
+                    key=lambda p: p["strain"])
+    if len(chosen) < 2:
+        return []
+    recs = [read_probe(p["path"]) for p in chosen]
+    t = recs[0]["time"]
+    d = cfg.dvv
+    # Only receivers that touch a bead in every state carry a signal to compare.
+    on = np.all([np.any(r["traces"] != 0, axis=1) for r in recs], axis=0)
+    tmax = d.tmax_us if d.tmax_us > 0 else float(t[-1])
+    fmax = min(d.mwcs_fmax_MHz, 2.0 * frequency)
+    fmin = min(d.mwcs_fmin_MHz, 0.5 * frequency)
+    window = max(d.mwcs_window_us, 4.0 / frequency)
+    step = max(d.mwcs_step_us, window / 4)
+    rows = dvv.doublet_series(
+        {p["state"]: r["traces"][on] for p, r in zip(chosen, recs)},
+        [p["strain"] for p in chosen], [float(r["attrs"]["thickness_mm"]) for r in recs],
+        t, method="mwcs", window=window, step=step, fmin=fmin, fmax=fmax,
+        smoothing=d.mwcs_smoothing, min_coherence=d.mwcs_min_coherence,
+        tmin=max(d.tmin_us, float(t[0])), tmax=tmax)
+    return [{"name": r["state"], "strain": r["strain"], "dl": r["dl"], "dt": r["dt"],
+             "dv": r["dv"], "dv_linear": r["dv_linear"], "error": r["error"],
+             "pair_dv": r["pair_dv"], "pair_error": r["pair_error"]} for r in rows]
+
+
+def anisotropy_table(cfg: RunConfig, probes: list[dict], info: dict, out: Path,
+                     frequency: float) -> list[dict]:
+    """Vx, Vy and x-/y-bond damage per state where both directions were probed."""
+    vx = {r["name"]: r for r in velocity_table(cfg, probes, info, "x", frequency)}
+    vy = {r["name"]: r for r in velocity_table(cfg, probes, info, "y", frequency)}
+    angles = _bond_angles(out)
+    area0 = cfg.cell.width * cfg.cell.height
+    rows = []
+    for name in sorted(set(vx) & set(vy), key=lambda n: vx[n]["strain"]):
+        strain = vx[name]["strain"]
+        row = {"name": name, "strain": strain, "Vx_mps": vx[name]["V_mps"],
+               "Vy_mps": vy[name]["V_mps"], "dVx_over_Vx": vx[name].get("dV_over_V"),
+               "dVy_over_Vy": vy[name].get("dV_over_V"), "d_ave_x": 0.0, "d_ave_y": 0.0}
+        st = info.get("states", {}).get(name) if info else None
+        if st is not None and st["bond_damage"] is not None and angles is not None:
+            area = area_at(info, strain, area0)
+            row["d_ave_x"], row["d_ave_y"] = damage.class_damage(st["bond_damage"], angles,
+                                                                 area)
+        rows.append(row)
+    return rows
+
+
+def measure_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
+    """Measure every probe of the run and write ``DIR/analysis.json``."""
+    out = Path(out)
+    probes = discover_probes(out)
+    if not probes:
+        raise FileNotFoundError(f"no probe in {out / 'probes'}: run `cemgran probe` first")
+    info = _loading_info(out)
+    freqs = sorted({p["frequency_MHz"] for p in probes})
+    dirs = sorted({p["direction"] for p in probes})
+    axis = cfg.loading.axis if cfg.loading.axis in dirs else dirs[0]
+    f_lo, f_hi = freqs[0], freqs[-1]
+    result = {
+        "tof_frequency_MHz": f_lo, "doublet_frequency_MHz": f_hi, "direction": axis,
+        "loading": {k: info["attrs"].get(k) for k in ("M0_GPa", "strain_first_plastic",
+                                                       "strain_first_damage")} if info else {},
+        "states": velocity_table(cfg, probes, info, axis, f_lo),
+        "doublet": doublet_table(cfg, probes, axis, f_hi),
+    }
+    if {"x", "y"} <= set(dirs):
+        result["anisotropy"] = anisotropy_table(cfg, probes, info, out, f_lo)
+    if reporter is not None:
+        for r in result["states"]:
+            reporter.info(f"measure: {r['name']:>8} strain={100 * r['strain']:.3f}% "
+                          f"V={r['V_mps']:.0f} m/s dV/V={100 * r.get('dV_over_V', 0):+.2f}% "
+                          f"d_macro={r.get('d_macro', float('nan')):.4f}")
+    path = out / "analysis.json"
+    atomic_write_text(path, json.dumps(_plain(result), indent=2) + "\n")
+    return path
+
+
+def _plain(obj):
+    """JSON-ready: numpy scalars to Python, non-finite to None."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj

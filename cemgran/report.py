@@ -1,0 +1,244 @@
+"""The report of a run: the paper's figures again, ``summary.json`` and a table against the paper.
+
+``report_stage`` reads the run directory (``analysis.json`` from :mod:`cemgran.measure`,
+``loading.h5``, ``packing.h5``, the probes) and writes ``DIR/report/``: the figures
+(PNG and PDF), ``summary.json`` and ``summary.md``. A figure whose inputs the run does
+not have (no loading, one direction only, ...) is listed in ``summary.md`` with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from .config import RunConfig
+from .store import atomic_write_text
+
+
+@dataclass(frozen=True)
+class PaperValue:
+    """One quantity the paper reports.
+
+    Attributes
+    ----------
+    key : str
+        Name in ``summary.json``'s ``comparison``.
+    label : str
+        What it is, with its unit.
+    value : float
+        The paper's value.
+    where : str
+        Section or figure of the paper.
+    scale : float
+        Display factor (100 for percentages).
+    """
+
+    key: str
+    label: str
+    value: float
+    where: str
+    scale: float = 1.0
+
+
+PAPER = (
+    PaperValue("n_beads", "beads", 382, "§2.2"),
+    PaperValue("n_bonds", "bonds", 956, "§2.2"),
+    PaperValue("packing_fraction_initial", "packing fraction, initial (%)", 0.772, "§2.2", 100),
+    PaperValue("packing_fraction_final", "packing fraction, final (%)", 0.784, "§2.2", 100),
+    PaperValue("bond_bead_area_ratio", "bond / bead area (%)", 0.0632, "§2.2", 100),
+    PaperValue("bond_total_area_ratio", "bond / total area (%)", 0.0488, "§2.2", 100),
+    PaperValue("M0_GPa", "M0, initial P-wave modulus (GPa)", 12.6, "§2.5.1, Fig. 4"),
+    PaperValue("strain_first_plastic", "first plastic strain (%)", 0.00096, "§2.5.2", 100),
+    PaperValue("strain_first_damage", "first damage strain (%)", 0.00132, "§2.5.2", 100),
+    PaperValue("d_ave_at_1.2%", "d_ave at 1.2 % strain (%)", 0.0054, "§3.3, Fig. 9", 100),
+    PaperValue("dV_over_V_max", "largest dV/V in the elastic part (%)", 0.01, "Fig. 12", 100),
+    PaperValue("dV_over_V_final", "dV/V at the last state (%)", -0.10, "Fig. 12", 100),
+    PaperValue("d_macro_over_d_ave_at_1%", "d_macro / d_ave at 1 % strain", 40.0, "§3.3, Fig. 13"),
+    PaperValue("doublet_error_final", "doublet cumulative error, last state (%)", 0.005,
+               "Fig. 14a", 100),
+    PaperValue("Vx0_mps", "Vx before loading (m/s)", 2740.0, "§4"),
+    PaperValue("Vy0_mps", "Vy before loading (m/s)", 2690.0, "§4"),
+    PaperValue("dVx_over_Vx_final", "dVx/Vx at the last step (%)", -0.07, "§4, Fig. 16", 100),
+    PaperValue("dVx_over_dVy_final", "dVx/Vx over dVy/Vy at the last step", 2.0, "§4, Fig. 16"),
+    PaperValue("x_over_y_bond_damage_final", "x-bond / y-bond damage, last step", 3.0,
+               "§4, Fig. 15d"),
+)
+
+
+def _interp_at(rows: list[dict], key: str, strain: float) -> float | None:
+    pts = [(r["strain"], r[key]) for r in rows if r.get(key) is not None]
+    if len(pts) < 2 or not pts[0][0] <= strain <= pts[-1][0]:
+        return None
+    s, v = zip(*pts)
+    return float(np.interp(strain, s, v))
+
+
+def run_values(cfg: RunConfig, out: Path, analysis: dict) -> dict[str, float | None]:
+    """This run's value of every quantity of :data:`PAPER` (None where the run has none)."""
+    vals: dict[str, float | None] = {p.key: None for p in PAPER}
+    pk = out / "packing.h5"
+    if pk.is_file():
+        with h5py.File(pk, "r") as f:
+            radius = f["beads/radius"][()]
+            vals["n_beads"] = float(len(radius))
+            vals["n_bonds"] = float(len(f["bonds/area"]))
+            bead_area = float(f.attrs.get("bead_area", math.pi * np.sum(radius**2)))
+            bond_area = float(np.sum(f["bonds/area"][()]))
+            vals["packing_fraction_initial"] = float(f.attrs["packing_fraction"])
+            vals["bond_bead_area_ratio"] = bond_area / bead_area
+            vals["bond_total_area_ratio"] = bond_area / (cfg.cell.width * cfg.cell.height)
+    ld = out / "loading.h5"
+    if ld.is_file():
+        with h5py.File(ld, "r") as f:
+            for key in ("M0_GPa", "strain_first_plastic", "strain_first_damage"):
+                v = f.attrs.get(key)
+                vals[key] = float(v) if v is not None and np.isfinite(v) else None
+            c = {k: f["curve"][k][()] for k in ("strain", "d_ave", "packing_fraction")}
+        vals["packing_fraction_final"] = float(c["packing_fraction"][-1])
+        if c["strain"][-1] >= 0.012:
+            vals["d_ave_at_1.2%"] = float(np.interp(0.012, c["strain"], c["d_ave"]))
+    states = analysis.get("states", [])
+    dv = [r["dV_over_V"] for r in states if r.get("dV_over_V") is not None]
+    if dv:
+        vals["dV_over_V_max"] = float(max(dv))
+        vals["dV_over_V_final"] = float(dv[-1])
+    vals["d_macro_over_d_ave_at_1%"] = _ratio_at(states, 0.01)
+    dbl = analysis.get("doublet", [])
+    if dbl:
+        vals["doublet_error_final"] = float(dbl[-1]["error"])
+    an = analysis.get("anisotropy", [])
+    if an:
+        vals["Vx0_mps"], vals["Vy0_mps"] = an[0]["Vx_mps"], an[0]["Vy_mps"]
+        last = an[-1]
+        vals["dVx_over_Vx_final"] = last.get("dVx_over_Vx")
+        if last.get("dVy_over_Vy"):
+            vals["dVx_over_dVy_final"] = last["dVx_over_Vx"] / last["dVy_over_Vy"]
+        if last.get("d_ave_y"):
+            vals["x_over_y_bond_damage_final"] = last["d_ave_x"] / last["d_ave_y"]
+    return vals
+
+
+def _ratio_at(states: list[dict], strain: float) -> float | None:
+    """d_macro / d_ave at ``strain``, both interpolated along the states."""
+    dm = _interp_at(states, "d_macro", strain)
+    da = _interp_at(states, "d_ave", strain)
+    if dm is None or not da:
+        return None
+    return dm / da
+
+
+def comparison_rows(values: dict[str, float | None]) -> list[dict]:
+    """Rows of ``{key, label, paper, run, rel_diff, where}`` (values in display units)."""
+    rows = []
+    for p in PAPER:
+        v = values.get(p.key)
+        rel = None if v is None or p.value == 0 else (v - p.value) / abs(p.value)
+        rows.append({"key": p.key, "label": p.label, "where": p.where,
+                     "paper": p.value * p.scale,
+                     "run": None if v is None else v * p.scale, "rel_diff": rel})
+    return rows
+
+
+def comparison_markdown(rows: list[dict], title: str) -> str:
+    """The table against the paper as Markdown."""
+    lines = [f"# {title}", "", "| quantity | where | paper | this run | relative difference |",
+             "|---|---|---:|---:|---:|"]
+    for r in rows:
+        run = "—" if r["run"] is None else f"{r['run']:.4g}"
+        rel = "—" if r["rel_diff"] is None else f"{100 * r['rel_diff']:+.1f} %"
+        lines.append(f"| {r['label']} | {r['where']} | {r['paper']:.4g} | {run} | {rel} |")
+    lines.append("")
+    lines.append("— : not measured by this run (a preset without that experiment, or the "
+                 "stage did not reach that strain).")
+    return "\n".join(lines) + "\n"
+
+
+def states_markdown(analysis: dict) -> str:
+    """The per-state table (velocity, damage) as Markdown."""
+    rows = analysis.get("states", [])
+    if not rows:
+        return ""
+    out = [f"## States ({analysis.get('tof_frequency_MHz')} MHz time of flight, along "
+           f"{analysis.get('direction')})", "",
+           "| state | strain (%) | d_ave (%) | thickness (mm) | V (m/s) | V stats (m/s) | "
+           "dV/V (%) | d_macro (%) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        def pct(k):
+            return "—" if r.get(k) is None else f"{100 * r[k]:.3f}"
+        out.append(f"| {r['name']} | {100 * r['strain']:.3f} | {pct('d_ave')} | "
+                   f"{r['thickness_mm']:.4f} | {r['V_mps']:.1f} | {r['V_stats_mps']:.1f} | "
+                   f"{pct('dV_over_V')} | {pct('d_macro')} |")
+    return "\n".join(out) + "\n"
+
+
+def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
+    """``summary.json``: the issue's keys plus the comparison with the paper."""
+    info = analysis.get("loading", {})
+    values = run_values(cfg, out, analysis)
+    return {
+        "run": cfg.name,
+        "M0_GPa": info.get("M0_GPa"),
+        "strain_first_plastic": info.get("strain_first_plastic"),
+        "strain_first_damage": info.get("strain_first_damage"),
+        "states": [{k: r.get(k) for k in ("name", "strain", "d_ave", "thickness_mm", "V_mps",
+                                          "dV_over_V", "d_macro")}
+                   for r in analysis.get("states", [])],
+        "doublet": [{k: r.get(k) for k in ("name", "strain", "dl", "dt", "dv", "error")}
+                    for r in analysis.get("doublet", [])],
+        **({"anisotropy": [{k: r.get(k) for k in ("name", "strain", "Vx_mps", "Vy_mps",
+                                                 "d_ave_x", "d_ave_y")}
+                           for r in analysis["anisotropy"]]} if "anisotropy" in analysis
+           else {}),
+        "comparison": comparison_rows(values),
+    }
+
+
+FigureMaker = Callable[[RunConfig, Path, dict, Path], list[Path]]
+
+
+def figure_makers() -> dict[str, FigureMaker]:
+    """Figure name → function making it from the run (imported lazily)."""
+    from .figures import report_figures
+
+    return report_figures.MAKERS
+
+
+def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
+    """Write ``DIR/report/``: the figures, ``summary.json``, ``summary.md``."""
+    out = Path(out)
+    rdir = out / "report"
+    rdir.mkdir(parents=True, exist_ok=True)
+    apath = out / "analysis.json"
+    analysis = json.loads(apath.read_text()) if apath.is_file() else {}
+    made, missing = [], []
+    for name, maker in figure_makers().items():
+        try:
+            paths = maker(cfg, out, analysis, rdir)
+        except FileNotFoundError as exc:
+            missing.append((name, str(exc)))
+            continue
+        if paths:
+            made.extend(paths)
+        else:
+            missing.append((name, "this run has no data for it"))
+        if reporter is not None and paths:
+            reporter.info(f"report: {name} → {', '.join(p.name for p in paths)}")
+    summ = summary(cfg, out, analysis)
+    summ["figures"] = [str(p.relative_to(rdir)) for p in made]
+    summ["figures_not_made"] = [{"figure": n, "reason": r} for n, r in missing]
+    atomic_write_text(rdir / "summary.json", json.dumps(summ, indent=2, default=float) + "\n")
+    md = comparison_markdown(summ["comparison"], f"cemgran run '{cfg.name}' against the paper")
+    md += "\n" + states_markdown(analysis)
+    if made:
+        md += "\n## Figures\n\n" + "\n".join(f"- [{p.name}]({p.relative_to(rdir)})"
+                                                for p in made if p.suffix == ".png") + "\n"
+    if missing:
+        md += "\n## Figures not made\n\n" + "\n".join(f"- {n}: {r}" for n, r in missing) + "\n"
+    path = atomic_write_text(rdir / "summary.md", md)
+    return path
