@@ -1,0 +1,175 @@
+"""Wave probing as a stage: run directory in, ``probe.h5`` out (block preset).
+
+The loading states are emulated as the loading stage stores them: a FreeFEM ``savemesh``
+of the (here undeformed) loading mesh and the P1dc damage ``d[]`` written with ``<<``.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from cemgran.config import preset, with_value
+from cemgran.freefem import run
+from cemgran.probing import (
+    WaveMaterials,
+    bead_gathers,
+    probe_all,
+    probe_stage,
+    read_probe,
+    render_program,
+    summed_trace,
+)
+
+needs_freefem = pytest.mark.skipif(shutil.which("FreeFem++") is None, reason="no FreeFem++")
+pytestmark = [needs_freefem, pytest.mark.freefem]
+
+
+def first_peak(t, s, f):
+    """First peak above half the maximum, windowed parabola (±1/8 period), µs."""
+    i = int(np.argmax(s > 0.5 * s.max()))
+    while i + 1 < len(s) and s[i + 1] >= s[i]:
+        i += 1
+    tc = t[i]
+    for _ in range(3):
+        m = np.abs(t - tc) <= 0.125 / f
+        p = np.polyfit(t[m] - tc, s[m], 2)
+        tc -= p[1] / (2 * p[0])
+    return tc
+
+
+def velocity(path) -> float:
+    pr = read_probe(path)
+    f = pr["attrs"]["frequency_MHz"]
+    s = summed_trace(pr["traces"], pr["receiver_region"])
+    tof = first_peak(pr["time"], s, f) - first_peak(pr["time"], pr["source"], f)
+    return pr["attrs"]["thickness_mm"] / tof
+
+
+def make_state(run_dir, name: str, damage: str) -> None:
+    """A loading state: savemesh of mesh/loading.msh and a P1dc damage expression on it."""
+    d = run_dir / "loading" / "states" / name
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "make.edp").write_text(
+        'load "gmsh"\nmesh Th = gmshload("../../../mesh/loading.msh");\n'
+        'savemesh(Th, "mesh.msh");\nfespace Dh(Th, P1dc);\n'
+        f'Dh d = {damage};\n{{ ofstream f("damage.txt"); f << d[]; }}\n')
+    run(d / "make.edp")
+
+
+@pytest.fixture(scope="module")
+def block_run(tmp_path_factory):
+    from cemgran.meshing import mesh_stage
+
+    cfg = with_value(preset("block"), "probe.n_receivers", 50)
+    out = tmp_path_factory.mktemp("block")
+    mesh_stage(cfg, out)
+    make_state(out, "e0.0300", "0.36")
+    return cfg, out
+
+
+def test_probe_file_layout_and_attributes(block_run):
+    cfg, out = block_run
+    events = []
+    path = probe_stage(cfg, out, "initial", 1.5, "y", progress=events.append,
+                       snapshots_us=(0.3, 0.6))
+    assert path == out / "probes" / "initial-1.5-y" / "probe.h5"
+    with h5py.File(path) as h:
+        nt = len(h["time"])
+        assert h["traces"].shape == (50, nt)
+        assert h["source"].shape == (nt,)
+        assert h["receiver_position"].shape == h["receiver_bead"].shape == (50,)
+        a = h.attrs
+        assert a["frequency_MHz"] == 1.5 and a["direction"] == "y" and a["state"] == "initial"
+        assert a["strain"] == 0 and a["thickness_mm"] == pytest.approx(1.0)
+        assert "config_toml" in a and "program_sha256" in a and "git_revision" in a
+        assert a["fem_factor_s"] >= 0 and a["fem_ndof"] > 1000
+        t = h["time"][()]
+        # automatic dt = 1/(40 f), duration = 3 transits at the bond speed plus the pulse
+        assert t[1] - t[0] == pytest.approx(1 / 60, rel=1e-9)
+        c = WaveMaterials.from_config(cfg).cp_bond
+        assert t[-1] == pytest.approx(3 / c + 1 / 1.5, abs=1 / 60)
+        pos = h["receiver_position"][()]
+        assert pos[0] == pytest.approx(1 / 50) and pos[-1] == pytest.approx(2 - 1 / 50)
+        # the block is one bond region: no bead under any receiver
+        assert np.all(h["receiver_bead"][()] == -1)
+        assert len(h["snapshots"]) == 2
+    steps = [e for e in events if "step" in e]
+    assert steps and steps[-1]["step"] == steps[-1]["nt"] == str(nt - 1)
+    assert all(e["state"] == "initial" and e["direction"] == "y" for e in steps)
+    assert (path.parent / "wave.edp").is_file() and (path.parent / "wave_mesh.msh").is_file()
+
+
+def test_damaged_state_is_remeshed_and_slower(block_run):
+    cfg, out = block_run
+    v0 = velocity(probe_stage(cfg, out, "initial", 1.5, "x"))
+    p = probe_stage(cfg, out, "e0.0300", 1.5, "x")
+    a = read_probe(p)["attrs"]
+    assert a["strain"] == pytest.approx(0.03)
+    # adaptmesh re-meshed the (coarse) loading mesh uniformly at mesh.h_wave
+    assert a["fem_n_triangles"] > 2 * a["fem_n_triangles_state"]
+    assert a["fem_damage_integral_mm2"] == pytest.approx(0.36 * 2.0, rel=1e-6)
+    assert velocity(p) / v0 == pytest.approx(math.sqrt(1 - 0.36), rel=0.005)
+
+
+def test_remeshing_bias_on_the_undeformed_block(block_run):
+    # wave.msh (gmsh, uniform) vs adaptmesh of loading.msh: same sample, same speed.
+    cfg, out = block_run
+    v_wave = velocity(probe_stage(cfg, out, "initial", 1.5, "y"))
+    v_adapt = velocity(probe_stage(cfg, out, "initial", 1.5, "y", mesh_source="loading",
+                                   tag="-loadingmesh"))
+    assert v_adapt == pytest.approx(v_wave, rel=0.003)
+
+
+def test_probe_all_runs_side_by_side(block_run):
+    cfg, out = block_run
+    cfg = with_value(cfg, "probe.directions", ("y", "x"))
+    cfg = with_value(cfg, "probe.states", ("initial", "e0.0300"))
+    done = []
+    paths = probe_all(cfg, out, jobs=2, progress=done.append)
+    assert [p.parent.name for p in paths] == ["initial-1.5-y", "initial-1.5-x",
+                                              "e0.0300-1.5-y", "e0.0300-1.5-x"]
+    assert all(p.is_file() for p in paths) and len(done) == 4
+    vy, vx = velocity(paths[0]), velocity(paths[1])
+    assert vy == pytest.approx(vx, rel=0.005)     # an isotropic block
+
+
+def test_render_program_runs_by_hand(block_run, tmp_path):
+    cfg, out = block_run
+    prog, sha = render_program(cfg, out, "e0.0300", 1.5, "y", out=tmp_path / "w" / "wave.edp")
+    assert len(sha) == 64
+    text = prog.read_text()
+    assert "adaptmesh" in text and "state_damage.txt" in text
+    run(prog)                                   # self-contained: inputs copied beside it
+    assert (prog.parent / "traces.txt").is_file()
+
+
+def test_bad_state_names_the_producer(block_run):
+    cfg, out = block_run
+    with pytest.raises(FileNotFoundError, match="cemgran load"):
+        probe_stage(cfg, out, "e0.0600", 1.5, "y")
+
+
+def test_figures(block_run, tmp_path):
+    from cemgran.figures.probing import plot_gather, plot_receiver_states, plot_snapshots
+
+    cfg, out = block_run
+    p0 = probe_stage(cfg, out, "initial", 1.5, "y", snapshots_us=(0.4,))
+    p1 = probe_stage(cfg, out, "e0.0300", 1.5, "y", snapshots_us=(0.4,))
+    for f in (plot_snapshots([[p0, p1]], tmp_path / "f9.png", time_us=0.4),
+              plot_gather(p0, tmp_path / "f10.png"),
+              plot_receiver_states([p0, p1], tmp_path / "f11.png")):
+        assert f.is_file() and f.stat().st_size > 10_000
+
+
+def test_bead_gathers_and_sum():
+    bead = np.array([-1, 3, 3, -1, 0, 0, 0, -1])
+    g = bead_gathers(bead)
+    assert list(g) == [3, 0] and g[0].tolist() == [4, 5, 6]
+    tr = np.arange(16.0).reshape(8, 2)
+    region = np.array([0, 4, 4, 0, 1, 1, 1, 100001])
+    assert summed_trace(tr, region).tolist() == tr[region > 0].sum(0).tolist()
