@@ -116,10 +116,10 @@ def cmd_probe(args) -> int:
             probe = dataclasses.replace(probe, states=(args.state,))
         cfg = dataclasses.replace(cfg, probe=probe)
         paths = probe_all(cfg, args.out, jobs=args.jobs,
-                          progress=lambda f: rep.progress("probe", f))
+                          progress=rep.callback("probe", "step", "nt"))
     else:
         paths = [probe_stage(cfg, args.out, args.state, args.frequency, args.direction,
-                             progress=lambda f: rep.progress("probe", f))]
+                             progress=rep.callback("probe", "step", "nt"))]
     for p in paths:
         print(f"probe written to {p}")
     return 0

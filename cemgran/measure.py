@@ -24,7 +24,7 @@ import numpy as np
 
 from . import damage, dvv
 from .config import RunConfig
-from .probing import read_probe
+from .probing import read_probe, summed_trace
 from .store import atomic_write_text
 
 
@@ -40,14 +40,6 @@ def discover_probes(out: Path) -> list[dict]:
     return found
 
 
-def summed_trace(traces: np.ndarray, receiver_bead: np.ndarray) -> np.ndarray:
-    """The sum over receivers that touch a bead (the large transducer of Figure 10)."""
-    on = np.asarray(receiver_bead) >= 0
-    if not on.any():
-        on = np.any(traces != 0, axis=1)
-    return np.asarray(traces)[on].sum(axis=0)
-
-
 def probe_velocity(rec: dict, threshold: float = 0.5) -> dict:
     """Time of flight and velocity of one probe, from the summed trace and per receiver.
 
@@ -59,7 +51,7 @@ def probe_velocity(rec: dict, threshold: float = 0.5) -> dict:
     """
     t, src = rec["time"], rec["source"]
     th = float(rec["attrs"]["thickness_mm"])
-    summed = summed_trace(rec["traces"], rec["receiver_bead"])
+    summed = summed_trace(rec["traces"], rec["receiver_region"])
     tof = dvv.time_of_flight(summed, t, src, threshold)
     on = np.any(rec["traces"] != 0, axis=1)
     stats = dvv.tof_statistics(rec["traces"][on], t, src, threshold)

@@ -182,7 +182,7 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
         total = cfg.loading.final_strain
         func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
     elif name == "probe":
-        func(cfg, out, jobs=jobs, progress=lambda fields: reporter.progress("probe", fields))
+        func(cfg, out, jobs=jobs, progress=reporter.callback("probe", "step", "nt"))
     elif name in ("measure", "report"):
         func(cfg, out, reporter=reporter)
     else:

@@ -80,10 +80,12 @@ class Reporter:
             parts += f" ({100 * fraction:.0f}%, left {format_duration(eta(self.elapsed(stage), fraction))})"
         self.info(f"{stage}: {parts}")
 
-    def callback(self, stage: str, total_key: str | None = None, total: float | None = None):
+    def callback(self, stage: str, total_key: str | None = None,
+                 total: float | str | None = None):
         """A function for :func:`cemgran.freefem.run`'s ``progress`` argument.
 
-        With ``total_key`` and ``total``, the fraction done is ``fields[total_key] / total``.
+        With ``total_key`` and ``total``, the fraction done is ``fields[total_key] / total``;
+        ``total`` may name another field (e.g. ``"nt"``, the number of time steps).
         """
         self.start(stage)
 
@@ -91,8 +93,9 @@ class Reporter:
             fraction = None
             if total_key and total:
                 try:
-                    fraction = abs(float(fields[total_key])) / total
-                except (KeyError, ValueError):
+                    denom = float(fields[total]) if isinstance(total, str) else total
+                    fraction = abs(float(fields[total_key])) / denom
+                except (KeyError, ValueError, ZeroDivisionError):
                     fraction = None
             self.progress(stage, fields, fraction)
 
