@@ -1,0 +1,375 @@
+"""probe.h5 → obspy: one Trace per receiver, per-bead gathers, the summed trace, export.
+
+Time convention
+---------------
+obspy keeps seconds. A cemgran Trace keeps **real seconds**: ``sampling_rate`` in Hz is
+``1e6 / dt_us`` (25 MHz → 2.5e7 Hz) and ``starttime`` is ``UTCDateTime(0)`` (the epoch,
+standing for the excitation, lapse time 0) plus ``time_us[0]·1e-6`` s. ``UTCDateTime``
+rounds to 1 ns, so the exact first-sample time is also kept in ``stats.cemgran.t0_us``
+(:func:`trace_time_us` uses it). ``stats.cemgran`` carries the receiver position (mm),
+its bead, the state, strain, frequency (MHz), direction and sample thickness (mm).
+The data unit is MPa (σ_nn, tension > 0).
+
+Export
+------
+* :func:`write_asdf_like` / :func:`read_asdf_like`: HDF5 in the spirit of ASDF
+  (``/Waveforms/<NET.STA>/<trace id>`` datasets with ``starttime`` in ns and
+  ``sampling_rate`` in Hz as float64 attributes) — lossless for MHz rates.
+* :func:`write_mseed_rescaled` / :func:`read_mseed_rescaled`: MiniSEED with time
+  rescaled by ``time_scale`` (default 1e-6: one file second is one real microsecond, so
+  25 MHz is written as 25 Hz and a record starting 2 µs after the origin starts 2 s after
+  the epoch), float64 samples, and a JSON sidecar ``<file>.json`` recording the scale and
+  the exact rates. MiniSEED stores the rate as a float32 or a pair of 16-bit integers;
+  MHz rates written unscaled come back wrong (and SAC rounds the interval to 1 µs).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from obspy import Stream, Trace, UTCDateTime
+from obspy.core.util import AttribDict
+
+from .store import atomic_h5, atomic_write_text, provenance
+
+__all__ = [
+    "ProbeData", "bead_gathers", "bead_stream", "probe_to_stream", "read_asdf_like",
+    "read_mseed_rescaled", "read_probe", "source_trace", "stream_to_array", "summed_trace",
+    "trace_time_us", "write_asdf_like", "write_mseed_rescaled",
+]
+
+NETWORK = "CG"
+EPOCH = UTCDateTime(0)
+
+
+@dataclass
+class ProbeData:
+    """The content of a ``probe.h5``.
+
+    Attributes
+    ----------
+    traces : (n_receivers, nt) array, MPa
+    time_us : (nt,) array, µs (lapse time from the excitation)
+    receiver_position : (n_receivers,) array, mm along the wall
+    receiver_bead : (n_receivers,) int array, bead index or -1 (no bead at the wall)
+    source : (nt,) array, MPa
+    attrs : dict
+        ``frequency_MHz``, ``direction``, ``state``, ``strain``, ``thickness_mm`` and the
+        provenance attributes.
+    path : str
+    """
+
+    traces: np.ndarray
+    time_us: np.ndarray
+    receiver_position: np.ndarray
+    receiver_bead: np.ndarray
+    source: np.ndarray
+    attrs: dict = field(default_factory=dict)
+    path: str = ""
+
+    @property
+    def dt_us(self) -> float:
+        """Sample interval, µs."""
+        return float((self.time_us[-1] - self.time_us[0]) / (len(self.time_us) - 1))
+
+
+def _attr(v: Any) -> Any:
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def read_probe(path: str | Path) -> ProbeData:
+    """Read a ``probe.h5`` (layout of the probing stage), checking shapes and the time axis."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: run `cemgran probe` first")
+    with h5py.File(path, "r") as h:
+        missing = [k for k in ("traces", "time", "receiver_position", "receiver_bead", "source")
+                   if k not in h]
+        if missing:
+            raise ValueError(f"{path}: missing dataset(s) {missing}")
+        p = ProbeData(traces=np.asarray(h["traces"][()], float),
+                      time_us=np.asarray(h["time"][()], float),
+                      receiver_position=np.asarray(h["receiver_position"][()], float),
+                      receiver_bead=np.asarray(h["receiver_bead"][()]).astype(np.int64),
+                      source=np.asarray(h["source"][()], float),
+                      attrs={k: _attr(v) for k, v in h.attrs.items()}, path=str(path))
+    nr, nt = p.traces.shape if p.traces.ndim == 2 else (None, None)
+    if nr is None or p.time_us.shape != (nt,) or p.source.shape != (nt,):
+        raise ValueError(f"{path}: traces {p.traces.shape}, time {p.time_us.shape}, source "
+                         f"{p.source.shape}: expected (n, nt), (nt,), (nt,)")
+    if p.receiver_position.shape != (nr,) or p.receiver_bead.shape != (nr,):
+        raise ValueError(f"{path}: {nr} traces but receiver_position "
+                         f"{p.receiver_position.shape}, receiver_bead {p.receiver_bead.shape}")
+    d = np.diff(p.time_us)
+    if nt < 2 or np.any(d <= 0) or np.ptp(d) > 1e-6 * d.mean():
+        raise ValueError(f"{path}: time axis is not uniform and increasing")
+    if not np.all(np.isfinite(p.traces)):
+        raise ValueError(f"{path}: traces contain NaN/inf")
+    return p
+
+
+def _as_probe(probe: ProbeData | str | Path) -> ProbeData:
+    return probe if isinstance(probe, ProbeData) else read_probe(probe)
+
+
+def _channel(direction: str) -> str:
+    d = str(direction).upper()[:1] or "Y"
+    return f"S{d}{d}"                                   # σ_yy → "SYY"
+
+
+def _stats(p: ProbeData, station: str, extra: dict) -> dict:
+    a = p.attrs
+    t0 = float(p.time_us[0])
+    cg = AttribDict({"t0_us": t0, "dt_us": p.dt_us, "unit": "MPa",
+                     "state": str(a.get("state", "")), "strain": float(a.get("strain", np.nan)),
+                     "frequency_MHz": float(a.get("frequency_MHz", np.nan)),
+                     "direction": str(a.get("direction", "")),
+                     "thickness_mm": float(a.get("thickness_mm", np.nan)),
+                     "probe": p.path, **extra})
+    return {"network": NETWORK, "station": station, "location": "",
+            "channel": _channel(a.get("direction", "y")),
+            "sampling_rate": 1e6 / p.dt_us,
+            "starttime": EPOCH + t0 * 1e-6, "cemgran": cg}
+
+
+def probe_to_stream(probe: ProbeData | str | Path) -> Stream:
+    """One obspy Trace per receiver (station ``R0000``…), seconds and Hz (module docstring)."""
+    p = _as_probe(probe)
+    traces = []
+    for i in range(p.traces.shape[0]):
+        tr = Trace(data=p.traces[i].copy(), header=_stats(
+            p, f"R{i:04d}", {"receiver": i, "receiver_position_mm": float(p.receiver_position[i]),
+                             "receiver_bead": int(p.receiver_bead[i])}))
+        tr.stats.processing = [f"cemgran.traces.probe_to_stream: receiver {i} of {p.path}"]
+        traces.append(tr)
+    return Stream(traces)
+
+
+def source_trace(probe: ProbeData | str | Path) -> Trace:
+    """The emitted pulse as a Trace (station ``SRC``)."""
+    p = _as_probe(probe)
+    tr = Trace(data=p.source.copy(), header=_stats(p, "SRC", {"receiver": -1}))
+    tr.stats.processing = [f"cemgran.traces.source_trace: source of {p.path}"]
+    return tr
+
+
+def trace_time_us(trace: Trace) -> np.ndarray:
+    """Lapse times of a Trace's samples, µs (exact ``stats.cemgran.t0_us`` when present)."""
+    cg = trace.stats.get("cemgran", None)
+    if cg is not None and "t0_us" in cg:
+        t0 = float(cg["t0_us"])
+    else:
+        t0 = (trace.stats.starttime.ns - EPOCH.ns) * 1e-3
+    return t0 + np.arange(trace.stats.npts) * (1e6 / trace.stats.sampling_rate)
+
+
+def stream_to_array(stream: Stream) -> tuple[np.ndarray, np.ndarray]:
+    """``(data (n, nt), time_us (nt,))`` of a Stream of aligned traces."""
+    if len(stream) == 0:
+        raise ValueError("empty stream")
+    tr0 = stream[0]
+    for tr in stream:
+        if (tr.stats.npts != tr0.stats.npts
+                or abs(tr.stats.sampling_rate - tr0.stats.sampling_rate)
+                > 1e-9 * tr0.stats.sampling_rate
+                or abs(tr.stats.starttime.ns - tr0.stats.starttime.ns) > 1):
+            raise ValueError(f"trace {tr.id} is not aligned with {tr0.id} (npts, rate or start)")
+    return np.vstack([np.asarray(tr.data, float) for tr in stream]), trace_time_us(tr0)
+
+
+def summed_trace(data: ProbeData | Stream | str | Path, mean: bool = False) -> Trace:
+    """The sum of all receiver traces (Figure 10b: the large transducer), as a Trace.
+
+    Receivers where the wall meets no bead carry zero and do not change the sum.
+    ``mean=True`` divides by the number of receivers.
+    """
+    if isinstance(data, Stream):
+        X, _ = stream_to_array(data)
+        tr = data[0].copy()
+        n = len(data)
+    else:
+        p = _as_probe(data)
+        X, n = p.traces, p.traces.shape[0]
+        tr = Trace(header=_stats(p, "SUM", {"receiver": -1}))
+        tr.stats.processing = [f"cemgran.traces.summed_trace: read {p.path}"]
+    tr.data = X.sum(axis=0) / (n if mean else 1)
+    tr.stats.station = "SUM"
+    cg = tr.stats.get("cemgran", AttribDict())
+    for k in ("receiver", "receiver_position_mm", "receiver_bead"):
+        cg.pop(k, None)
+    cg["n_summed"] = int(n)
+    tr.stats.cemgran = cg
+    tr.stats.processing = list(tr.stats.get("processing", [])) + [
+        f"cemgran.traces.summed_trace: {'mean' if mean else 'sum'} of {n} receivers"]
+    return tr
+
+
+def bead_gathers(probe: ProbeData | str | Path) -> dict[int, dict]:
+    """Receivers grouped by the bead they lie on (Figure 10a; voids between beads left out).
+
+    Returns
+    -------
+    dict
+        bead index → ``{"indices", "position_mm", "traces" (k, nt), "mean" (nt,)}``,
+        beads in order of position along the wall.
+    """
+    p = _as_probe(probe)
+    out = {}
+    beads = [b for b in np.unique(p.receiver_bead) if b >= 0]
+    beads.sort(key=lambda b: float(np.mean(p.receiver_position[p.receiver_bead == b])))
+    for b in beads:
+        idx = np.flatnonzero(p.receiver_bead == b)
+        out[int(b)] = {"indices": idx, "position_mm": p.receiver_position[idx],
+                       "traces": p.traces[idx], "mean": p.traces[idx].mean(axis=0)}
+    return out
+
+
+def bead_stream(probe: ProbeData | str | Path) -> Stream:
+    """One Trace per bead of the reception wall: the mean of its receivers (station ``B0000``)."""
+    p = _as_probe(probe)
+    traces = []
+    for b, g in bead_gathers(p).items():
+        tr = Trace(data=g["mean"].copy(), header=_stats(
+            p, f"B{b:04d}", {"bead": b, "n_receivers": len(g["indices"]),
+                             "receiver_position_mm": float(np.mean(g["position_mm"]))}))
+        tr.stats.processing = [(f"cemgran.traces.bead_stream: mean of {len(g['indices'])} "
+                               f"receivers on bead {b} of {p.path}")]
+        traces.append(tr)
+    return Stream(traces)
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def _cg_json(tr: Trace) -> str:
+    cg = tr.stats.get("cemgran", None)
+    return json.dumps(dict(cg) if cg is not None else {}, default=float)
+
+
+def write_asdf_like(stream: Stream, path: str | Path, provenance_attrs: dict | None = None
+                    ) -> Path:
+    """Write a Stream to HDF5 (ASDF-like; lossless for MHz sampling rates).
+
+    Layout: ``/Waveforms/<NET.STA>/<NET.STA.LOC.CHA>__<k>`` float64 datasets with
+    attributes ``starttime`` (ns since the epoch, int64), ``sampling_rate`` (Hz,
+    float64), ``cemgran`` (JSON of ``stats.cemgran``) and ``processing`` (JSON list).
+    Root attributes: ``file_format``, ``time_unit`` and the provenance.
+    """
+    path = Path(path)
+    attrs = dict(provenance_attrs or provenance())
+    attrs.update({"file_format": "ASDF-like (cemgran)", "time_unit": "s",
+                  "sampling_rate_unit": "Hz", "data_unit": "MPa"})
+    with atomic_h5(path, attrs) as h:
+        wf = h.create_group("Waveforms")
+        for k, tr in enumerate(stream):
+            st = tr.stats
+            g = wf.require_group(f"{st.network}.{st.station}")
+            ds = g.create_dataset(f"{tr.id}__{k:05d}", data=np.asarray(tr.data, np.float64))
+            ds.attrs["starttime"] = np.int64(st.starttime.ns)
+            ds.attrs["sampling_rate"] = np.float64(st.sampling_rate)
+            ds.attrs["cemgran"] = _cg_json(tr)
+            ds.attrs["processing"] = json.dumps(
+                list(st.get("processing", [])) + [f"cemgran.traces.write_asdf_like: {path.name}"])
+    return path
+
+
+def read_asdf_like(path: str | Path) -> Stream:
+    """Read a file of :func:`write_asdf_like` back into a Stream (original order)."""
+    items = []
+    with h5py.File(path, "r") as h:
+        if "Waveforms" not in h:
+            raise ValueError(f"{path}: no /Waveforms group (not an ASDF-like file)")
+        for g in h["Waveforms"].values():
+            for dname, ds in g.items():
+                tid, k = dname.rsplit("__", 1)
+                net, sta, loc, cha = tid.split(".")
+                st = {"network": net, "station": sta, "location": loc, "channel": cha,
+                      "sampling_rate": float(ds.attrs["sampling_rate"]),
+                      "starttime": UTCDateTime(ns=int(ds.attrs["starttime"]))}
+                tr = Trace(data=ds[()], header=st)
+                tr.stats.cemgran = AttribDict(json.loads(_attr(ds.attrs["cemgran"])))
+                tr.stats.processing = json.loads(_attr(ds.attrs["processing"]))
+                items.append((int(k), tr))
+    return Stream([tr for _, tr in sorted(items, key=lambda x: x[0])])
+
+
+def write_mseed_rescaled(stream: Stream, path: str | Path, time_scale: float = 1e-6) -> Path:
+    """Write MiniSEED with time rescaled (module docstring) and a JSON sidecar.
+
+    Parameters
+    ----------
+    stream : Stream
+        Real-time traces (seconds, Hz).
+    path : path-like
+        MiniSEED file; the sidecar is ``<path>.json``.
+    time_scale : float
+        Real seconds per file second (1e-6: a file second is a real microsecond).
+    """
+    path = Path(path)
+    if not time_scale > 0:
+        raise ValueError(f"time_scale = {time_scale!r} is invalid; allowed: > 0")
+    out = Stream()
+    meta = []
+    for tr in stream:
+        t = tr.copy()
+        real_start_ns = tr.stats.starttime.ns
+        t.stats.sampling_rate = tr.stats.sampling_rate * time_scale
+        t.stats.starttime = UTCDateTime(ns=EPOCH.ns + round((real_start_ns - EPOCH.ns)
+                                                             / time_scale))
+        t.data = np.asarray(tr.data, np.float64)
+        for k in ("cemgran", "processing", "mseed", "_format"):
+            t.stats.pop(k, None)
+        out.append(t)
+        meta.append({"id": tr.id, "sampling_rate_Hz": tr.stats.sampling_rate,
+                     "starttime_ns": real_start_ns, "cemgran": json.loads(_cg_json(tr)),
+                     "processing": list(tr.stats.get("processing", []))
+                     + [f"cemgran.traces.write_mseed_rescaled: time_scale {time_scale}"]})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    out.write(str(tmp), format="MSEED", encoding="FLOAT64")
+    tmp.replace(path)
+    atomic_write_text(path.with_name(path.name + ".json"), json.dumps({
+        "time_scale": time_scale,
+        "note": ("file time = real time / time_scale from the epoch (the excitation); "
+                 "file sampling rate = real rate × time_scale"),
+        "traces": meta}, indent=1))
+    return path
+
+
+def read_mseed_rescaled(path: str | Path) -> Stream:
+    """Read a file of :func:`write_mseed_rescaled` back to real time (using its sidecar).
+
+    Raises ValueError when the file's rate disagrees with the sidecar (beyond float32).
+    """
+    from obspy import read
+
+    path = Path(path)
+    side = path.with_name(path.name + ".json")
+    if not side.is_file():
+        raise FileNotFoundError(f"{side} is missing: the time scale of {path} is unknown")
+    meta = json.loads(side.read_text())
+    scale = float(meta["time_scale"])
+    st = read(str(path), format="MSEED")
+    if len(st) != len(meta["traces"]):
+        raise ValueError(f"{path}: {len(st)} traces (records merged or split?) but the "
+                         f"sidecar lists {len(meta['traces'])}")
+    for tr, m in zip(st, meta["traces"]):
+        rate = float(m["sampling_rate_Hz"])
+        if abs(tr.stats.sampling_rate / scale - rate) > 1e-6 * rate:
+            raise ValueError(f"{tr.id}: file rate {tr.stats.sampling_rate} × 1/{scale} "
+                             f"disagrees with the sidecar's {rate} Hz")
+        tr.stats.sampling_rate = rate
+        tr.stats.starttime = UTCDateTime(ns=int(m["starttime_ns"]))
+        tr.stats.cemgran = AttribDict(m["cemgran"])
+        tr.stats.processing = list(m["processing"])
+        tr.data = np.asarray(tr.data, np.float64)
+    return st
