@@ -56,6 +56,7 @@ __all__ = [
     "DvvResult",
     "doublet_series",
     "dt_over_t_to_dvv",
+    "dt_regression",
     "first_peak_times",
     "measure_pair",
     "mwcs",
@@ -838,6 +839,65 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     return m, err, mcoh, toff
 
 
+def dt_regression(t: Any, dt: Any, dt_error: Any, used: Any = None,
+                  intercept: bool = False) -> dict:
+    """Weighted regression of delays on lapse time: ``dt = a t`` (or ``a t + b``).
+
+    Weights ``1/σ²``. The slope error propagates the given errors and is inflated by
+    ``sqrt(χ²/dof)`` when the scatter exceeds them, never deflated: on noise-free data it
+    stays the propagated error (``obspy.signal.regression.linear_regression`` returns the
+    residual-scaled error, zero on an exact line).
+
+    Parameters
+    ----------
+    t, dt, dt_error : arrays (..., K)
+        Lapse times, delays and their one-sigma errors (rows: independent fits).
+    used : bool array (..., K), optional
+        Points entering the fit (default all).
+    intercept : bool
+
+    Returns
+    -------
+    dict
+        ``slope``, ``intercept`` (0 without), ``slope_error``, ``chi2``, ``n_used``
+        (NaN slope and error when fewer than 1, or 2 with intercept, points are used).
+    """
+    dt = np.asarray(dt, float)
+    T = np.broadcast_to(np.asarray(t, float), dt.shape)
+    sig = np.broadcast_to(np.asarray(dt_error, float), dt.shape)
+    used = np.ones(dt.shape, bool) if used is None else np.broadcast_to(used, dt.shape)
+    if np.any(sig[used] <= 0):
+        raise ValueError("dt_error must be > 0 for every point used")
+    W = np.where(used, 1.0 / np.where(used, sig, 1.0) ** 2, 0.0)
+    dtz = np.where(used, dt, 0.0)
+    n_used = used.sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if not intercept:
+            swt2 = (W * T * T).sum(axis=-1)
+            a_ = (W * T * dtz).sum(axis=-1) / swt2
+            b_ = np.zeros_like(a_)
+            chi2 = (W * (dtz - a_[..., None] * T) ** 2).sum(axis=-1)
+            dof = n_used - 1
+            ea = 1.0 / np.sqrt(swt2)
+        else:
+            s0 = W.sum(axis=-1)
+            s1 = (W * T).sum(axis=-1)
+            s2 = (W * T * T).sum(axis=-1)
+            sy = (W * dtz).sum(axis=-1)
+            sty = (W * T * dtz).sum(axis=-1)
+            det = s0 * s2 - s1 * s1
+            a_ = (s0 * sty - s1 * sy) / det
+            b_ = (s2 * sy - s1 * sty) / det
+            chi2 = (W * (dtz - a_[..., None] * T - b_[..., None]) ** 2).sum(axis=-1)
+            dof = n_used - 2
+            ea = np.sqrt(s0 / det)
+        infl = np.where(dof > 0, np.sqrt(np.maximum(chi2 / np.maximum(dof, 1), 1.0)), 1.0)
+        ea = ea * infl
+    bad = n_used < (2 if intercept else 1)
+    return {"slope": np.where(bad, np.nan, a_), "intercept": np.where(bad, np.nan, b_),
+            "slope_error": np.where(bad, np.nan, ea), "chi2": chi2, "n_used": n_used}
+
+
 def _overlap_inflation(nw: int, starts: np.ndarray, taper: float) -> float:
     """Variance inflation of a regression over overlapping windows.
 
@@ -978,34 +1038,12 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     if np.any(T[used] <= 0) and not intercept:
         raise ValueError("window centres at lapse time <= 0 cannot enter a regression "
                          "through the origin; set tmin > t0 or intercept=True")
-    W = np.where(used, 1.0 / sig ** 2, 0.0)
-    n_used = used.sum(axis=1)
+    reg = dt_regression(T, dt, sig, used, intercept)
+    a_, b_, ea, n_used = reg["slope"], reg["intercept"], reg["slope_error"], reg["n_used"]
+    ea = ea * math.sqrt(_overlap_inflation(nw, starts, taper))
     with np.errstate(invalid="ignore", divide="ignore"):
-        if not intercept:
-            swt2 = (W * T * T).sum(axis=1)
-            a_ = (W * T * dt).sum(axis=1) / swt2
-            b_ = np.zeros(ntr)
-            chi2 = (W * (dt - a_[:, None] * T) ** 2).sum(axis=1)
-            dof = n_used - 1
-            ea = 1.0 / np.sqrt(swt2)
-        else:
-            s0 = W.sum(axis=1)
-            s1 = (W * T).sum(axis=1)
-            s2 = (W * T * T).sum(axis=1)
-            sy = (W * dt).sum(axis=1)
-            sty = (W * T * dt).sum(axis=1)
-            det = s0 * s2 - s1 * s1
-            a_ = (s0 * sty - s1 * sy) / det
-            b_ = (s2 * sy - s1 * sty) / det
-            chi2 = (W * (dt - a_[:, None] * T - b_[:, None]) ** 2).sum(axis=1)
-            dof = n_used - 2
-            ea = np.sqrt(s0 / det)
-        infl = np.where(dof > 0, np.sqrt(np.maximum(chi2 / np.maximum(dof, 1), 1.0)), 1.0)
-        ea = ea * infl * math.sqrt(_overlap_inflation(nw, starts, taper))
-        bad = n_used < (2 if intercept else 1)
-        a_ = np.where(bad, np.nan, a_)
-        ea = np.where(bad, np.nan, ea)
-        coh_used = np.where(n_used > 0, (wcoh * used).sum(axis=1) / np.maximum(n_used, 1), np.nan)
+        coh_used = np.where(n_used > 0, (wcoh * used).sum(axis=1) / np.maximum(n_used, 1),
+                            np.nan)
     dvv = dt_over_t_to_dvv(a_)
     err = ea * 4 / (2 + a_) ** 2                     # |d dvv / d a|
     params = {"method": "mwcs", "fs": fs, "window": window, "step": step, "fmin": fmin,
