@@ -249,6 +249,8 @@ class ProbeConfig:
         Time step, µs; 0 chooses 1/(40 f).
     duration_us : float
         Record length, µs; 0 chooses 3 transit times at the bond speed plus the pulse.
+    snapshots_us : tuple of float
+        Times at which the normal-stress field is saved (Figure 9), µs.
     timeout_s : float
         Wall-clock limit of one probe, s.
     """
@@ -260,6 +262,7 @@ class ProbeConfig:
     amplitude_MPa: float = 1.0
     dt_us: float = 0.0
     duration_us: float = 0.0
+    snapshots_us: tuple[float, ...] = (2.0, 2.64)
     timeout_s: float = 3600.0
 
 
@@ -352,6 +355,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.checkpoint_every": 5,
         "probe.n_receivers": 200,
         "probe.frequencies_MHz": (0.75, 1.5),
+        "probe.snapshots_us": (0.6, 0.9),
     },
     # A homogeneous rectangle of bond material: verification against analytic solutions.
     "block": {
@@ -611,6 +615,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(pr.amplitude_MPa > 0, "probe.amplitude_MPa", pr.amplitude_MPa, "> 0 MPa")
     _check(pr.dt_us >= 0, "probe.dt_us", pr.dt_us, ">= 0 µs (0: automatic)")
     _check(pr.duration_us >= 0, "probe.duration_us", pr.duration_us, ">= 0 µs (0: automatic)")
+    for t in pr.snapshots_us:
+        _check(t >= 0, "probe.snapshots_us", list(pr.snapshots_us), "times >= 0 µs")
     fmax = max(pr.frequencies_MHz)
     if pr.dt_us > 0:
         _check(pr.dt_us <= 1 / (8 * fmax), "probe.dt_us", pr.dt_us,

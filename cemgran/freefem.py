@@ -42,7 +42,8 @@ PREF_TEXT = (
 )
 
 # FreeFEM's exit codes as seen on Debian bookworm.
-EXIT_MEANING = {1: "compile error", 2: "plugin load error", 5: "mesher error", 6: "assertion failed",
+EXIT_MEANING = {-11: "crash (segmentation fault)", -6: "abort", 1: "compile error",
+                2: "plugin load error", 5: "mesher error", 6: "assertion failed",
                 8: "runtime error", -9: "killed", 124: "timeout"}
 
 
