@@ -1,0 +1,110 @@
+"""The paper's figures made again from a run directory (used by :mod:`cemgran.report`).
+
+Every maker takes ``(cfg, run_dir, analysis, report_dir)`` and returns the PNG paths it
+wrote (a PDF sits beside each), or an empty list when the run has no data for that
+figure (e.g. Figure 16 without probes along both axes). A missing input file raises
+FileNotFoundError, which the report lists with its reason.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from ..config import RunConfig
+from ..store import require_file
+
+
+def _probes(run_dir: Path, frequency: float | None = None, direction: str | None = None
+            ) -> list[dict]:
+    from ..measure import discover_probes
+
+    return [p for p in discover_probes(run_dir)
+            if (frequency is None or math.isclose(p["frequency_MHz"], frequency))
+            and (direction is None or p["direction"] == direction)]
+
+
+def fig2(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 2: geometric statistics of the packing."""
+    if cfg.packing.kind == "block":
+        return []
+    from ..packing import read_packing
+    from .packing import plot_packing_stats
+
+    pk = read_packing(require_file(run_dir / "packing.h5", "cemgran pack"))
+    return [plot_packing_stats(pk, rdir / "fig02_packing.png")]
+
+
+def fig3_8(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figures 3 and 8: the loading and the wave meshes (a zoom on the lower-left corner)."""
+    from .packing import plot_mesh
+
+    side = min(cfg.cell.width, cfg.cell.height)
+    window = (0.0, side / 2, 0.0, side / 4) if cfg.packing.kind == "disks" else None
+    out = []
+    for fig, name, title in (("fig03", "loading", "loading mesh"), ("fig08", "wave", "wave mesh")):
+        msh = require_file(run_dir / "mesh" / f"{name}.msh", "cemgran mesh")
+        out.append(plot_mesh(msh, rdir / f"{fig}_{name}_mesh.png", window=window, title=title))
+    return out
+
+
+def fig9(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 9: normal-stress snapshots, undamaged vs the most damaged state, per frequency."""
+    import h5py
+
+    rows = []
+    for f in sorted({p["frequency_MHz"] for p in _probes(run_dir, direction=cfg.loading.axis)}):
+        ps = sorted(_probes(run_dir, f, cfg.loading.axis), key=lambda p: p["strain"])
+        with_snaps = []
+        for p in ps:
+            with h5py.File(p["path"], "r") as h:
+                if "snapshots" in h and len(h["snapshots"]):
+                    with_snaps.append(p["path"])
+        if len(with_snaps) >= 2:
+            rows.append([with_snaps[0], with_snaps[-1]])
+        elif with_snaps:
+            rows.append(with_snaps)
+    if not rows:
+        return []
+    from .probing import plot_snapshots
+
+    return [plot_snapshots(rows, rdir / "fig09_snapshots.png")]
+
+
+def fig10(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 10: receiver gather and summed trace, undamaged state, highest frequency."""
+    ps = _probes(run_dir, direction=cfg.loading.axis)
+    if not ps:
+        return []
+    f = max(p["frequency_MHz"] for p in ps)
+    first = min(_probes(run_dir, f, cfg.loading.axis), key=lambda p: p["strain"])
+    from .probing import plot_gather
+
+    return [plot_gather(first["path"], rdir / "fig10_gather.png")]
+
+
+def fig11(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 11: one receiver's trace for several states, highest frequency."""
+    ps = _probes(run_dir, direction=cfg.loading.axis)
+    if not ps:
+        return []
+    f = max(p["frequency_MHz"] for p in ps)
+    chosen = sorted(_probes(run_dir, f, cfg.loading.axis), key=lambda p: p["strain"])
+    if len(chosen) < 2:
+        return []
+    # The paper shows four states: the reference and three along the loading.
+    if len(chosen) > 4:
+        idx = sorted({0, len(chosen) // 3, (2 * len(chosen)) // 3, len(chosen) - 1})
+        chosen = [chosen[i] for i in idx]
+    from .probing import plot_receiver_states
+
+    return [plot_receiver_states([p["path"] for p in chosen], rdir / "fig11_receiver.png")]
+
+
+MAKERS = {
+    "Figure 2 (packing statistics)": fig2,
+    "Figures 3 and 8 (meshes)": fig3_8,
+    "Figure 9 (stress snapshots)": fig9,
+    "Figure 10 (receiver gather)": fig10,
+    "Figure 11 (one receiver, several states)": fig11,
+}
