@@ -746,7 +746,7 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     dtap = np.gradient(tap) * fs                      # taper derivative (1/time unit)
     fsub = f[lo:hi + 1]
     out = []
-    fnum = 0.0
+    fre = []
     g = np.zeros(R.shape[:1] + idx.shape)
     for X in (R, C):
         S = X[:, idx]
@@ -758,8 +758,8 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
         # reassigned frequency (Auger & Flandrin 1995): the taper smears the spectrum, so
         # the phase of bin f carries the delay at f̂ = f - Im(F_w' F_w*)/(2π|F_w|²), not
         # at f; fitting against f biases |δt| low by 1-2 % (a pure shift shows it).
-        # Accumulated power-weighted (numerator here, smoothed below): stable at nulls.
-        fnum = fnum + fsub * (F.real ** 2 + F.imag ** 2) - (Fd * np.conj(F)).imag / (2 * np.pi)
+        # Kept power-weighted (numerator here, smoothed below): stable at nulls.
+        fre.append(fsub * (F.real ** 2 + F.imag ** 2) - (Fd * np.conj(F)).imag / (2 * np.pi))
         g += np.gradient(S, axis=2) ** 2
     Fr, Fc = out
     # lapse time the window's delay refers to: centroid of the tapered derivative energy
@@ -781,12 +781,13 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
         # smoothing the cross spectrum also pulls each bin's phase towards the spectral
         # peak: the power-weighted mean of the reassigned frequency over the kernel is
         # the frequency the smoothed phase belongs to
-        fnum = sm(fnum)
+        fre = [sm(a) for a in fre]
         X = sm(X.real) + 1j * sm(X.imag)
         Pr = sm(Pr)
         Pc = sm(Pc)
+    # mean of the reference's and the current's (each amplitude-scale invariant)
     with np.errstate(invalid="ignore", divide="ignore"):
-        fx = fnum / (Pr + Pc)
+        fx = 0.5 * (fre[0] / Pr + fre[1] / Pc)
     fx = np.where(np.isfinite(fx), fx, fsub)[:, :, sub]
     X, Pr, Pc = X[:, :, sub], Pr[:, :, sub], Pc[:, :, sub]
     with np.errstate(invalid="ignore", divide="ignore"):
