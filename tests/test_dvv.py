@@ -484,7 +484,7 @@ def test_doublet_series_decomposition():
         assert r["dv"] == pytest.approx(dv_true[i], abs=1e-4 * max(i, 1))
         assert r["dv_linear"] == pytest.approx(r["dl"] - r["dt"], abs=2e-3)
     errs = [r["error"] for r in rows]
-    assert errs[0] == 0 and all(b >= a for a, b in zip(errs, errs[1:]))
+    assert errs[0] == 0 and np.all(np.diff(errs) >= 0)
     # stretching gives the same decomposition
     rows_s = dvv.doublet_series(list(states.values()), strains, list(th), t,
                                 method="stretching", tmin=2, tmax=40, max_stretch=0.05,
