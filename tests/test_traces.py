@@ -1,0 +1,179 @@
+"""probe.h5 → obspy conversion, gathers, summed trace and lossless export."""
+
+from __future__ import annotations
+
+import warnings
+
+import h5py
+import numpy as np
+import pytest
+from obspy import Stream, Trace, UTCDateTime, read
+
+from cemgran import dvv, traces
+from cemgran.store import atomic_h5, provenance
+
+
+def write_probe_fixture(path, traces_mpa, time_us, position_mm, bead, source, **attrs):
+    """A probe.h5 in the probing stage's layout, from synthetic arrays."""
+    base = {"frequency_MHz": 1.5, "direction": "y", "state": "initial", "strain": 0.0,
+            "thickness_mm": 10.0}
+    base.update(attrs)
+    with atomic_h5(path, provenance(note="test fixture")) as h:
+        h["traces"] = np.asarray(traces_mpa, float)
+        h["time"] = np.asarray(time_us, float)
+        h["receiver_position"] = np.asarray(position_mm, float)
+        h["receiver_bead"] = np.asarray(bead, np.int64)
+        h["source"] = np.asarray(source, float)
+        for k, v in base.items():
+            h.attrs[k] = v
+    return path
+
+
+DT = 0.03                                    # µs: 33.33 MHz, not a float32-exact rate
+NT = 600
+
+
+def _coda(t, eps, seed):
+    rng = np.random.default_rng(seed)
+    f = rng.normal(1.5, 0.3, 120)
+    ph = rng.uniform(0, 2 * np.pi, 120)
+    ts = t * (1 + eps)
+    return (np.exp(-ts / 8) * (1 - np.exp(-(ts / 1.5) ** 2))
+            * np.cos(2 * np.pi * f[:, None] * ts + ph[:, None]).sum(0))
+
+
+@pytest.fixture
+def probe(tmp_path):
+    t = DT * np.arange(1, NT + 1)             # first sample one step after the excitation
+    bead = np.array([3, 3, 3, -1, 0, 0, -1, 7, 7, 7])
+    pos = np.linspace(0.5, 29.5, 10)
+    X = np.array([_coda(t, 0.0, i) if b >= 0 else 0 * t for i, b in enumerate(bead)])
+    src = np.sin(2 * np.pi * 1.5 * t) * (t < 1 / 1.5)
+    return write_probe_fixture(tmp_path / "probe.h5", X, t, pos, bead, src, strain=0.0051,
+                               state="e0.0051")
+
+
+def test_probe_to_stream_one_trace_per_receiver_in_real_seconds(probe):
+    st = traces.probe_to_stream(probe)
+    p = traces.read_probe(probe)
+    assert len(st) == 10
+    tr = st[4]
+    assert tr.stats.sampling_rate == pytest.approx(1e6 / DT, rel=1e-12)
+    assert tr.stats.delta == pytest.approx(DT * 1e-6, rel=1e-12)
+    assert tr.stats.starttime == UTCDateTime(0) + DT * 1e-6
+    np.testing.assert_allclose(traces.trace_time_us(tr), p.time_us, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(tr.data, p.traces[4])
+    cg = tr.stats.cemgran
+    assert cg.receiver_bead == 0 and cg.receiver_position_mm == pytest.approx(p.receiver_position[4])
+    assert cg.state == "e0.0051" and cg.strain == 0.0051 and cg.frequency_MHz == 1.5
+    assert tr.id == "CG.R0004..SYY"
+    assert "probe_to_stream" in tr.stats.processing[0]
+    X, t = traces.stream_to_array(st)
+    np.testing.assert_array_equal(X, p.traces)
+    src = traces.source_trace(probe)
+    np.testing.assert_array_equal(src.data, p.source)
+
+
+def test_summed_trace_and_bead_gathers(probe):
+    p = traces.read_probe(probe)
+    s = traces.summed_trace(probe)
+    np.testing.assert_allclose(s.data, p.traces.sum(axis=0), rtol=1e-12)
+    s2 = traces.summed_trace(traces.probe_to_stream(probe), mean=True)
+    np.testing.assert_allclose(s2.data, p.traces.mean(axis=0), rtol=1e-12)
+    assert s2.stats.processing[-1].startswith("cemgran.traces.summed_trace: mean of 10")
+    assert s2.stats.cemgran.n_summed == 10 and "receiver_bead" not in s2.stats.cemgran
+    g = traces.bead_gathers(probe)
+    assert list(g) == [3, 0, 7]                          # ordered along the wall
+    np.testing.assert_array_equal(g[0]["indices"], [4, 5])
+    np.testing.assert_allclose(g[7]["mean"], p.traces[7:10].mean(axis=0))
+    bs = traces.bead_stream(probe)
+    assert [tr.stats.station for tr in bs] == ["B0003", "B0000", "B0007"]
+    assert bs[1].stats.cemgran.n_receivers == 2
+
+
+def test_asdf_like_round_trip_is_exact(probe, tmp_path):
+    st = traces.probe_to_stream(probe)
+    path = traces.write_asdf_like(st, tmp_path / "w.h5")
+    back = traces.read_asdf_like(path)
+    assert [tr.id for tr in back] == [tr.id for tr in st]
+    for a, b in zip(st, back):
+        np.testing.assert_array_equal(a.data, b.data)
+        assert b.stats.sampling_rate == a.stats.sampling_rate
+        assert b.stats.starttime.ns == a.stats.starttime.ns
+        assert dict(b.stats.cemgran) == pytest.approx(dict(a.stats.cemgran))
+        assert b.stats.processing[:-1] == a.stats.processing
+    with h5py.File(path) as h:
+        assert h.attrs["file_format"].startswith("ASDF-like") and "git_revision" in h.attrs
+
+
+def test_rescaled_miniseed_round_trip_is_exact(probe, tmp_path):
+    st = traces.probe_to_stream(probe)
+    path = traces.write_mseed_rescaled(st, tmp_path / "w.mseed")
+    raw = read(str(path))
+    assert raw[0].stats.sampling_rate == pytest.approx(1 / DT, rel=1e-6)   # "Hz" = per µs
+    assert len(raw) == len(st)
+    back = traces.read_mseed_rescaled(path)
+    for a, b in zip(st, back):
+        np.testing.assert_array_equal(a.data, b.data)
+        assert b.stats.sampling_rate == a.stats.sampling_rate
+        assert b.stats.starttime.ns == a.stats.starttime.ns
+        np.testing.assert_allclose(traces.trace_time_us(b), traces.trace_time_us(a), atol=1e-12)
+    assert back[0].stats.cemgran.receiver_bead == 3
+    # why: MiniSEED written unscaled at 33.3 MHz loses the start (µs resolution), splits
+    # the record and rounds the rate to float32; SAC rounds the interval to 0 µs
+    tr = st[0].copy()
+    del tr.stats.cemgran
+    tr.write(str(tmp_path / "raw.mseed"), format="MSEED", encoding="FLOAT64")
+    plain = read(str(tmp_path / "raw.mseed"))
+    assert (len(plain) > 1 or plain[0].stats.starttime.ns != tr.stats.starttime.ns
+            or plain[0].stats.sampling_rate != tr.stats.sampling_rate)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr.write(str(tmp_path / "raw.sac"), format="SAC")
+        sac = read(str(tmp_path / "raw.sac"))
+    assert abs(sac[0].stats.delta - tr.stats.delta) > 1e-3 * tr.stats.delta
+
+
+def test_read_probe_rejects_bad_files(tmp_path):
+    t = DT * np.arange(NT)
+    t_bad = t.copy()
+    t_bad[10] += 0.01
+    p = write_probe_fixture(tmp_path / "bad.h5", np.zeros((2, NT)), t_bad, [0, 1], [0, 1], t)
+    with pytest.raises(ValueError, match="uniform"):
+        traces.read_probe(p)
+    p = write_probe_fixture(tmp_path / "bad2.h5", np.zeros((2, NT)), t, [0, 1, 2], [0, 1, 1], t)
+    with pytest.raises(ValueError, match="receiver_position"):
+        traces.read_probe(p)
+    with pytest.raises(FileNotFoundError, match="cemgran probe"):
+        traces.read_probe(tmp_path / "none.h5")
+
+
+def test_measure_pair_on_probe_streams(tmp_path):
+    """End to end: two probe files → obspy traces → dv/v in µs/MHz units."""
+    t = DT * np.arange(1, 1500)
+    eps = 3e-3
+    files = []
+    for k, e in enumerate((0.0, eps)):
+        X = np.array([_coda(t, e, 1)])
+        files.append(write_probe_fixture(tmp_path / f"p{k}.h5", X, t, [1.0], [0], 0 * t))
+    a, b = (traces.probe_to_stream(f)[0] for f in files)
+    r = dvv.measure_pair(a, b, "stretching", units="us", tmin=2, tmax=40, max_stretch=0.02,
+                         n_stretch=201)
+    assert r.dvv == pytest.approx(eps, abs=1e-5)
+    m = dvv.measure_pair(a, b, "mwcs", units="us", window=4, step=1, fmin=0.75, fmax=2.25,
+                         tmin=2, tmax=40)
+    assert m.dvv == pytest.approx(eps, abs=5e-5)
+    assert m.params["ref_id"] == "CG.R0000..SYY" and m.params["t0"] == pytest.approx(DT)
+    assert "probe_to_stream" in m.params["cur_processing"][0]
+    # a trace shifted by one sample is rejected (not aligned)
+    c = b.copy()
+    c.stats.cemgran.t0_us += DT
+    with pytest.raises(ValueError, match="start times"):
+        dvv.measure_pair(a, c, "stretching", units="us")
+
+
+def test_stream_to_array_rejects_misaligned():
+    a = Trace(np.zeros(10), header={"sampling_rate": 1e6})
+    b = Trace(np.zeros(11), header={"sampling_rate": 1e6})
+    with pytest.raises(ValueError, match="aligned"):
+        traces.stream_to_array(Stream([a, b]))
