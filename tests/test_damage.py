@@ -20,8 +20,8 @@ def test_d_macro_equation_1():
     assert damage.d_macro(v0, v0, 0.01) == pytest.approx(1 - 1 / 0.99)
     arr = damage.d_macro(np.array([v0, v]), v0, np.array([0.0, eps]))
     np.testing.assert_allclose(arr, [0.0, 0.3], atol=1e-14)
-    for bad in [dict(v=-1.0, v0=v0, strain=0.0), dict(v=v, v0=0.0, strain=0.0),
-                dict(v=v, v0=v0, strain=1.0), dict(v=np.nan, v0=v0, strain=0.0)]:
+    for bad in [{"v": -1.0, "v0": v0, "strain": 0.0}, {"v": v, "v0": 0.0, "strain": 0.0},
+                {"v": v, "v0": v0, "strain": 1.0}, {"v": np.nan, "v0": v0, "strain": 0.0}]:
         with pytest.raises(ValueError):
             damage.d_macro(**bad)
 

@@ -70,6 +70,7 @@ def test_probe_to_stream_one_trace_per_receiver_in_real_seconds(probe):
     assert "probe_to_stream" in tr.stats.processing[0]
     X, t = traces.stream_to_array(st)
     np.testing.assert_array_equal(X, p.traces)
+    np.testing.assert_allclose(t, p.time_us, atol=1e-12)
     src = traces.source_trace(probe)
     np.testing.assert_array_equal(src.data, p.source)
 
