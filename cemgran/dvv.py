@@ -748,12 +748,15 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     out = []
     fre = []
     g = np.zeros(R.shape[:1] + idx.shape)
-    for X in (R, C):
+    buf = np.zeros(R.shape[:1] + idx.shape[:1] + (nfft,))   # zero-padded once (faster
+    for X in (R, C):                                          # than rfft(n=nfft) padding)
         S = X[:, idx]
         S = S - S.mean(axis=2, keepdims=True)
         S = S - ((S * xc).sum(axis=2, keepdims=True) / (xc * xc).sum()) * xc
-        F = sfft.rfft(S * tap, nfft, axis=2)[:, :, lo:hi + 1]
-        Fd = sfft.rfft(S * dtap, nfft, axis=2)[:, :, lo:hi + 1]
+        np.multiply(S, tap, out=buf[:, :, :nw])
+        F = sfft.rfft(buf, axis=2)[:, :, lo:hi + 1]
+        np.multiply(S, dtap, out=buf[:, :, :nw])
+        Fd = sfft.rfft(buf, axis=2)[:, :, lo:hi + 1]
         out.append(F)
         # reassigned frequency (Auger & Flandrin 1995): the taper smears the spectrum, so
         # the phase of bin f carries the delay at f̂ = f - Im(F_w' F_w*)/(2π|F_w|²), not
@@ -804,21 +807,23 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     # J(τ) = Re Σ w e^{i(φ - 2π f τ)} over the band bins (an FFT over the bin index); it
     # has no free phase, so it is the fit through the origin, and no unwrapping is
     # involved (unwrapping from DC, or even across a noisy band edge, slips cycles)
-    nb = band.size
-    dfb = fs / nfft
-    Mfft = sfft.next_fast_len(max(4 * nb, math.ceil(8 * fmax / dfb)))
-    Jf = sfft.fft(w * np.exp(1j * phi), Mfft, axis=2)
-    tau = np.fft.fftfreq(Mfft, d=dfb)                 # lags (time unit), ± 1/(2 dfb)
-    J = (Jf * np.exp(-2j * np.pi * f[band[0]] * tau)).real
-    J = np.where(np.abs(tau) <= search, J, -np.inf)
+    # J on the lags |τ| <= search only, a small complex matrix product
+    dtau = 1.0 / (8.0 * fmax)
+    tau = np.arange(-math.floor(search / dtau), math.floor(search / dtau) + 1) * dtau
+    E = np.exp(-2j * np.pi * np.outer(f[band], tau))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        y = np.where(np.abs(X) > 0, w * X / np.abs(X), 0.0).reshape(-1, band.size)
+    J = (y @ E).real.reshape(w.shape[:2] + (tau.size,))
     m = tau[np.argmax(J, axis=2)]
     # refinement: weighted fit through the origin of the phase residual wrapped about
     # the current model, against the reassigned frequencies (weights w = 1/σ² scale)
+    def wrapped(m: np.ndarray) -> np.ndarray:
+        return np.mod(phi - omega * m[..., None] + np.pi, 2 * np.pi) - np.pi
+
     for _ in range(3):
-        res = np.angle(np.exp(1j * (phi - omega * m[..., None])))
-        dm, _, _ = _wls_origin(omega, res, w)
+        dm, _, _ = _wls_origin(omega, wrapped(m), w)
         m = m + dm
-    res = np.angle(np.exp(1j * (phi - omega * m[..., None])))
+    res = wrapped(m)
     _, ssr, swx2 = _wls_origin(omega, res, w)
     # errors: neighbouring bins are correlated (zero padding, taper, smoothing), so the
     # degrees of freedom are the independent bins in the band
@@ -920,7 +925,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
                tmin: float | None = None, tmax: float | None = None, t0: float = 0.0,
                taper: float = 0.85, pad: int = 4, max_dt: float | None = None,
                intercept: bool = False, time_reference: str = "energy",
-               chunk: int = 32) -> dict:
+               chunk: int = 8) -> dict:
     """Moving-window cross-spectrum (doublet) on many trace pairs at once.
 
     Per window (length ``window``, advanced by ``step``; centres from the actual sample
