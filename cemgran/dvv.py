@@ -813,7 +813,9 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     E = np.exp(-2j * np.pi * np.outer(f[band], tau))
     with np.errstate(invalid="ignore", divide="ignore"):
         y = np.where(np.abs(X) > 0, w * X / np.abs(X), 0.0).reshape(-1, band.size)
-    J = (y @ E).real.reshape(w.shape[:2] + (tau.size,))
+    # einsum, not matmul: a threaded BLAS on these small products is slower, much
+    # slower on a loaded machine
+    J = np.einsum("ij,jk->ik", y, E, optimize=False).real.reshape(w.shape[:2] + (tau.size,))
     m = tau[np.argmax(J, axis=2)]
     # refinement: weighted fit through the origin of the phase residual wrapped about
     # the current model, against the reassigned frequencies (weights w = 1/σ² scale)
