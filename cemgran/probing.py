@@ -679,12 +679,20 @@ def _probe_worker(args) -> str:
     return str(probe_stage(cfg, out_dir, state, f, d, progress=_worker_progress))
 
 
+_LAST_DECILE: dict[tuple, int] = {}
+
+
 def _worker_progress(fields: dict) -> None:
-    # Workers cannot call the parent's callback: print lines the parent's terminal shows.
-    if "step" in fields:
-        print(f"PROGRESS probe state={fields.get('state')} f={fields.get('frequency')} "
-              f"dir={fields.get('direction')} step={fields['step']} nt={fields.get('nt')}",
-              flush=True)
+    # Workers cannot call the parent's callback: they print a line per tenth of their run
+    # on the terminal they share with the parent.
+    if "step" not in fields:
+        return
+    key = (fields.get("state"), fields.get("frequency"), fields.get("direction"))
+    decile = 10 * int(fields["step"]) // max(1, int(fields.get("nt", 1)))
+    if decile > _LAST_DECILE.get(key, -1):
+        _LAST_DECILE[key] = decile
+        print(f"probe {key[0]} {key[1]} MHz {key[2]}: step {fields['step']}/{fields.get('nt')} "
+              f"t={fields.get('t')} µs", flush=True)
 
 
 def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
