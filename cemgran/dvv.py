@@ -726,7 +726,9 @@ def _hann_kernel(h: int) -> np.ndarray:
 
 def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs: float,
                   fmin: float, fmax: float, smoothing: int, taper: float, pad: int,
-                  search: float) -> tuple[np.ndarray, ...]:
+                  search: float, times: np.ndarray, track: bool = True,
+                  min_coherence: float = 0.5, intercept: bool = False
+                  ) -> tuple[np.ndarray, ...]:
     """δt, its error, the mean coherence and the lapse-time offset (samples) of every
     window of every trace."""
     nfft = sfft.next_fast_len(pad * nw)
@@ -816,7 +818,11 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     # einsum, not matmul: a threaded BLAS on these small products is slower, much
     # slower on a loaded machine
     J = np.einsum("ij,jk->ik", y, E, optimize=False).real.reshape(w.shape[:2] + (tau.size,))
-    m = tau[np.argmax(J, axis=2)]
+    if track:
+        m = _track_cycles(J, tau, times, mcoh, min_coherence,
+                          0.5 / (0.5 * (fmin + fmax)), intercept)
+    else:
+        m = tau[np.argmax(J, axis=2)]
     # refinement: weighted fit through the origin of the phase residual wrapped about
     # the current model, against the reassigned frequencies (weights w = 1/σ² scale)
     def wrapped(m: np.ndarray) -> np.ndarray:
@@ -922,12 +928,55 @@ def _overlap_inflation(nw: int, starts: np.ndarray, taper: float) -> float:
     return 1.0 + 2.0 * float(np.interp(lags, np.arange(nw), ac).sum())
 
 
+def _track_cycles(J: np.ndarray, tau: np.ndarray, times: np.ndarray,
+                  mcoh: np.ndarray, min_coherence: float, half: float,
+                  intercept: bool) -> np.ndarray:
+    """Coarse delays picked in lapse order, each within ±half a period of the prediction
+    of the running weighted fit (``a t`` or ``a t + b``) of the coherent windows so far.
+
+    The global maximum of J jumps a cycle once δt nears half a period (and the phase fit
+    then looks good: a small error on a wrong delay); the delay varies slowly with lapse
+    time, so following it from the early windows, where it is small, avoids that.
+    """
+    n, K, _ = J.shape
+    tc = np.asarray(times, float)                     # lapse times of the window centres
+    m = np.empty((n, K))
+    s0 = np.zeros(n)
+    s1 = np.zeros(n)
+    s2 = np.zeros(n)
+    sy = np.zeros(n)
+    sty = np.zeros(n)
+    c = np.minimum(mcoh, 0.99) ** 2
+    wk_all = np.where(mcoh >= min_coherence, c / (1 - c), 0.0)
+    for k in range(K):
+        t = tc[k]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if intercept:
+                det = s0 * s2 - s1 * s1
+                a = (s0 * sty - s1 * sy) / det
+                b = (s2 * sy - s1 * sty) / det
+                pred = np.where(det > 1e-12 * np.maximum(s0 * s2, 1e-300), a * t + b,
+                                np.where(s0 > 0, sy / s0, 0.0))
+            else:
+                pred = np.where(s2 > 0, sty / s2 * t, 0.0)
+        Jk = np.where(np.abs(tau[None, :] - pred[:, None]) <= half, J[:, k, :], -np.inf)
+        mk = tau[np.argmax(Jk, axis=1)]
+        m[:, k] = mk
+        wk = wk_all[:, k]
+        s0 += wk
+        s1 += wk * t
+        s2 += wk * t * t
+        sy += wk * mk
+        sty += wk * t * mk
+    return m
+
+
 def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float,
                fmax: float, smoothing: int = 5, min_coherence: float = 0.5,
                tmin: float | None = None, tmax: float | None = None, t0: float = 0.0,
                taper: float = 0.85, pad: int = 4, max_dt: float | None = None,
-               intercept: bool = False, time_reference: str = "energy",
-               chunk: int = 8) -> dict:
+               intercept: bool = False, time_reference: str = "energy", track: bool = True,
+               chunk: int = 16) -> dict:
     """Moving-window cross-spectrum (doublet) on many trace pairs at once.
 
     Per window (length ``window``, advanced by ``step``; centres from the actual sample
@@ -973,6 +1022,10 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
         that bound are left out of the regression.
     intercept : bool
         Fit ``δt = a t + b`` instead of ``a t``.
+    track : bool
+        Pick each window's delay within ±half a period (of the band centre) of the
+        prediction of the running fit of the earlier coherent windows, in lapse order
+        (cycle-skip protection for large δt; off: global maximum within ``max_dt``).
     time_reference : {"energy", "centre"}
         Lapse time assigned to a window's δt: the centroid of its tapered derivative
         energy (default; unbiased when the coda decays inside the window) or the
@@ -1030,7 +1083,8 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     for a in range(0, ntr, chunk):
         b = min(ntr, a + chunk)
         dt[a:b], dterr[a:b], wcoh[a:b], toff[a:b] = _mwcs_windows(
-            R[a:b], C[a:b], starts, nw, fs, fmin, fmax, smoothing, taper, pad, search)
+            R[a:b], C[a:b], starts, nw, fs, fmin, fmax, smoothing, taper, pad, search,
+            times, track, min_coherence, intercept)
     if time_reference == "energy":
         T = t0 + (starts[None, :] + toff) / fs
     elif time_reference == "centre":
@@ -1058,7 +1112,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
               "fmax": fmax, "smoothing": smoothing, "min_coherence": float(min_coherence),
               "tmin": tmin, "tmax": tmax, "t0": t0, "taper": float(taper), "pad": pad,
               "max_dt": None if max_dt is None else float(max_dt), "intercept": bool(intercept),
-              "search": search, "time_reference": time_reference, "window_samples": nw,
+              "search": search, "track": bool(track), "time_reference": time_reference, "window_samples": nw,
               "model": "dt = t_cur - t_ref = a t (+ b); dvv = -2a/(2+a)"}
     return {"dvv": dvv, "error": err, "dt_over_t": a_, "dt_over_t_error": ea, "intercept": b_,
             "coherence": coh_used, "n_used": n_used, "times": times, "lapse": T, "dt": dt,

@@ -204,6 +204,21 @@ def test_no_cycle_slips_at_one_percent(eps):
     assert s["dvv"][0] == pytest.approx(eps, abs=2e-5)
 
 
+@pytest.mark.parametrize("eps", [3e-2, -3e-2])
+def test_mwcs_tracks_cycles_for_large_changes(eps):
+    """δt up to 1.2 µs (two periods at fmax): the global maximum jumps cycles, tracking
+    the running fit from the early windows does not."""
+    f, ph = modes(1, 200, seed=10)
+    ref, cur = coda(T50, f, ph), coda(T50, f, ph, eps)
+    kw = {"tmin": 2, "tmax": 40, "max_dt": 2.0, "min_coherence": 0.0}
+    out = dvv.mwcs_batch(ref, cur, FS, 4, 1, 0.75, 2.25, **kw)
+    truth = -eps * out["lapse"][0] / (1 + eps / 2)
+    assert np.max(np.abs(out["dt"][0] - truth)) < 0.1 / FC
+    assert out["dvv"][0] == pytest.approx(eps, abs=2e-4)
+    loose = dvv.mwcs_batch(ref, cur, FS, 4, 1, 0.75, 2.25, track=False, **kw)
+    assert np.max(np.abs(loose["dt"][0] - truth)) > 0.5 / FC
+
+
 # ----------------------------------------------------------------------------- signs
 
 

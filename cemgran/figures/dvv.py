@@ -1,0 +1,206 @@
+"""Figures of the measurement stage (paper Figures 12, 13, 14a/b, 16) and dv/v diagnostics.
+
+Every function takes plain arrays (or the dicts of :func:`cemgran.dvv.doublet_series`),
+writes one PNG (Agg backend, no global pyplot state) and returns its path. Strains are
+fractions on input and plotted in %; velocities in m/s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+__all__ = ["fig12_velocity", "fig13_d_macro", "fig14_doublet", "fig16_anisotropy",
+           "mwcs_diagnostic", "stretching_diagnostic"]
+
+
+def _save(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    return path
+
+
+def _arr(x: Any, name: str, n: int | None = None) -> np.ndarray:
+    a = np.asarray(x, float)
+    if a.ndim != 1 or (n is not None and a.size != n):
+        raise ValueError(f"{name}: expected a 1-D array" + (f" of {n} values" if n else "")
+                         + f", got shape {a.shape}")
+    return a
+
+
+def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
+                   error_mps: Any = None, label: str = "time of flight, summed trace",
+                   frequency_MHz: float | None = None) -> Path:
+    """Figure 12: wave velocity V against the macroscopic strain (with dV/V on the right)."""
+    e = _arr(strain, "strain")
+    v = _arr(velocity_mps, "velocity_mps", e.size)
+    fig = Figure(figsize=(5.5, 3.8))
+    ax = fig.add_subplot()
+    yerr = None if error_mps is None else _arr(error_mps, "error_mps", e.size)
+    ax.errorbar(100 * e, v, yerr=yerr, fmt="o-", color="k", ms=4, capsize=2, label=label)
+    ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
+    ax.set_ylabel("V (m/s)")
+    title = "Velocity during loading"
+    if frequency_MHz is not None:
+        title += f" ({1e3 * frequency_MHz:g} kHz pulse)"
+    ax.set_title(title)
+    ax2 = ax.twinx()
+    lo, hi = ax.get_ylim()
+    ax2.set_ylim(100 * (lo / v[0] - 1), 100 * (hi / v[0] - 1))
+    ax2.set_ylabel("dV/V (%)")
+    ax.legend(loc="lower left", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig13_d_macro(strain: Any, d_macro: Any, path: str | Path, d_ave: Any = None,
+                  error: Any = None) -> Path:
+    """Figure 13: macroscopic damage d_macro (eq. 1) against strain; d_ave beside it."""
+    e = _arr(strain, "strain")
+    d = _arr(d_macro, "d_macro", e.size)
+    fig = Figure(figsize=(5.5, 3.8))
+    ax = fig.add_subplot()
+    yerr = None if error is None else 100 * _arr(error, "error", e.size)
+    ax.errorbar(100 * e, 100 * d, yerr=yerr, fmt="s-", color="tab:red", ms=4, capsize=2,
+                label=r"$d_{macro}$ (wave probing)")
+    ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
+    ax.set_ylabel(r"$d_{macro}$ (%)")
+    if d_ave is not None:
+        da = _arr(d_ave, "d_ave", e.size)
+        ax2 = ax.twinx()
+        ax2.plot(100 * e, 100 * da, "o--", color="tab:blue", ms=3,
+                 label=r"$d_{ave}$ (quasi-static)")
+        ax2.set_ylabel(r"$d_{ave}$ (%)", color="tab:blue")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(da > 0, d / da, np.nan)
+        if np.any(np.isfinite(r)):
+            k = int(np.nanargmax(e * np.isfinite(r)))
+            ax.set_title(rf"$d_{{macro}}/d_{{ave}}$ = {r[k]:.0f} at "
+                         rf"$\varepsilon$ = {100 * e[k]:.2f} %", fontsize=9)
+        ax2.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def fig14_doublet(rows: Sequence[Mapping], path: str | Path,
+                  tof_stats: Mapping[str, Any] | None = None,
+                  tof_summed: Mapping[str, Any] | None = None, x: str = "strain") -> Path:
+    """Figure 14: (a) thickness δl and delay δt changes, (b) velocity changes.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Output of :func:`cemgran.dvv.doublet_series` (accumulated ``dl``, ``dt``, ``dv``,
+        ``error``).
+    tof_stats, tof_summed : dict, optional
+        ``{"strain": [...], "dv": [...]}`` (and optional ``"error"``): velocity changes
+        from the mean time of flight over receivers and from the summed trace.
+    x : {"strain", "step"}
+        Abscissa: macroscopic strain (%) or quasi-static step index.
+    """
+    if x not in ("strain", "step"):
+        raise ValueError(f"x = {x!r} is invalid; allowed: 'strain', 'step'")
+    xs = np.array([100 * r["strain"] if x == "strain" else r["index"] for r in rows], float)
+    dl = np.array([r["dl"] for r in rows])
+    dt = np.array([r["dt"] for r in rows])
+    dv = np.array([r["dv"] for r in rows])
+    err = np.array([r["error"] for r in rows])
+    xl = r"$\varepsilon_{macro}$ (%)" if x == "strain" else "quasi-static step"
+    fig = Figure(figsize=(9.5, 3.8))
+    a, b = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    a.plot(xs, 100 * dl, "o-", color="tab:red", ms=4, label=r"$\delta l$ (thickness)")
+    a.errorbar(xs, 100 * dt, yerr=100 * err, fmt="s-", color="tab:blue", ms=4, capsize=2,
+               label=r"$\delta t$ (doublet)")
+    a.set_xlabel(xl)
+    a.set_ylabel("relative change (%)")
+    a.set_title("(a) thickness and delay changes", fontsize=10)
+    a.legend(fontsize=8)
+    b.errorbar(xs, 100 * dv, yerr=100 * err, fmt="o-", color="k", ms=4, capsize=2,
+               label=r"doublet $\delta v = \delta l - \delta t$")
+    for d, color, lab in ((tof_stats, "tab:red", "time of flight, statistics"),
+                          (tof_summed, "tab:blue", "time of flight, summed trace")):
+        if d is None:
+            continue
+        sx = np.asarray(d["strain"], float)
+        xx = 100 * sx if x == "strain" else np.arange(sx.size)
+        ye = None if d.get("error") is None else 100 * np.asarray(d["error"], float)
+        b.errorbar(xx, 100 * np.asarray(d["dv"], float), yerr=ye, fmt="^--", color=color,
+                   ms=4, capsize=2, label=lab)
+    b.set_xlabel(xl)
+    b.set_ylabel(r"$\delta v$ (%)")
+    b.set_title("(b) velocity changes", fontsize=10)
+    b.legend(fontsize=8)
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.axhline(0, color="0.6", lw=0.6)
+    return _save(fig, path)
+
+
+def fig16_anisotropy(strain: Any, dvx_over_vx: Any, dvy_over_vy: Any, path: str | Path,
+                     strain_y: Any = None) -> Path:
+    """Figure 16: dVx/Vx and dVy/Vy (relative to their initial values) against strain."""
+    e = _arr(strain, "strain")
+    ey = e if strain_y is None else _arr(strain_y, "strain_y")
+    fx = _arr(dvx_over_vx, "dvx_over_vx", e.size)
+    fy = _arr(dvy_over_vy, "dvy_over_vy", ey.size)
+    fig = Figure(figsize=(5.5, 3.8))
+    ax = fig.add_subplot()
+    ax.plot(100 * e, 100 * fx, "o-", color="tab:red", ms=4, label=r"$dV_x/V_x$")
+    ax.plot(100 * ey, 100 * fy, "s-", color="tab:blue", ms=4, label=r"$dV_y/V_y$")
+    ax.axhline(0, color="0.6", lw=0.6)
+    ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
+    ax.set_ylabel("relative velocity change (%)")
+    ax.set_title("Induced anisotropy (compression along x)", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def mwcs_diagnostic(result: Any, path: str | Path) -> Path:
+    """δt(t) per window with errors, the fit through the origin, and the coherence."""
+    d = result.details
+    t = np.asarray(d.get("lapse", d["times"]), float)
+    dt = np.asarray(d["dt"], float)
+    err = np.asarray(d["dt_error"], float)
+    used = np.asarray(d["used"], bool)
+    fig = Figure(figsize=(6.5, 5))
+    a, b = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
+    a.errorbar(t[used], dt[used], yerr=err[used], fmt="o", ms=3, color="k", label="used")
+    if (~used).any():
+        a.plot(t[~used], dt[~used], "x", color="0.6", label="left out")
+    tt = np.linspace(0, t.max(), 50)
+    a.plot(tt, d["dt_over_t"] * tt + d.get("intercept", 0.0), "-", color="tab:red",
+           label=rf"$\delta t/t$ = {d['dt_over_t']:.3e}; dv/v = {result.dvv:.3e} "
+                 rf"± {result.error:.1e}")
+    a.set_ylabel(r"$\delta t$ (time unit)")
+    a.legend(fontsize=7)
+    a.grid(alpha=0.3)
+    b.plot(t, d["window_coherence"], "o-", ms=3, color="tab:blue")
+    b.axhline(result.params.get("min_coherence", 0), color="tab:red", lw=0.8, ls="--")
+    b.set_ylim(0, 1.02)
+    b.set_xlabel("lapse time (time unit)")
+    b.set_ylabel("mean coherence")
+    b.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def stretching_diagnostic(result: Any, path: str | Path) -> Path:
+    """Correlation coefficient against the trial stretch, with the refined maximum."""
+    d = result.details
+    fig = Figure(figsize=(5.5, 3.5))
+    ax = fig.add_subplot()
+    ax.plot(100 * np.asarray(d["eps_grid"]), d["cc_grid"], "-", color="k", lw=1)
+    ax.axvline(100 * result.dvv, color="tab:red", lw=0.8)
+    ax.set_xlabel(r"trial stretch $\varepsilon$ = dv/v (%)")
+    ax.set_ylabel("correlation coefficient")
+    ax.set_title(rf"dv/v = {100 * result.dvv:.4f} % ± {100 * result.error:.1e} %, "
+                 rf"cc = {result.cc:.4f}", fontsize=9)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
