@@ -931,44 +931,44 @@ def _overlap_inflation(nw: int, starts: np.ndarray, taper: float) -> float:
 def _track_cycles(J: np.ndarray, tau: np.ndarray, times: np.ndarray,
                   mcoh: np.ndarray, min_coherence: float, half: float,
                   intercept: bool) -> np.ndarray:
-    """Coarse delays picked in lapse order, each within ±half a period of the prediction
-    of the running weighted fit (``a t`` or ``a t + b``) of the coherent windows so far.
+    """Coarse delays guided by a global fit: each window's delay is picked within ±half a
+    period of ``a0 t (+ b0)``, where ``(a0, b0)`` maximise ``Σ_k J_k(a t_k + b)`` over
+    the coherent windows (a grid search; all windows at once, so no window's error
+    propagates to the next).
 
-    The global maximum of J jumps a cycle once δt nears half a period (and the phase fit
-    then looks good: a small error on a wrong delay); the delay varies slowly with lapse
-    time, so following it from the early windows, where it is small, avoids that.
+    The per-window maximum of J jumps a cycle once δt nears half a period, and the phase
+    fit then looks good (a small error on a wrong delay); the delays of all windows lie on
+    one line, which the sum of their correlations finds without ambiguity.
     """
-    n, K, _ = J.shape
-    tc = np.asarray(times, float)                     # lapse times of the window centres
-    m = np.empty((n, K))
-    s0 = np.zeros(n)
-    s1 = np.zeros(n)
-    s2 = np.zeros(n)
-    sy = np.zeros(n)
-    sty = np.zeros(n)
-    c = np.minimum(mcoh, 0.99) ** 2
-    wk_all = np.where(mcoh >= min_coherence, c / (1 - c), 0.0)
-    for k in range(K):
-        t = tc[k]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            if intercept:
-                det = s0 * s2 - s1 * s1
-                a = (s0 * sty - s1 * sy) / det
-                b = (s2 * sy - s1 * sty) / det
-                pred = np.where(det > 1e-12 * np.maximum(s0 * s2, 1e-300), a * t + b,
-                                np.where(s0 > 0, sy / s0, 0.0))
-            else:
-                pred = np.where(s2 > 0, sty / s2 * t, 0.0)
-        Jk = np.where(np.abs(tau[None, :] - pred[:, None]) <= half, J[:, k, :], -np.inf)
-        mk = tau[np.argmax(Jk, axis=1)]
-        m[:, k] = mk
-        wk = wk_all[:, k]
-        s0 += wk
-        s1 += wk * t
-        s2 += wk * t * t
-        sy += wk * mk
-        sty += wk * t * mk
-    return m
+    n, K, nt = J.shape
+    t = np.asarray(times, float)
+    dtau = tau[1] - tau[0]
+    span = tau[-1]
+    tm = np.max(np.abs(t))
+    coherent = (mcoh >= min_coherence)[:, :, None]
+    Jc = np.where(coherent, J, 0.0)
+    a_max = span / tm
+    a = np.linspace(-a_max, a_max, 4 * nt + 1)
+    bgrid = np.linspace(-span / 2, span / 2, 2 * (nt // 4) + 1) if intercept else np.zeros(1)
+    best = np.full(n, -np.inf)
+    a0 = np.zeros(n)
+    b0 = np.zeros(n)
+    for bb in bgrid:
+        pos = ((a[:, None] * t[None, :] + bb) - tau[0]) / dtau          # (na, K)
+        inside = (pos >= 0) & (pos <= nt - 1)
+        i = np.clip(np.floor(pos).astype(np.int64), 0, nt - 2)
+        fr = np.clip(pos - i, 0.0, 1.0)
+        kk = np.arange(K)[None, :]
+        tot = (((1 - fr) * Jc[:, kk, i] + fr * Jc[:, kk, i + 1]) * inside).sum(axis=2)
+        k = np.argmax(tot, axis=1)
+        val = tot[np.arange(n), k]
+        better = val > best
+        best = np.where(better, val, best)
+        a0 = np.where(better, a[k], a0)
+        b0 = np.where(better, bb, b0)
+    pred = a0[:, None] * t[None, :] + b0[:, None]                       # (n, K)
+    Jm = np.where(np.abs(tau[None, None, :] - pred[:, :, None]) <= half, J, -np.inf)
+    return tau[np.argmax(Jm, axis=2)]
 
 
 def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float,
@@ -1023,9 +1023,10 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     intercept : bool
         Fit ``δt = a t + b`` instead of ``a t``.
     track : bool
-        Pick each window's delay within ±half a period (of the band centre) of the
-        prediction of the running fit of the earlier coherent windows, in lapse order
-        (cycle-skip protection for large δt; off: global maximum within ``max_dt``).
+        Pick each window's delay within ±half a period (of the band centre) of the line
+        ``a0 t (+ b0)`` that maximises the summed correlation of the coherent windows
+        (cycle-skip protection for large δt; off: each window's maximum within
+        ``max_dt``).
     time_reference : {"energy", "centre"}
         Lapse time assigned to a window's δt: the centroid of its tapered derivative
         energy (default; unbiased when the coda decays inside the window) or the
