@@ -579,12 +579,14 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     Cc = Cw - Cw.mean(axis=1, keepdims=True)
     cnorm = np.sqrt((Cc * Cc).sum(axis=1))
     if np.any(cnorm == 0):
-        raise ValueError("cur is constant (zero variance) in the window [tmin, tmax]")
+        raise ValueError(f"cur row(s) {np.flatnonzero(cnorm == 0)[:10].tolist()} are constant "
+                         f"(zero variance) in the window [{tmin}, {tmax}]; drop them")
     Rw0 = R[:, i0:i1 + 1]
     Rc0 = Rw0 - Rw0.mean(axis=1, keepdims=True)
     rnorm0 = np.sqrt((Rc0 * Rc0).sum(axis=1))
     if np.any(rnorm0 == 0):
-        raise ValueError("ref is constant (zero variance) in the window [tmin, tmax]")
+        raise ValueError(f"ref row(s) {np.flatnonzero(rnorm0 == 0)[:10].tolist()} are constant "
+                         f"(zero variance) in the window [{tmin}, {tmax}]; drop them")
     cc0 = (Rc0 * Cc).sum(axis=1) / (rnorm0 * cnorm)
 
     cc_grid = np.empty((ntr, n_stretch))
@@ -1280,7 +1282,7 @@ def doublet_series(traces_by_state: Sequence[Any] | Mapping[str, Any], strains: 
 
     Parameters
     ----------
-    traces_by_state : sequence or mapping of arrays
+    traces_by_state : sequence or mapping of arrays (or obspy Trace / Stream)
         One entry per state, in loading order: a trace (nt,) (e.g. the summed trace) or
         receivers × nt (measured per receiver, combined by a weighted mean).
     strains : sequence of float
@@ -1327,7 +1329,12 @@ def doublet_series(traces_by_state: Sequence[Any] | Mapping[str, Any], strains: 
         raise ValueError(f"accumulate = {accumulate!r} is invalid; allowed: 'quadrature', 'linear'")
     t0, dtu = _uniform_step(time_us)
     fs = 1.0 / dtu
-    arrays = [np.asarray(getattr(d, "data", d), float) for d in data]
+    def as_array(d: Any) -> np.ndarray:
+        if hasattr(d, "traces") and not hasattr(d, "data"):          # obspy Stream
+            return np.vstack([np.asarray(tr.data, float) for tr in d])
+        return np.asarray(getattr(d, "data", d), float)                # Trace or array
+
+    arrays = [as_array(d) for d in data]
     if any(a.shape != arrays[0].shape for a in arrays):
         raise ValueError("every state needs the same trace shape, got "
                          + ", ".join(str(a.shape) for a in arrays))

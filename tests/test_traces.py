@@ -178,3 +178,23 @@ def test_stream_to_array_rejects_misaligned():
     b = Trace(np.zeros(11), header={"sampling_rate": 1e6})
     with pytest.raises(ValueError, match="aligned"):
         traces.stream_to_array(Stream([a, b]))
+
+
+def test_doublet_series_on_probe_streams(tmp_path):
+    """Three probe files → Streams → δv = δl − δt accumulated (Figure 14 inputs)."""
+    t = DT * np.arange(1, 1500)
+    strains = [0.0, 0.004, 0.008]
+    dv = [0.0, -0.002, -0.006]
+    streams = []
+    for k, (e, d) in enumerate(zip(strains, dv)):
+        s = (1 + d) / (1 - e) - 1                       # time compression of this state
+        X = np.array([_coda(t, s, 1), _coda(t, s, 2)])
+        f = write_probe_fixture(tmp_path / f"s{k}.h5", X, t, [1.0, 2.0], [0, 1], 0 * t,
+                                strain=e, thickness_mm=10.0 * (1 - e))
+        streams.append(traces.probe_to_stream(f))
+    th = [st[0].stats.cemgran.thickness_mm for st in streams]
+    rows = dvv.doublet_series(streams, strains, th, traces.trace_time_us(streams[0][0]),
+                              window=4, step=1, fmin=0.75, fmax=2.25, tmin=2, tmax=40)
+    for r, d in zip(rows, dv):
+        assert r["dv"] == pytest.approx(d, abs=1e-4)
+    assert rows[-1]["n_receivers"] == 2
