@@ -101,10 +101,60 @@ def fig11(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     return [plot_receiver_states([p["path"] for p in chosen], rdir / "fig11_receiver.png")]
 
 
+def _column(rows: list[dict], key: str) -> list[float]:
+    return [float("nan") if r.get(key) is None else r[key] for r in rows]
+
+
+def fig12_13(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figures 12 and 13: V and d_macro against strain (lowest frequency, time of flight)."""
+    rows = analysis.get("states", [])
+    if len(rows) < 2:
+        return []
+    from .dvv import fig12_velocity, fig13_d_macro
+
+    strain = _column(rows, "strain")
+    f = analysis.get("tof_frequency_MHz")
+    out = [fig12_velocity(strain, _column(rows, "V_mps"), rdir / "fig12_velocity.png",
+                          frequency_MHz=f)]
+    if all(r.get("d_macro") is not None for r in rows):
+        out.append(fig13_d_macro(strain, _column(rows, "d_macro"), rdir / "fig13_d_macro.png",
+                                 d_ave=_column(rows, "d_ave")))
+    return out
+
+
+def fig14(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 14: doublet δl, δt and δv, with the time-of-flight dV/V beside it."""
+    rows = analysis.get("doublet", [])
+    if len(rows) < 2:
+        return []
+    from .dvv import fig14_doublet
+
+    states = analysis.get("states", [])
+    dbl = [dict(r, index=i) for i, r in enumerate(rows)]
+    tof = {"strain": _column(states, "strain")}
+    return [fig14_doublet(dbl, rdir / "fig14_doublet.png",
+                          tof_stats=dict(tof, dv=_column(states, "dV_over_V_stats")),
+                          tof_summed=dict(tof, dv=_column(states, "dV_over_V")))]
+
+
+def fig16(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 16: dVx/Vx and dVy/Vy against strain (compression along x)."""
+    rows = analysis.get("anisotropy", [])
+    if len(rows) < 2 or rows[0].get("dVx_over_Vx") is None:
+        return []
+    from .dvv import fig16_anisotropy
+
+    return [fig16_anisotropy(_column(rows, "strain"), _column(rows, "dVx_over_Vx"),
+                             _column(rows, "dVy_over_Vy"), rdir / "fig16_anisotropy.png")]
+
+
 MAKERS = {
     "Figure 2 (packing statistics)": fig2,
     "Figures 3 and 8 (meshes)": fig3_8,
     "Figure 9 (stress snapshots)": fig9,
     "Figure 10 (receiver gather)": fig10,
     "Figure 11 (one receiver, several states)": fig11,
+    "Figures 12 and 13 (velocity, d_macro)": fig12_13,
+    "Figure 14 (doublet)": fig14,
+    "Figure 16 (anisotropy of the velocity)": fig16,
 }

@@ -1,0 +1,126 @@
+"""Measurement and report stages on a synthetic run directory with known velocities."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from cemgran.config import load_config, state_name
+from cemgran.measure import measure_stage
+from cemgran.report import PAPER, comparison_rows, report_stage
+
+H = 3.0                       # sample thickness along y, mm
+STRAINS = (0.0, 0.004, 0.008)
+SPEEDS = (2.7, 2.65, 2.55)    # mm/µs: the medium slows down under damage
+D_AVE = (0.0, 0.0005, 0.0015)
+
+
+def pulse(t, f):
+    return np.where((t >= 0) & (t <= 1 / f), np.sin(2 * np.pi * f * t), 0.0)
+
+
+def coda(t, f, rng_seed):
+    """A deterministic decaying coda after the direct arrival, as a function of lapse time."""
+    rng = np.random.default_rng(rng_seed)
+    freqs = rng.uniform(0.6 * f, 1.4 * f, 40)
+    phases = rng.uniform(0, 2 * np.pi, 40)
+    out = np.zeros_like(t)
+    for fr, ph in zip(freqs, phases):
+        out += np.sin(2 * np.pi * fr * t + ph)
+    return out * np.exp(-t / 15.0) * (t > 3.0)   # after the direct pulse
+
+
+def write_probe(path, state, strain, f, direction, speed, n_rec=40):
+    dt = 1 / (40 * f)
+    t = np.arange(0, 40.0, dt)
+    thickness = H * (1 - strain)
+    arrival = thickness / speed
+    # Travel times of every wave scale by thickness/speed relative to the initial state.
+    scale = (thickness / speed) / (H / SPEEDS[0])
+    traces = np.empty((n_rec, len(t)))
+    for k in range(n_rec):
+        traces[k] = 2 * pulse(t - arrival, f) + 0.3 * coda(t / scale, f, k)
+    region = np.ones(n_rec, dtype=int)
+    region[::10] = 0               # receivers in voids record nothing
+    traces[region == 0] = 0
+    path.parent.mkdir(parents=True)
+    with h5py.File(path, "w") as h:
+        h["traces"] = traces
+        h["time"] = t
+        h["source"] = pulse(t, f)
+        h["receiver_position"] = np.linspace(0, 6, n_rec)
+        h["receiver_bead"] = np.where(region > 0, 0, -1)
+        h["receiver_region"] = region
+        h.attrs.update(frequency_MHz=f, direction=direction, state=state, strain=strain,
+                       thickness_mm=thickness)
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    for strain, speed in zip(STRAINS, SPEEDS):
+        name = state_name(strain)
+        for f in (0.75, 1.5):
+            write_probe(tmp_path / "probes" / f"{name}-{f:g}-y" / "probe.h5", name, strain, f,
+                        "y", speed)
+    with h5py.File(tmp_path / "loading.h5", "w") as h:
+        c = h.create_group("curve")
+        c["strain"] = np.array(STRAINS)
+        c["d_ave"] = np.array(D_AVE)
+        c["stress"] = np.array(STRAINS) * 12.6e3
+        c["packing_fraction"] = np.array([0.772, 0.774, 0.776])
+        c["area"] = np.array([18.0, 17.93, 17.86])
+        h.attrs.update(M0_GPa=12.6, strain_first_plastic=0.001, strain_first_damage=0.0013)
+    return tmp_path
+
+
+def test_measure_recovers_velocities_d_macro_and_doublet(run_dir):
+    cfg = load_config("small")
+    analysis = json.loads(measure_stage(cfg, run_dir).read_text())
+    rows = analysis["states"]
+    assert [r["name"] for r in rows] == ["initial", "e0.0040", "e0.0080"]
+    assert analysis["tof_frequency_MHz"] == 0.75
+    for r, c, e in zip(rows, SPEEDS, STRAINS):
+        assert r["V_mps"] == pytest.approx(1e3 * c, rel=2e-3)
+        assert r["thickness_mm"] == pytest.approx(H * (1 - e))
+        assert r["n_receivers"] == 36          # the 4 receivers in voids are left out
+    v0 = rows[0]["V_mps"]
+    for r, e in zip(rows, STRAINS):
+        # eq. (1): d_macro = 1 - (V/V0)^2 / (1 - eps)
+        assert r["d_macro"] == pytest.approx(1 - (r["V_mps"] / v0) ** 2 / (1 - e), abs=1e-12)
+    assert rows[2]["d_macro_over_d_ave"] == pytest.approx(rows[2]["d_macro"] / D_AVE[2])
+    dbl = analysis["doublet"]
+    assert analysis["doublet_frequency_MHz"] == 1.5
+    for r, c in zip(dbl, SPEEDS):
+        assert r["dv"] == pytest.approx(c / SPEEDS[0] - 1, abs=2e-3)
+    assert dbl[-1]["dl"] == pytest.approx(-STRAINS[-1], rel=1e-9)
+
+
+def test_report_writes_summary_table_and_figures(run_dir):
+    cfg = load_config("small")
+    measure_stage(cfg, run_dir)
+    md = report_stage(cfg, run_dir).read_text()
+    summ = json.loads((run_dir / "report" / "summary.json").read_text())
+    for key in ("M0_GPa", "strain_first_plastic", "strain_first_damage", "states", "doublet"):
+        assert key in summ
+    assert set(summ["states"][0]) == {"name", "strain", "d_ave", "thickness_mm", "V_mps",
+                                      "dV_over_V", "d_macro"}
+    assert "| M0, initial P-wave modulus (GPa) | §2.5.1, Fig. 4 | 12.6 | 12.6 | +0.0 % |" in md
+    assert (run_dir / "report" / "fig12_velocity.png").is_file()
+    assert (run_dir / "report" / "fig12_velocity.pdf").is_file()  # PNG and PDF
+    assert (run_dir / "report" / "fig14_doublet.png").is_file()
+    # Figures needing files the synthetic run lacks are listed with their reason.
+    assert any("Figure 2" in f["figure"] for f in summ["figures_not_made"])
+
+
+def test_comparison_rows_relative_difference():
+    vals = {p.key: None for p in PAPER}
+    vals["M0_GPa"] = 11.34
+    rows = {r["key"]: r for r in comparison_rows(vals)}
+    assert rows["M0_GPa"]["rel_diff"] == pytest.approx(-0.1)
+    assert rows["n_beads"]["run"] is None
+
+
+def test_measure_without_probes_says_what_to_run(tmp_path):
+    with pytest.raises(FileNotFoundError, match="cemgran probe"):
+        measure_stage(load_config("small"), tmp_path)
