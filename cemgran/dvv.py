@@ -22,8 +22,10 @@ Conventions (checked both ways by the tests)
 Reference-tool pitfalls avoided here (DESIGN.md, each has a test in ``tests/test_dvv.py``):
 the phase is never unwrapped from DC: each window's delay starts from the maximum of
 the weighted phase-only cross-correlation over the band bins (no free phase, i.e. the
-fit through the origin) and is refined by fitting the phase residual wrapped about the
-current model, inside ``[fmin, fmax]`` only (MSNoise unwrapped from DC: cycle slips);
+fit through the origin), taken within half a period of the line that maximises the
+summed correlation of all windows (no cycle jumps for large δt), and is refined by
+fitting the phase residual wrapped about the current model, inside ``[fmin, fmax]``
+only (MSNoise unwrapped from DC: cycle slips);
 one weight vector ``w = 1/σ²`` (up to a constant) serves the slope *and* its error
 (MSNoise mixed ``1/σ`` and ``1/σ²``); window centres come from the actual sample indices
 (wrong when ``step·fs`` is not an integer); ``dt`` and its error are in time units, never
@@ -808,10 +810,9 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     omega = 2 * np.pi * fx
     phi = np.angle(X)
     # coarse delay: maximum of the weighted phase-only cross-correlation
-    # J(τ) = Re Σ w e^{i(φ - 2π f τ)} over the band bins (an FFT over the bin index); it
+    # J(τ) = Re Σ w e^{i(φ - 2π f τ)} over the band bins, on the lags |τ| <= search; it
     # has no free phase, so it is the fit through the origin, and no unwrapping is
     # involved (unwrapping from DC, or even across a noisy band edge, slips cycles)
-    # J on the lags |τ| <= search only, a small complex matrix product
     dtau = 1.0 / (8.0 * fmax)
     tau = np.arange(-math.floor(search / dtau), math.floor(search / dtau) + 1) * dtau
     E = np.exp(-2j * np.pi * np.outer(f[band], tau))
