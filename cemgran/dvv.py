@@ -14,8 +14,9 @@ Conventions (checked both ways by the tests)
   ``dvv = eps`` exactly (no first-order approximation).
 * MWCS: ``dt = t_cur - t_ref`` (positive when the current arrives later);
   ``a = dt/t`` is the slope of the regression through the origin of ``dt`` on the
-  window-centre lapse time (the midpoint of the reference and current arrival times);
-  ``dvv = -2a / (2 + a)``, the exact inverse of that midpoint convention (``≈ -a``).
+  windows' lapse times, which lie midway between the reference and current arrivals
+  (both traces share each window); ``dvv = -2a / (2 + a)``, the exact inverse of that
+  midpoint convention (``≈ -a``).
 * Times are *acoustic* lapse times, zero at the excitation: ``t0`` is the time of the
   first sample. Stretching is about that origin, not about the first sample.
 

@@ -39,7 +39,7 @@ from .store import atomic_h5, atomic_write_text, provenance
 
 __all__ = [
     "ProbeData", "bead_gathers", "bead_stream", "probe_to_stream", "read_asdf_like",
-    "read_mseed_rescaled", "read_probe", "source_trace", "stream_to_array", "summed_trace",
+    "read_mseed_rescaled", "read_probe", "read_stream", "source_trace", "stream_to_array", "summed_trace",
     "trace_time_us", "write_asdf_like", "write_mseed_rescaled",
 ]
 
@@ -372,4 +372,36 @@ def read_mseed_rescaled(path: str | Path) -> Stream:
         tr.stats.cemgran = AttribDict(m["cemgran"])
         tr.stats.processing = list(m["processing"])
         tr.data = np.asarray(tr.data, np.float64)
+    return st
+
+
+def read_stream(path: str | Path, summed: bool = False) -> Stream:
+    """Any trace file as a real-time Stream (the ``cemgran dvv REF CUR`` reader).
+
+    * ``probe.h5`` (datasets ``traces``, ``time``…): one Trace per receiver, or the summed
+      trace with ``summed=True``;
+    * an ASDF-like HDF5 of :func:`write_asdf_like`;
+    * MiniSEED with a ``<file>.json`` sidecar of :func:`write_mseed_rescaled`;
+    * anything else obspy reads (its own time base).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    if h5py.is_hdf5(path):
+        with h5py.File(path, "r") as h:
+            kind = "asdf" if "Waveforms" in h else "probe" if "traces" in h else None
+        if kind == "probe":
+            return Stream([summed_trace(path)]) if summed else probe_to_stream(path)
+        if kind == "asdf":
+            st = read_asdf_like(path)
+        else:
+            raise ValueError(f"{path}: HDF5 without /Waveforms or /traces (not a trace file)")
+    elif path.with_name(path.name + ".json").is_file():
+        st = read_mseed_rescaled(path)
+    else:
+        from obspy import read
+
+        st = read(str(path))
+    if summed:
+        return Stream([summed_trace(st)])
     return st

@@ -198,3 +198,21 @@ def test_doublet_series_on_probe_streams(tmp_path):
     for r, d in zip(rows, dv):
         assert r["dv"] == pytest.approx(d, abs=1e-4)
     assert rows[-1]["n_receivers"] == 2
+
+
+def test_read_stream_dispatches_on_the_file_kind(probe, tmp_path):
+    st = traces.probe_to_stream(probe)
+    assert len(traces.read_stream(probe)) == 10
+    s = traces.read_stream(probe, summed=True)
+    assert len(s) == 1 and s[0].stats.station == "SUM"
+    a = traces.write_asdf_like(st, tmp_path / "a.h5")
+    assert traces.read_stream(a)[4].id == st[4].id
+    m = traces.write_mseed_rescaled(st, tmp_path / "m.mseed")
+    assert traces.read_stream(m)[0].stats.sampling_rate == st[0].stats.sampling_rate
+    Trace(np.zeros(50), header={"sampling_rate": 100.0}).write(str(tmp_path / "x.sac"),
+                                                                format="SAC")
+    assert traces.read_stream(tmp_path / "x.sac")[0].stats.sampling_rate == 100.0
+    with h5py.File(tmp_path / "other.h5", "w") as h:
+        h["x"] = [1]
+    with pytest.raises(ValueError, match="not a trace file"):
+        traces.read_stream(tmp_path / "other.h5")
