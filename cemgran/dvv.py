@@ -1192,7 +1192,10 @@ def measure_pair(ref_trace: Any, cur_trace: Any, method: str = "stretching",
     origin : UTCDateTime, optional
         Time of the excitation (lapse time 0); see :func:`trace_t0`.
     **params
-        Passed to :func:`stretching` or :func:`mwcs`.
+        Passed to :func:`stretching` or :func:`mwcs` (None values are dropped; ``tmax = 0``
+        means the end of the record, as in ``DvvConfig``). MWCS parameters not given take
+        the ``DvvConfig`` defaults (window 4 µs, step 1 µs, band 0.75-2.25 MHz, smoothing
+        5 bins, min_coherence 0.5), converted to ``units``.
 
     Returns
     -------
@@ -1219,12 +1222,21 @@ def measure_pair(ref_trace: Any, cur_trace: Any, method: str = "stretching",
     t0 = t0r * scale
     ref = np.asarray(ref_trace.data, float)
     cur = np.asarray(cur_trace.data, float)
+    params = {k: v for k, v in params.items() if v is not None}
+    if params.get("tmax") == 0:                        # DvvConfig: 0 = end of the record
+        params.pop("tmax")
     if method == "stretching":
         res = stretching(ref, cur, fs, t0=t0, **params)
     else:
-        for key in ("window", "step", "fmin", "fmax"):
-            if key not in params:
-                raise ValueError(f"mwcs needs {key!r}")
+        from .config import DvvConfig
+
+        d = DvvConfig()
+        tsc = 1.0 if units == "us" else 1e-6             # config values are µs and MHz
+        for key, val in (("window", d.mwcs_window_us * tsc), ("step", d.mwcs_step_us * tsc),
+                         ("fmin", d.mwcs_fmin_MHz / tsc), ("fmax", d.mwcs_fmax_MHz / tsc),
+                         ("smoothing", d.mwcs_smoothing),
+                         ("min_coherence", d.mwcs_min_coherence)):
+            params.setdefault(key, val)
         res = mwcs(ref, cur, fs, t0=t0, **params)
     res.params.update({
         "units": {"time": "s" if units == "s" else "us",

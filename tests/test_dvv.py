@@ -246,6 +246,11 @@ def test_sign_convention_both_ways(eps):
                           max_stretch=0.02, n_stretch=201)
     assert r2.dvv == pytest.approx(s.dvv, abs=1e-9)
     assert r2.params["units"] == {"time": "s", "frequency": "Hz"}
+    # MWCS defaults from DvvConfig (4 µs windows, 0.75-2.25 MHz), in either unit system
+    d_us = dvv.measure_pair(tr_r, tr_c, "mwcs", units="us", tmin=2, tmax=40)
+    d_s = dvv.measure_pair(tr_r, tr_c, "mwcs", units="s", tmin=2e-6, tmax=40e-6)
+    assert d_us.params["window"] == 4.0 and d_s.params["window"] == pytest.approx(4e-6)
+    assert d_s.dvv == pytest.approx(d_us.dvv, abs=1e-9)
 
 
 # ----------------------------------------------------------------------------- reference bugs
