@@ -521,3 +521,28 @@ def test_no_warnings_on_clean_input(clean_pairs):
         warnings.simplefilter("error")
         dvv.mwcs_batch(ref, cur, FS, 4, 1, 0.75, 2.25, tmin=2, tmax=40)
         dvv.stretching_batch(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.02, n_stretch=101)
+
+
+def test_figures_are_written(tmp_path, clean_pairs):
+    from cemgran.figures import dvv as figs
+
+    e = np.array([0.0, 0.004, 0.008])
+    v = np.array([2700.0, 2690.0, 2550.0])
+    paths = [figs.fig12_velocity(e, v, tmp_path / "f12.png", frequency_MHz=0.15),
+             figs.fig13_d_macro(e, 1 - (v / v[0]) ** 2 / (1 - e), tmp_path / "f13.png",
+                                d_ave=[0.0, 0.001, 0.003]),
+             figs.fig16_anisotropy(e, [0, -0.02, -0.07], [0, -0.01, -0.035], tmp_path / "f16.png")]
+    rows = [{"index": i, "strain": s, "dl": -s, "dt": 0.01 * i, "dv": -s - 0.01 * i,
+             "error": 1e-3 * i} for i, s in enumerate(e)]
+    paths.append(figs.fig14_doublet(rows, tmp_path / "f14.png",
+                                    tof_stats={"strain": e, "dv": [0, -0.012, -0.03]}))
+    ref, cur = clean_pairs
+    paths.append(figs.mwcs_diagnostic(dvv.mwcs(ref[0], cur[0], FS, 4, 1, 0.75, 2.25, tmin=2,
+                                               tmax=40), tmp_path / "m.png"))
+    paths.append(figs.stretching_diagnostic(dvv.stretching(ref[0], cur[0], FS, tmin=2, tmax=40,
+                                                           max_stretch=0.01, n_stretch=101),
+                                            tmp_path / "s.png"))
+    for p in paths:
+        assert p.is_file() and p.stat().st_size > 5000
+    with pytest.raises(ValueError, match="velocity_mps"):
+        figs.fig12_velocity(e, v[:2], tmp_path / "bad.png")
