@@ -123,7 +123,13 @@ def oedometer_analytic(strain, lam: float, mu: float, k: float, von_mises: str =
         d = dlaw(ep)
         dprime = slope if (damage and eps_act <= ep < eps_max) else 0.0
         a = 2 * mu * (1 - d)
-        gp = a * math.sqrt(6) / 3 / (a - c * k * dprime * math.sqrt(2 / 3))
+        den = a - c * k * dprime * math.sqrt(2 / 3)
+        if den <= 0:
+            raise ValueError(
+                f"damage softens faster than the elastic reloading at eps_p = {ep:.4g} "
+                f"(2 mu (1-d) = {a:.4g} MPa <= c k d' sqrt(2/3) = {a - den:.4g} MPa): no "
+                "homogeneous oedometric solution (snap-back); allowed: a flatter damage law")
+        gp = a * math.sqrt(6) / 3 / den
         return math.sqrt(2 / 3) * gp, -K * (1 - d)
 
     # Integrate the plastic branch on a fine grid of e from e_y, then interpolate.
@@ -166,21 +172,21 @@ def oedometer_analytic(strain, lam: float, mu: float, k: float, von_mises: str =
 def state_steps(cfg: RunConfig) -> list[tuple[int, str, float]]:
     """The load steps at which the configured states are stored: ``(step, name, strain)``.
 
-    Raises
-    ------
-    ValueError
-        When a state strain is not a whole number of load steps (``loading.states``
-        against ``loading.final_strain / loading.n_steps``).
+    A state is stored at the load step nearest to its strain (the steps are uniform,
+    ``final_strain / n_steps``); the state keeps the configured name and strain, and
+    ``states/<name>`` records the step's own strain as ``step_strain``.
     """
     ld = cfg.loading
     inc = ld.final_strain / ld.n_steps
     out = []
     for s in ld.states:
-        step = int(round(s / inc))
-        if abs(step * inc - s) > 1e-6 * max(ld.final_strain, 1e-12) + 0.01 * inc:
-            raise ValueError(f"config: loading.states contains {s}, not a multiple of the "
-                             f"strain increment {inc:.6g} (final_strain / n_steps); allowed: "
-                             f"multiples of {inc:.6g}")
+        step = min(ld.n_steps, max(0, int(round(s / inc))))
+        if s > 0 and step == 0:
+            step = 1
+        if out and step == out[-1][0]:
+            raise ValueError(f"config: loading.states {out[-1][2]} and {s} fall on the same "
+                             f"load step (increment {inc:.6g}); allowed: states at least one "
+                             "increment apart (or more loading.n_steps)")
         out.append((step, state_name(s), s))
     return out
 
@@ -194,7 +200,8 @@ def _labels(run_dir: Path) -> dict:
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
                      adapt_frac: float = 0.1, distort_ratio: float = 0.1,
-                     max_cuts: int = 4, penalty_factor: float = 100.0) -> dict:
+                     max_cuts: int = 4, penalty_factor: float = 100.0,
+                     reuse_rate: float = 0.2) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -203,20 +210,27 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     run_dir : path-like
         The run directory (``mesh/loading.msh`` is read from it).
     tangent : str
-        ``"consistent"`` (algorithmic tangent of the radial return, reassembled and
-        factorised every iteration) or ``"elastic"`` (damaged elastic stiffness,
-        factorised once per step).
+        ``"consistent"``: the algorithmic tangent of the radial return, factorised and
+        then reused across iterations and steps until the residual contracts by less
+        than ``reuse_rate`` per iteration (or the mesh changes); ``"newton"``: the same
+        tangent reassembled and factorised every iteration (full Newton);
+        ``"elastic"``: the damaged elastic stiffness, factorised once per step.
     adapt_frac : float
         |Dᵖ| level (fraction of its maximum) above which the adapted mesh is fully refined.
     distort_ratio : float
         A move that shrinks the smallest triangle below this fraction triggers a remesh.
+    reuse_rate : float
+        Contraction factor below which a reused factorisation is kept.
     max_cuts : int
         Halvings of a load step before the run stops with an error.
     penalty_factor : float
         Grain-wall contact penalty, in units of E_beads / h_fine.
     """
-    if tangent not in ("consistent", "elastic"):
-        raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent' or 'elastic'")
+    if tangent not in ("consistent", "newton", "elastic"):
+        raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
+                         "'newton' or 'elastic'")
+    if not 0 < reuse_rate < 1:
+        raise ValueError(f"reuse_rate = {reuse_rate!r} is invalid; allowed: 0 < value < 1")
     if not 0 < adapt_frac <= 1:
         raise ValueError(f"adapt_frac = {adapt_frac!r} is invalid; allowed: 0 < value <= 1")
     if not 0 < distort_ratio < 1:
@@ -239,7 +253,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         vm_radius=yield_radius_factor(ld.von_mises), von_mises=ld.von_mises,
         bond_tag0=int(labels.get("bond_tag0", BOND_TAG0)),
         n_bonds=int(len(labels.get("bonds", [BOND_TAG0]))),
-        tangent_consistent=1 if tangent == "consistent" else 0,
+        tangent_mode={"elastic": 0, "newton": 1, "consistent": 2}[tangent], tangent=tangent,
+        reuse_rate=float(reuse_rate),
         max_iterations=int(ld.max_iterations), tolerance=float(ld.tolerance),
         max_cuts=int(max_cuts), adapt_every=int(ld.adapt_every),
         adapt_ratio=float(ld.adapt_ratio), adapt_frac=float(adapt_frac),
@@ -470,6 +485,7 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
             h = sg.create_group(name)
             h.attrs["strain"] = s
             h.attrs["step"] = step
+            h.attrs["step_strain"] = st.strain
             h.attrs["width_mm"] = float(np.ptp(st.vertices[:, 0]))
             h.attrs["height_mm"] = float(np.ptp(st.vertices[:, 1]))
             h.attrs["p1dc_layout"] = ("(nt, 3): dof j of triangle k sits 1% inside "
@@ -542,8 +558,14 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         truncate_curve(work / "curve.txt", start)
         args = ("-restart", str(start))
     t0 = time.monotonic()
-    run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
-        log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"})
+    output = run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
+                 log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"})
+    if "DONE steps=" not in output:
+        # MUMPS aborts through MPI_ABORT with exit status 0: never trust a silent end.
+        from .freefem import FreeFemError, parse_error
+
+        line, msg = parse_error(output)
+        raise FreeFemError(program, -1, line, msg, "\n".join(output.splitlines()[-40:]))
     elapsed = time.monotonic() - t0
     return write_loading_h5(cfg, run_dir, sha, {"resumed_from_step": start if start else 0,
                                                 "freefem_seconds": round(elapsed, 2)})
