@@ -27,13 +27,14 @@ checked counter-clockwise (signed area > 0) and reversed per surface if needed.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -242,6 +243,211 @@ def build_block(gmsh, width: float, height: float) -> Geometry:
     return Geometry(regions={BOND_TAG0: [s]}, curves=curves, bond_curves=[], bead_curves=[])
 
 
+def _arc_pieces(a0: float, a1: float, max_span: float = 2 * math.pi / 3) -> list[float]:
+    """Angles splitting the CCW arc a0 → a1 into pieces of at most ``max_span``."""
+    span = a1 - a0
+    n = max(1, math.ceil(span / max_span - 1e-12))
+    return [a0 + span * k / n for k in range(n + 1)]
+
+
+def build_packing_geo(gmsh, pk) -> Geometry:
+    """The bead/bond sample built curve by curve with gmsh's built-in kernel.
+
+    Every curve is computed analytically and shared by construction: the boundary
+    of bead ``i`` is its circle split at the ends of its bond interfaces (the arcs
+    ``φ ± asin(w/Ri)`` about each bond axis, shared with the bond) and at the ends
+    of its wall cuts (the flat chord on the wall, ``±acos((R − c)/R)`` about the
+    wall normal); a bond is bounded by its two interface arcs and its two side
+    segments ``t = ±w``. No boolean operation is needed, so the geometry costs a
+    fraction of a second at paper scale and carries no OpenCASCADE tolerance. It is
+    the same shape as :func:`build_packing_occ` (checked by the tests).
+    """
+    geo = gmsh.model.geo
+    W, H = pk.width, pk.height
+    c_depth = pk.wall_cut
+    n = pk.n_beads
+    # Angular intervals per bead: (start, end, kind, ref); kind "bond" or "wall".
+    intervals: list[list[tuple[float, float, str, int]]] = [[] for _ in range(n)]
+    for j, ((a, b), w) in enumerate(zip(pk.pair, pk.halfwidth)):
+        phi = math.atan2(pk.center[b, 1] - pk.center[a, 1], pk.center[b, 0] - pk.center[a, 0])
+        ba = math.asin(w / pk.radius[a])
+        bb = math.asin(w / pk.radius[b])
+        intervals[a].append((phi - ba, phi + ba, "bond", j))
+        intervals[b].append((phi + math.pi - bb, phi + math.pi + bb, "bond", j))
+    normals = (-math.pi / 2, 0.0, math.pi / 2, math.pi)  # bottom, right, top, left
+    for i in range(n):
+        r = pk.radius[i]
+        gamma = math.acos((r - c_depth) / r) if c_depth > 0 else 0.0
+        for k in range(4):
+            if pk.cut[i, k]:
+                intervals[i].append((normals[k] - gamma, normals[k] + gamma, "wall", k))
+    curves: dict[int, list[int]] = {t: [] for t in (*WALL_TAGS.values(), INTERFACE_TAG,
+                                                     FREE_TAG)}
+    bond_arc: dict[tuple[int, int], tuple[int, int, int]] = {}  # (bond, bead) → arc, p0, p1
+    bead_loops: list[int] = []
+    bead_curves: list[int] = []
+    wall_tag_of = [WALL_TAGS[w] for w in ("bottom", "right", "top", "left")]
+    for i in range(n):
+        x, y = float(pk.center[i, 0]), float(pk.center[i, 1])
+        r = float(pk.radius[i])
+        ctr = geo.addPoint(x, y, 0.0)
+        ivs = sorted(intervals[i], key=lambda t: t[0])
+        if not ivs:
+            ivs = []
+        # Normalise to one turn starting at the first interval and check disjointness.
+        if ivs:
+            base = ivs[0][0]
+            norm = []
+            for a0, a1, kind, ref in ivs:
+                off = (a0 - base) % (2 * math.pi)
+                norm.append((base + off, base + off + (a1 - a0), kind, ref))
+            ivs = sorted(norm, key=lambda t: t[0])
+            for (_a0, a1, *_), (b0, *_r) in zip(ivs, ivs[1:] + [(ivs[0][0] + 2 * math.pi,)]):
+                if b0 <= a1 + 1e-12:
+                    raise RuntimeError(f"meshing: bead {i}: its bond/wall contacts overlap")
+
+        def point(angle, kind=None, ref=None, x=x, y=y, r=r):
+            px, py = x + r * math.cos(angle), y + r * math.sin(angle)
+            if kind == "wall":  # put the chord ends exactly on the wall
+                if ref == 0:
+                    py = 0.0
+                elif ref == 1:
+                    px = W
+                elif ref == 2:
+                    py = H
+                else:
+                    px = 0.0
+            return geo.addPoint(px, py, 0.0)
+
+        loop: list[int] = []
+        if not ivs:
+            angles = _arc_pieces(0.0, 2 * math.pi)
+            pts = [point(a) for a in angles[:-1]]
+            pts.append(pts[0])
+            for p0, p1 in itertools.pairwise(pts):
+                c = geo.addCircleArc(p0, ctr, p1)
+                loop.append(c)
+                curves[FREE_TAG].append(c)
+        else:
+            ends = [(point(a0, kind, ref), point(a1, kind, ref)) for a0, a1, kind, ref in ivs]
+            for k, (a0, a1, kind, ref) in enumerate(ivs):
+                p0, p1 = ends[k]
+                if kind == "bond":
+                    c = geo.addCircleArc(p0, ctr, p1)
+                    bond_arc[(ref, i)] = (c, p0, p1)
+                    curves[INTERFACE_TAG].append(c)
+                else:
+                    c = geo.addLine(p0, p1)
+                    curves[wall_tag_of[ref]].append(c)
+                loop.append(c)
+                # Free arc to the next interval.
+                nxt = ivs[(k + 1) % len(ivs)][0] + (2 * math.pi if k + 1 == len(ivs) else 0)
+                angles = _arc_pieces(a1, nxt)
+                q = [p1] + [point(a) for a in angles[1:-1]] + [ends[(k + 1) % len(ivs)][0]]
+                for q0, q1 in itertools.pairwise(q):
+                    c = geo.addCircleArc(q0, ctr, q1)
+                    loop.append(c)
+                    curves[FREE_TAG].append(c)
+        bead_curves.extend(loop)
+        bead_loops.append(geo.addCurveLoop(loop))
+    regions: dict[int, list[int]] = {}
+    bond_curves: list[int] = []
+    for i in range(n):
+        regions[1 + i] = [geo.addPlaneSurface([bead_loops[i]])]
+    for j, (a, b) in enumerate(pk.pair):
+        arc_a, a_minus, a_plus = bond_arc[(j, a)]   # CCW on a: from φ−βa to φ+βa
+        arc_b, b_minus, b_plus = bond_arc[(j, b)]   # CCW on b: from φ+π−βb to φ+π+βb
+        # CCW around the bond: A(−w) → B(−w) → (arc b backwards) → B(+w) → A(+w) → arc a back.
+        l1 = geo.addLine(a_minus, b_plus)
+        l2 = geo.addLine(b_minus, a_plus)
+        curves[FREE_TAG].extend([l1, l2])
+        loop = geo.addCurveLoop([l1, -arc_b, l2, -arc_a])
+        regions[BOND_TAG0 + j] = [geo.addPlaneSurface([loop])]
+        bond_curves.extend([l1, l2, arc_a, arc_b])
+    geo.synchronize()
+    return Geometry(regions=regions, curves=curves, bond_curves=sorted(bond_curves),
+                    bead_curves=sorted(set(bead_curves)))
+
+
+def build_packing_occ(gmsh, pk) -> Geometry:
+    """The bead/bond sample of a :class:`~cemgran.packing.Packing` in gmsh (occ).
+
+    Each bead is a disk, intersected with the cell when it is cut by a wall; each
+    bond is the rectangle ``0 < s < d, |t| < w`` on its axis minus both disks (the
+    analytic shape of :func:`cemgran.packing.bond_area`). One ``fragment`` of all
+    beads and bonds makes the shared arcs conforming. Regions: bead ``i`` → ``1 + i``,
+    bond ``j`` → ``BOND_TAG0 + j``; curves: walls 1-4 (flat cuts), 5 where a bead
+    meets a bond, 6 elsewhere (free surface).
+    """
+    occ = gmsh.model.occ
+    W, H = pk.width, pk.height
+    box = occ.addRectangle(0.0, 0.0, 0.0, W, H)
+    beads = []
+    for i, ((x, y), r) in enumerate(zip(pk.center, pk.radius)):
+        d = occ.addDisk(float(x), float(y), 0.0, float(r), float(r))
+        if pk.cut[i].any():
+            out, _ = occ.intersect([(2, d)], [(2, box)], removeObject=True, removeTool=False)
+            if len(out) != 1:
+                raise RuntimeError(f"meshing: cutting bead {i} by the walls gave {out}")
+            d = out[0][1]
+        beads.append(d)
+    occ.remove([(2, box)], recursive=True)
+    bonds = []
+    for j, ((a, b), w) in enumerate(zip(pk.pair, pk.halfwidth)):
+        ca, cb = pk.center[a], pk.center[b]
+        dist = float(np.hypot(*(cb - ca)))
+        ang = float(np.arctan2(cb[1] - ca[1], cb[0] - ca[0]))
+        rect = occ.addRectangle(0.0, -float(w), 0.0, dist, 2 * float(w))
+        occ.rotate([(2, rect)], 0, 0, 0, 0, 0, 1, ang)
+        occ.translate([(2, rect)], float(ca[0]), float(ca[1]), 0)
+        out, _ = occ.cut([(2, rect)], [(2, beads[a]), (2, beads[b])], removeObject=True,
+                         removeTool=False)
+        if len(out) != 1:
+            raise RuntimeError(f"meshing: bond {j} (beads {a}, {b}) is not one piece "
+                               f"after clipping by its beads: {out}")
+        bonds.append(out[0][1])
+    inputs = [(2, t) for t in beads] + [(2, t) for t in bonds]
+    _out, out_map = occ.fragment(inputs, [])
+    occ.synchronize()
+    regions: dict[int, list[int]] = {}
+    owner: dict[int, int] = {}
+    n_beads = len(beads)
+    for k, pieces in enumerate(out_map):
+        tag = 1 + k if k < n_beads else BOND_TAG0 + (k - n_beads)
+        for _dim, s in pieces:
+            if s in owner:
+                # A piece shared by two inputs means overlapping shapes.
+                raise RuntimeError(f"meshing: regions {owner[s]} and {tag} overlap")
+            owner[s] = tag
+        regions[tag] = [s for _dim, s in pieces]
+    empty = [t for t, v in regions.items() if not v]
+    if empty:
+        raise RuntimeError(f"meshing: regions {empty[:5]} vanished in the fragment")
+    walls = _classify_boundary_curves(gmsh, W, H, 1e-5)
+    curves: dict[int, list[int]] = {t: [] for t in (*WALL_TAGS.values(), INTERFACE_TAG,
+                                                     FREE_TAG)}
+    bond_curves, bead_curves = set(), set()
+    for _dim, c in gmsh.model.getEntities(1):
+        up, _down = gmsh.model.getAdjacencies(1, c)
+        tags = [owner[s] for s in up if s in owner]
+        if any(t >= BOND_TAG0 for t in tags):
+            bond_curves.add(c)
+        if any(t < BOND_TAG0 for t in tags):
+            bead_curves.add(c)
+        if c in walls:
+            curves[walls[c]].append(c)
+        elif len(tags) == 2:
+            if (tags[0] >= BOND_TAG0) == (tags[1] >= BOND_TAG0):
+                raise RuntimeError(f"meshing: regions {tags} touch along a curve")
+            curves[INTERFACE_TAG].append(c)
+        elif len(tags) == 1:
+            curves[FREE_TAG].append(c)
+        else:
+            raise RuntimeError(f"meshing: curve {c} bounds regions {tags}")
+    return Geometry(regions=regions, curves=curves, bond_curves=sorted(bond_curves),
+                    bead_curves=sorted(bead_curves))
+
+
 def _add_physical_groups(gmsh, geo: Geometry) -> None:
     for tag, surfaces in geo.regions.items():
         if surfaces:
@@ -254,28 +460,77 @@ def _add_physical_groups(gmsh, geo: Geometry) -> None:
 # ----------------------------------------------------------------------------- meshing
 
 
-def _size_fields(gmsh, geo: Geometry, h_fine: float, h_coarse: float,
+def _threshold(field, curves: list[int], h_min: float, h_max: float, dist: float,
+               sampling: int) -> int:
+    """A Distance + Threshold field: ``h_min`` on ``curves`` growing to ``h_max`` at ``dist``."""
+    d = field.add("Distance")
+    field.setNumbers(d, "CurvesList", curves)
+    field.setNumber(d, "Sampling", sampling)
+    t = field.add("Threshold")
+    field.setNumber(t, "InField", d)
+    field.setNumber(t, "SizeMin", h_min)
+    field.setNumber(t, "SizeMax", h_max)
+    field.setNumber(t, "DistMin", 0.0)
+    field.setNumber(t, "DistMax", dist)
+    return t
+
+
+def _size_fields(gmsh, geo: Geometry, h_bond: float, h_periphery: float, h_far: float,
                  grading: float) -> None:
-    """Distance + Threshold: ``h_fine`` on bond and bead boundaries, ``h_coarse`` far."""
+    """The mesh size: ``h_bond`` on the bonds' curves, ``h_periphery`` on the beads'
+    free surfaces, both growing linearly to ``h_far`` over ``grading`` mm."""
     field = gmsh.model.mesh.field
-    curves = sorted(set(geo.bond_curves) | set(geo.bead_curves))
-    if not curves or h_fine >= h_coarse:
-        gmsh.option.setNumber("Mesh.MeshSizeMin", h_fine)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", h_fine)
+    bond = sorted(set(geo.bond_curves))
+    periph = sorted(set(geo.bead_curves) - set(bond))
+    gmsh.option.setNumber("Mesh.MeshSizeMin", min(h_bond, h_periphery, h_far))
+    gmsh.option.setNumber("Mesh.MeshSizeMax", h_far)
+    parts = []
+    # Distance sampling: about 4 samples per smallest element on a curve of ~0.3 mm.
+    sampling = int(min(200, max(10, math.ceil(4 * 0.3 / h_bond))))
+    if bond and h_bond < h_far:
+        parts.append(_threshold(field, bond, h_bond, h_far, grading, sampling))
+    if periph and h_periphery < h_far:
+        parts.append(_threshold(field, periph, h_periphery, h_far, grading,
+                                int(min(200, max(10, math.ceil(4 * 0.6 / h_periphery))))))
+    if not parts:
+        cst = field.add("MathEval")
+        field.setString(cst, "F", repr(float(h_far)))
+        field.setAsBackgroundMesh(cst)
         return
-    dist = field.add("Distance")
-    field.setNumbers(dist, "CurvesList", curves)
-    # Sampling of the curves: fine enough that the distance is smooth at h_fine.
-    field.setNumber(dist, "Sampling", 40)
-    thr = field.add("Threshold")
-    field.setNumber(thr, "InField", dist)
-    field.setNumber(thr, "SizeMin", h_fine)
-    field.setNumber(thr, "SizeMax", h_coarse)
-    field.setNumber(thr, "DistMin", 0.0)
-    field.setNumber(thr, "DistMax", grading)
-    field.setAsBackgroundMesh(thr)
-    gmsh.option.setNumber("Mesh.MeshSizeMin", h_fine)
-    gmsh.option.setNumber("Mesh.MeshSizeMax", h_coarse)
+    if len(parts) == 1:
+        field.setAsBackgroundMesh(parts[0])
+        return
+    m = field.add("Min")
+    field.setNumbers(m, "FieldsList", parts)
+    field.setAsBackgroundMesh(m)
+
+
+def _curve_length(gmsh, c: int, n: int = 16) -> float:
+    """Length of curve ``c`` from ``n`` points of its parametrisation (arcs < 120°)."""
+    lo, hi = gmsh.model.getParametrizationBounds(1, c)
+    t = np.linspace(lo[0], hi[0], n)
+    xyz = np.asarray(gmsh.model.getValue(1, c, t)).reshape(-1, 3)
+    seg = np.diff(xyz, axis=0)
+    chord = float(np.sum(np.sqrt((seg**2).sum(1))))
+    return chord
+
+
+def _discretise_curves(gmsh, geo: Geometry, h_bond: float, h_other: float) -> int:
+    """Fix the 1D mesh of every curve: ``h_bond`` on the bonds' curves, ``h_other``
+    elsewhere (uniform spacing, at least one element per curve).
+
+    Prescribing the curve nodes keeps gmsh from integrating the background field
+    along thousands of curves, which cost ~30 s at paper scale for ~2 s of 2D work.
+    Returns the number of curve nodes.
+    """
+    bond = set(geo.bond_curves)
+    total = 0
+    for _dim, c in gmsh.model.getEntities(1):
+        h = h_bond if c in bond else h_other
+        n = max(2, math.ceil(_curve_length(gmsh, c) / h - 1e-9) + 1)
+        gmsh.model.mesh.setTransfiniteCurve(c, n)
+        total += n
+    return total
 
 
 def _orient_ccw(gmsh) -> int:
@@ -309,21 +564,25 @@ def _min_sicn(gmsh) -> float:
     return worst
 
 
-def mesh_geometry(gmsh, geo: Geometry, path: Path, h_fine: float, h_coarse: float,
-                  grading: float) -> dict:
+def mesh_geometry(gmsh, geo: Geometry, path: Path, h_bond: float, h_periphery: float,
+                  h_far: float, grading: float) -> dict:
     """Mesh the current model and write it to ``path`` (MSH 2.2, CCW, physical only).
 
     Returns the part of the mesh report for this mesh.
     """
     t0 = time.perf_counter()
     gmsh.model.mesh.clear()
-    gmsh.model.mesh.field.reset() if hasattr(gmsh.model.mesh.field, "reset") else None
+    for tag in gmsh.model.mesh.field.list():
+        gmsh.model.mesh.field.remove(tag)
+    # Sizes come from the fields only (extending the boundary sizes would make the
+    # bead cores as fine as their peripheries).
     gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay: good quality in 2D
     gmsh.option.setNumber("Mesh.ElementOrder", 1)
-    _size_fields(gmsh, geo, h_fine, h_coarse, grading)
+    _size_fields(gmsh, geo, h_bond, h_periphery, h_far, grading)
+    _discretise_curves(gmsh, geo, h_bond, min(h_periphery, h_far))
     gmsh.model.mesh.generate(2)
     n_reversed = _orient_ccw(gmsh)
     gmsh.option.setNumber("Mesh.MshFileVersion", 2.2)
@@ -341,8 +600,8 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, h_fine: float, h_coarse: floa
         raise RuntimeError(f"{path}: {int(np.sum(areas <= 0))} triangles are not "
                            "counter-clockwise after reorientation")
     tmp.replace(path)
-    return {"file": path.name, "triangles": int(len(msh.triangles)),
-            "nodes": int(len(msh.nodes)), "edges": int(len(msh.edges)),
+    return {"file": path.name, "triangles": len(msh.triangles),
+            "nodes": len(msh.nodes), "edges": len(msh.edges),
             "min_sicn": min_q, "min_triangle_area_mm2": float(areas.min()),
             "surfaces_reversed": n_reversed, "mesh_time_s": round(elapsed, 3),
             "region_areas": msh.region_areas(), "curve_lengths": msh.edge_lengths(),
@@ -352,7 +611,7 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, h_fine: float, h_coarse: floa
 def _n_unique_edges(triangles: np.ndarray) -> int:
     e = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]],
                                 triangles[:, [2, 0]]]), axis=1)
-    return int(len(np.unique(e, axis=0)))
+    return len(np.unique(e, axis=0))
 
 
 # ----------------------------------------------------------------------------- stage
@@ -385,7 +644,9 @@ def _summarise_areas(mesh_rep: dict, bead_tags: list[int], bond_tags: list[int],
     mesh_rep["region_areas"] = {"beads": bead_mesh.tolist(), "bonds": bond_mesh.tolist()}
 
 
-def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False) -> dict:
+def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "geo",
+               threads: int = 1, periphery_factor: float = 2.5,
+               wave_bond_factor: float = 0.5) -> dict:
     """Build both meshes of a run: ``DIR/mesh/{loading,wave}.msh``, labels and report.
 
     Parameters
@@ -397,6 +658,19 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False) -> dict:
         (from :func:`cemgran.packing.pack_stage`); the ``block`` preset needs nothing.
     verbose : bool
         Let gmsh print its log.
+    kernel : {"geo", "occ"}
+        How the bead/bond geometry is built: analytic shared curves with gmsh's
+        built-in kernel (default, fast) or OpenCASCADE disks and strips with one
+        ``fragment`` (slower; a cross-check).
+    threads : int
+        gmsh threads for the 2D meshing of the surfaces.
+    periphery_factor : float
+        Loading mesh: size on the beads' free surfaces = this × ``mesh.h_fine``
+        (capped at ``mesh.h_coarse``); the bonds and their interfaces get ``h_fine``.
+    wave_bond_factor : float
+        Wave mesh: size on the bonds' curves = this × ``mesh.h_wave``, back to
+        ``h_wave`` within ``2 h_wave``: a bond only ~10 µm thick meshed at ``h_wave``
+        would be slivers.
 
     Returns
     -------
@@ -430,18 +704,26 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False) -> dict:
         n_beads, n_bonds = len(pk.radius), len(pk.area)
 
         def build(gmsh):
-            return build_packing(gmsh, pk)
+            if kernel == "occ":
+                return build_packing_occ(gmsh, pk)
+            return build_packing_geo(gmsh, pk)
 
     lab = labels(n_beads, n_bonds)
-    with gmsh_session(verbose=verbose) as gmsh:
+    h_per = min(m.h_coarse, periphery_factor * m.h_fine)
+    h_wb = min(m.h_wave, wave_bond_factor * m.h_wave)
+    report["h_periphery_mm"] = h_per
+    report["h_wave_bond_mm"] = h_wb
+    if kernel not in ("geo", "occ"):
+        raise ValueError(f"mesh_stage: kernel = {kernel!r}; allowed: 'geo' or 'occ'")
+    with gmsh_session(verbose=verbose, threads=threads) as gmsh:
         tg = time.perf_counter()
         geo = build(gmsh)
         _add_physical_groups(gmsh, geo)
         report["geometry_time_s"] = round(time.perf_counter() - tg, 3)
         report["loading"] = mesh_geometry(gmsh, geo, mesh_dir / "loading.msh",
-                                          m.h_fine, m.h_coarse, m.grading_distance)
+                                          m.h_fine, h_per, m.h_coarse, m.grading_distance)
         report["wave"] = mesh_geometry(gmsh, geo, mesh_dir / "wave.msh",
-                                       m.h_wave, m.h_wave, m.grading_distance)
+                                       h_wb, m.h_wave, m.h_wave, 2 * m.h_wave)
     for key in ("loading", "wave"):
         _summarise_areas(report[key], lab["beads"], lab["bonds"], bead_exact, bond_exact)
     report["total_time_s"] = round(time.perf_counter() - t0, 3)
@@ -453,10 +735,3 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False) -> dict:
           f"{wv['p2_nodes']} P2 nodes (min SICN {wv['min_sicn']:.3f}) "
           f"in {report['total_time_s']:.1f} s → {mesh_dir}")
     return report
-
-
-def build_packing(gmsh, pk) -> Geometry:  # replaced below once packing lands
-    raise NotImplementedError("disk packings are meshed by build_packing (in progress)")
-
-
-_ = math  # used by the packing geometry

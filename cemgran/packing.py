@@ -35,6 +35,8 @@ All lengths are mm, areas mm², angles rad.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import math
 import time
@@ -246,6 +248,57 @@ def _cross(a, b, c):
 # ----------------------------------------------------------------------------- positions
 
 
+_BLAS_SUFFIXES = ("", "64_")
+_BLAS_PREFIXES = ("openblas", "scipy_openblas")
+
+
+def _loaded_openblas() -> list[tuple[object, object]]:
+    """(get, set) thread-count functions of every OpenBLAS loaded in this process."""
+    out = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower()
+                            and ln.split()[-1].startswith("/")})
+    except OSError:
+        return out
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for pre in _BLAS_PREFIXES:
+            for suf in _BLAS_SUFFIXES:
+                get = getattr(lib, f"{pre}_get_num_threads{suf}", None)
+                put = getattr(lib, f"{pre}_set_num_threads{suf}", None)
+                if get is not None and put is not None:
+                    out.append((get, put))
+    return out
+
+
+@contextlib.contextmanager
+def single_thread_blas():
+    """Run with one OpenBLAS thread (restored after).
+
+    L-BFGS-B on a few hundred variables makes tiny BLAS calls; on a loaded 2-core
+    machine OpenBLAS's thread hand-off made each iteration ~1 ms instead of ~50 µs
+    (a 10-20× slower packer).
+    """
+    libs = _loaded_openblas()
+    saved = []
+    for get, put in libs:
+        try:
+            saved.append((put, int(get())))
+            put(1)
+        except Exception:  # noqa: BLE001, S112 - a foreign symbol: leave it alone
+            continue
+    try:
+        yield
+    finally:
+        for put, n in saved:
+            with contextlib.suppress(Exception):
+                put(n)
+
+
 def _overlap_energy(x: np.ndarray, radius: np.ndarray, skin: float, cutoff: float):
     """E = Σ (Ri + Rj + skin − dij)₊² and its gradient, for flat positions x."""
     p = x.reshape(-1, 2)
@@ -296,13 +349,22 @@ def _bounds(radius: np.ndarray, width: float, height: float, lo: np.ndarray,
 
 def _relax(x0: np.ndarray, radius: np.ndarray, skin: float, bounds, maxiter: int = 20000
            ) -> tuple[np.ndarray, float, int]:
-    """Minimise the overlap energy from x0 (N, 2) within bounds; return x, E, iterations."""
+    """Minimise the overlap energy from x0 (N, 2) within bounds; return x, E, iterations.
+
+    The energy is scaled by 1/skin² inside the optimiser, so that its stopping
+    tolerances are relative to the skin; an unjammed state ends at E = 0 exactly.
+    """
     cutoff = 2 * radius.max() + skin
-    res = minimize(_overlap_energy, x0.ravel(), args=(radius, skin, cutoff), jac=True,
-                   method="L-BFGS-B", bounds=bounds,
-                   options={"maxiter": maxiter, "maxcor": 20, "ftol": 1e-30, "gtol": 1e-14,
+    scale = 1.0 / skin**2
+
+    def fun(x):
+        e, g = _overlap_energy(x, radius, skin, cutoff)
+        return e * scale, g * scale
+
+    res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
+                   options={"maxiter": maxiter, "maxcor": 20, "ftol": 1e-14, "gtol": 1e-10,
                             "maxfun": 4 * maxiter})
-    return res.x.reshape(-1, 2), float(res.fun), int(res.nit)
+    return res.x.reshape(-1, 2), float(res.fun) / scale, int(res.nit)
 
 
 def _wall_lo_hi(cut: np.ndarray, depth: float, contact_gap: float | None
@@ -345,7 +407,8 @@ def _relax_swapping(rng: np.random.Generator, x: np.ndarray, r: np.ndarray, skin
         r2 = r.copy()
         r2[[i, j]] = r2[[j, i]]
         b2 = bounds_of(r2)
-        x2, e2, _ = _relax(prepare(_clip(x, b2), r2), r2, skin, b2)
+        # A short relax tells a promising swap; jammed states are not polished.
+        x2, e2, _ = _relax(prepare(_clip(x, b2), r2), r2, skin, b2, maxiter=300)
         if e2 < e:
             x, r, e = x2, r2, e2
     return x, r, e, tries
@@ -392,7 +455,7 @@ def place_beads(rng: np.random.Generator, radius: np.ndarray, width: float, heig
         r = r * s
         lo, hi = _wall_lo_hi(cut, depth, contact_gap)
         x, r, energy, tries = _relax_swapping(
-            rng, x, r, skin, lambda rr: _bounds(rr, width, height, lo, hi, cut),
+            rng, x, r, skin, lambda rr, lo=lo, hi=hi: _bounds(rr, width, height, lo, hi, cut),
             lambda xx, rr: _pin(xx, rr, width, height, cut, depth), max_swaps)
         info["swaps"] += tries
         x = _pin(x, r, width, height, cut, depth)
@@ -698,8 +761,9 @@ def generate_packing(cfg) -> Packing:
     radius *= math.sqrt(target / np.sum(np.pi * radius**2))
     # The skin keeps gaps a hair above g_min after the quench's final tolerance.
     skin = p.g_min * (1 + 1e-3) + 1e-6
-    center, radius, cut, info = place_beads(rng, radius, c.width, c.height, skin,
-                                            p.wall_cut, p.wall_contact_gap, target)
+    with single_thread_blas():
+        center, radius, cut, info = place_beads(rng, radius, c.width, c.height, skin,
+                                                p.wall_cut, p.wall_contact_gap, target)
     pk_area = bead_areas(radius, cut, p.wall_cut).sum()
     pair, w, lam, binfo = make_bonds(center, radius, cut, pk_area, p.n_bonds,
                                      p.bond_bead_area_ratio, p.g_min)
