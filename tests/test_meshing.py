@@ -1,0 +1,261 @@
+"""gmsh meshes: the tag contract, CCW triangles, region areas (read back by FreeFEM too)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from cemgran.config import preset, with_value
+from cemgran.meshing import BOND_TAG0, FREE_TAG, INTERFACE_TAG, WALL_TAGS, mesh_stage, read_msh
+from cemgran.packing import pack_stage, read_packing
+
+needs_freefem = pytest.mark.skipif(shutil.which("FreeFem++") is None, reason="no FreeFem++")
+
+
+def _small():
+    # The small preset's 52 bonds cannot be placed on 21 beads without crossings.
+    return with_value(preset("small"), "packing.n_bonds", 40)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("small")
+    cfg = _small()
+    pack_stage(cfg, out)
+    report = mesh_stage(cfg, out)
+    return cfg, out, report
+
+
+@pytest.fixture(scope="module")
+def block_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("block")
+    cfg = preset("block")
+    report = mesh_stage(cfg, out)
+    return cfg, out, report
+
+
+# ----------------------------------------------------------------------------- block
+
+
+def test_block_is_one_region_with_four_walls(block_run):
+    cfg, out, _report = block_run
+    W, H = cfg.cell.width, cfg.cell.height
+    assert not (out / "packing.h5").exists()
+    for name in ("loading", "wave"):
+        m = read_msh(out / "mesh" / f"{name}.msh")
+        assert set(m.triangle_tags) == {BOND_TAG0}
+        assert np.all(m.signed_areas() > 0)
+        assert m.region_areas()[BOND_TAG0] == pytest.approx(W * H, rel=1e-12)
+        lengths = m.edge_lengths()
+        assert set(lengths) == {1, 2, 3, 4}
+        assert lengths[1] == pytest.approx(W) and lengths[3] == pytest.approx(W)
+        assert lengths[2] == pytest.approx(H) and lengths[4] == pytest.approx(H)
+        # Each wall's edges lie on it.
+        for tag, (axis, value) in {1: (1, 0.0), 2: (0, W), 3: (1, H), 4: (0, 0.0)}.items():
+            pts = m.nodes[m.edges[m.edge_tags == tag]].reshape(-1, 2)
+            assert np.allclose(pts[:, axis], value)
+        # Uniform size: the mean edge is close to the requested size.
+        h = cfg.mesh.h_fine if name == "loading" else cfg.mesh.h_wave
+        assert lengths[1] / np.sum(m.edge_tags == 1) == pytest.approx(h, rel=0.05)
+    lab = json.loads((out / "mesh" / "labels.json").read_text())
+    assert lab == {"beads": [], "bonds": [BOND_TAG0], "walls": WALL_TAGS,
+                   "interface": INTERFACE_TAG, "free": FREE_TAG, "bond_tag0": BOND_TAG0}
+    assert json.loads((out / "mesh" / "report.json").read_text())["kind"] == "block"
+
+
+# ----------------------------------------------------------------------------- disks
+
+
+def _area_bounds(pk, h_bond, h_other):
+    """Chord-area bounds: a chord of length l ≤ h on radius R cuts off ≤ l·h²/(12R)."""
+    r = pk.radius
+    ra, rb = r[pk.pair[:, 0]], r[pk.pair[:, 1]]
+    w = pk.halfwidth
+    la, lb = 2 * ra * np.arcsin(w / ra), 2 * rb * np.arcsin(w / rb)
+    bond = (la / ra + lb / rb) * h_bond**2 / 12
+    bead = 2 * np.pi * r * max(h_bond, h_other) ** 2 / (12 * r)
+    return 1.05 * bead, 1.05 * bond
+
+
+def test_tags_follow_the_contract(small_run):
+    _cfg, out, _ = small_run
+    pk = read_packing(out / "packing.h5")
+    lab = json.loads((out / "mesh" / "labels.json").read_text())
+    assert lab["beads"] == [1 + i for i in range(pk.n_beads)]
+    assert lab["bonds"] == [BOND_TAG0 + j for j in range(pk.n_bonds)]
+    assert lab["walls"] == {"bottom": 1, "right": 2, "top": 3, "left": 4}
+    for name in ("loading", "wave"):
+        m = read_msh(out / "mesh" / f"{name}.msh")
+        assert set(m.triangle_tags) == set(lab["beads"]) | set(lab["bonds"])
+        assert set(m.edge_tags) == {1, 2, 3, 4, 5, 6}
+        assert np.all(m.signed_areas() > 0), "triangles must be counter-clockwise"
+        # No vertex without a triangle (FreeFEM would keep it).
+        assert len(np.unique(m.triangles)) == len(m.nodes)
+        lengths = m.edge_lengths()
+        # Wall labels: exactly the flat cuts, chord 2√(2Rc − c²) per cut bead.
+        c = pk.wall_cut
+        for k, tag in enumerate((1, 2, 3, 4)):
+            rr = pk.radius[pk.cut[:, k]]
+            assert lengths[tag] == pytest.approx(np.sum(2 * np.sqrt(2 * rr * c - c * c)),
+                                                 rel=1e-9)
+        # Interfaces: two arcs per bond, chords slightly shorter than the arcs.
+        r = pk.radius
+        w = pk.halfwidth
+        arcs = np.sum(2 * r[pk.pair[:, 0]] * np.arcsin(w / r[pk.pair[:, 0]])
+                      + 2 * r[pk.pair[:, 1]] * np.arcsin(w / r[pk.pair[:, 1]]))
+        assert lengths[5] <= arcs and lengths[5] == pytest.approx(arcs, rel=2e-3)
+        # Interface edges: each has a bead triangle on one side and a bond on the other.
+        _check_interface_sides(m)
+
+
+def _check_interface_sides(m):
+    edges = {}
+    for t, tri in enumerate(m.triangles):
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            edges.setdefault(frozenset((tri[a], tri[b])), []).append(m.triangle_tags[t])
+    for (a, b), tag in zip(m.edges, m.edge_tags):
+        sides = edges[frozenset((a, b))]
+        if tag == INTERFACE_TAG:
+            assert len(sides) == 2 and sorted(s >= BOND_TAG0 for s in sides) == [False, True]
+        else:
+            assert len(sides) == 1  # walls and free surface bound the sample
+
+
+def test_region_areas_match_the_analytic_areas(small_run):
+    cfg, out, report = small_run
+    pk = read_packing(out / "packing.h5")
+    mc = cfg.mesh
+    sizes = {"loading": (mc.h_fine, min(mc.h_coarse, 2.5 * mc.h_fine)),
+             "wave": (report["h_wave_bond_mm"], mc.h_wave)}
+    for name, (hb, ho) in sizes.items():
+        ra = read_msh(out / "mesh" / f"{name}.msh").region_areas()
+        bead = np.array([ra[1 + i] for i in range(pk.n_beads)])
+        bond = np.array([ra[BOND_TAG0 + j] for j in range(pk.n_bonds)])
+        bead_tol, bond_tol = _area_bounds(pk, hb, ho)
+        # Inscribed polygons: beads lose the chord segments, bonds gain those of
+        # their interfaces; both within the chord bound.
+        assert np.all(bead <= pk.bead_area * (1 + 1e-12))
+        assert np.all(pk.bead_area - bead <= bead_tol)
+        assert np.all(bond >= pk.area * (1 - 1e-12))
+        assert np.all(bond - pk.area <= bond_tol)
+        rep = report[name]
+        assert rep["bond_area_mesh_mm2"] == pytest.approx(bond.sum(), rel=1e-12)
+        assert rep["bond_area_exact_mm2"] == pytest.approx(pk.area.sum(), rel=1e-12)
+        assert rep["min_sicn"] > 0.3
+        assert rep["triangles"] > 1000
+
+
+def test_loading_mesh_is_graded_and_wave_mesh_uniform(small_run):
+    cfg, out, _ = small_run
+    mc = cfg.mesh
+    for name, lo, hi in (("loading", mc.h_fine, mc.h_coarse), ("wave", None, mc.h_wave)):
+        m = read_msh(out / "mesh" / f"{name}.msh")
+        p = m.nodes[m.triangles]
+        edge = np.sqrt(((p - p[:, [1, 2, 0]]) ** 2).sum(2)).max(1)
+        in_bond = m.triangle_tags >= BOND_TAG0
+        if name == "loading":
+            # Fine in bonds, much coarser somewhere in the bead cores.
+            assert np.median(edge[in_bond]) < 1.6 * lo
+            assert np.max(edge[~in_bond]) > 0.6 * hi
+        else:
+            # Bead triangles all of about h_wave (no core/periphery contrast).
+            assert np.percentile(edge[~in_bond], 95) < 1.5 * hi
+            assert np.percentile(edge[~in_bond], 5) > 0.4 * hi
+
+
+def test_occ_fragment_kernel_gives_the_same_sample(small_run, tmp_path):
+    cfg, out, report = small_run
+    shutil.copy(out / "packing.h5", tmp_path / "packing.h5")
+    occ = mesh_stage(cfg, tmp_path, kernel="occ")
+    for name in ("loading", "wave"):
+        a = read_msh(out / "mesh" / f"{name}.msh")
+        b = read_msh(tmp_path / "mesh" / f"{name}.msh")
+        ra, rb = a.region_areas(), b.region_areas()
+        assert set(ra) == set(rb)
+        for tag in ra:
+            assert rb[tag] == pytest.approx(ra[tag], rel=2e-2), tag
+        la, lb = a.edge_lengths(), b.edge_lengths()
+        for tag in (1, 2, 3, 4):
+            assert lb[tag] == pytest.approx(la[tag], rel=1e-6)
+        assert lb[5] == pytest.approx(la[5], rel=1e-2)
+        assert np.all(b.signed_areas() > 0)
+    assert occ["loading"]["bond_area_exact_mm2"] == report["loading"]["bond_area_exact_mm2"]
+
+
+def test_mesh_stage_needs_the_packing(tmp_path):
+    with pytest.raises(FileNotFoundError, match="cemgran pack"):
+        mesh_stage(_small(), tmp_path)
+
+
+def test_read_msh_rejects_other_formats(tmp_path):
+    bad = tmp_path / "bad.msh"
+    bad.write_text("$MeshFormat\n4.1 0 8\n$EndMeshFormat\n")
+    with pytest.raises(ValueError, match="2.2"):
+        read_msh(bad)
+
+
+# ----------------------------------------------------------------------------- FreeFEM
+
+
+def _freefem_check(mesh_path, work):
+    from cemgran.freefem import render, run
+
+    prog, _ = render("check_mesh.edp.j2", work / "check.edp", mesh=str(mesh_path),
+                     bond_tag0=BOND_TAG0, areas_file="areas.txt",
+                     curve_labels=[1, 2, 3, 4, 5, 6])
+    records = []
+    run(prog, timeout=120, progress=records.append)
+    areas = {}
+    for line in (work / "areas.txt").read_text().split("\n"):
+        if line.strip():
+            tag, a = line.split()
+            areas[int(tag)] = float(a)
+    lengths = {int(r["label"]): float(r["length"]) for r in records if "label" in r}
+    totals = next(r for r in records if "bond_area" in r)
+    counts = next(r for r in records if "nt" in r)
+    return areas, lengths, totals, counts
+
+
+@needs_freefem
+@pytest.mark.freefem
+@pytest.mark.parametrize("name", ["loading", "wave"])
+def test_freefem_reads_the_regions_and_labels(small_run, tmp_path, name):
+    cfg, out, _ = small_run
+    pk = read_packing(out / "packing.h5")
+    path = out / "mesh" / f"{name}.msh"
+    m = read_msh(path)
+    areas, lengths, totals, counts = _freefem_check(path, tmp_path)
+    assert int(counts["nt"]) == len(m.triangles) and int(counts["nv"]) == len(m.nodes)
+    ours = m.region_areas()
+    assert set(areas) == set(ours)
+    for tag, a in ours.items():
+        assert areas[tag] == pytest.approx(a, rel=1e-9)
+    for tag, ln in m.edge_lengths().items():
+        assert lengths[tag] == pytest.approx(ln, rel=1e-9)
+    # FreeFEM's own integrals against the analytic areas of packing.h5.
+    bead_tol, bond_tol = _area_bounds(pk, cfg.mesh.h_wave, cfg.mesh.h_wave)
+    assert float(totals["bond_area"]) == pytest.approx(pk.area.sum(), abs=bond_tol.sum())
+    assert float(totals["bead_area"]) == pytest.approx(pk.bead_area.sum(), abs=bead_tol.sum())
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_freefem_reads_the_block(block_run, tmp_path):
+    cfg, out, _ = block_run
+    W, H = cfg.cell.width, cfg.cell.height
+    areas, lengths, totals, _ = _freefem_check(out / "mesh" / "loading.msh", tmp_path)
+    assert areas == {BOND_TAG0: pytest.approx(W * H, rel=1e-12)}
+    assert float(totals["bead_area"]) == 0.0
+    assert lengths[1] == pytest.approx(W) and lengths[2] == pytest.approx(H)
+    assert lengths[5] == 0.0 and lengths[6] == 0.0
+
+
+def test_plot_mesh_and_zoom(small_run, tmp_path):
+    from cemgran.figures.packing import plot_mesh
+
+    _, out, _ = small_run
+    p = plot_mesh(out / "mesh" / "loading.msh", tmp_path / "fig3.png")
+    assert p.stat().st_size > 20000 and p.with_suffix(".pdf").is_file()
+    z = plot_mesh(out / "mesh" / "wave.msh", tmp_path / "fig8.png", window=(1, 3, 0, 1.5))
+    assert z.is_file()
