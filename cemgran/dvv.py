@@ -510,7 +510,8 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     refine : bool
         Refine the grid maximum (otherwise ``dvv`` is the best trial value).
     oversample : float
-        Log-grid density: the ``u`` step at ``tmax`` is ``1/(fs·oversample)`` in time.
+        Log-grid density: the ``u`` step at ``tmax`` is ``1/(rate·oversample)`` in time,
+        ``rate = fs``, or ``min(fs, 4 fmax)`` when a band is given.
     log_ratio : float
         The grid stage uses ``[max(tmin, tmax/log_ratio), tmax]``.
     chunk : int
@@ -558,7 +559,10 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     # ---- log-time grid (shared by all traces)
     t_lo = max(tmin, tmax / float(log_ratio), tw[0], 1.0 / fs)
     u1, u2 = math.log(t_lo), math.log(tmax)
-    du = 1.0 / (fs * tmax * float(oversample))
+    # u step: at tmax, one sample interval (/oversample); with a band, coarser down to
+    # 1/(4 fmax) (the band stays below the resampled grid's Nyquist frequency)
+    rate = fs if fmax is None else min(fs, 4.0 * fmax)
+    du = 1.0 / (rate * tmax * float(oversample))
     m_lo = math.floor(math.log(1 - max_stretch) / du) - 2
     m_hi = math.ceil(math.log(1 + max_stretch) / du) + 2
     nj_win = math.floor((u2 - u1) / du) + 1          # u samples inside the window
@@ -623,11 +627,14 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
             spl = _Spline3(R[a:b])
             h = eps_grid[1] - eps_grid[0]
             for _ in range(2):
-                _c0, c1, c2 = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs, deriv=2)
+                c0, c1, c2 = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs, deriv=2)
                 with np.errstate(invalid="ignore", divide="ignore"):
                     d = np.where(c2 < 0, -c1 / c2, 0.0)
-                e = np.clip(e + np.clip(d, -h, h), -max_stretch, max_stretch)
-            cc[a:b] = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs)[0]
+                d = np.clip(d, -h, h)
+                e = np.clip(e + d, -max_stretch, max_stretch)
+            # cc at the final stretch from the last step's quadratic model (the step is
+            # tiny after two Newton iterations: exact to far below the noise)
+            cc[a:b] = c0 + c1 * d + 0.5 * c2 * d * d
         else:
             cc[a:b] = cg[np.arange(b - a), k]
         eps[a:b] = e
