@@ -776,7 +776,8 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
         # the phase of bin f carries the delay at f̂ = f - Im(F_w' F_w*)/(2π|F_w|²), not
         # at f; fitting against f biases |δt| low by 1-2 % (a pure shift shows it).
         # Kept power-weighted (numerator here, smoothed below): stable at nulls.
-        fre.append(fsub * (F.real ** 2 + F.imag ** 2) - (Fd * np.conj(F)).imag / (2 * np.pi))
+        fre.append(fsub * (F.real ** 2 + F.imag ** 2)
+                   - (Fd.imag * F.real - Fd.real * F.imag) / (2 * np.pi))
         g += np.gradient(S, axis=2) ** 2
     Fr, Fc = out
     # lapse time the window's delay refers to: centroid of the tapered derivative energy
@@ -987,7 +988,7 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
                tmin: float | None = None, tmax: float | None = None, t0: float = 0.0,
                taper: float = 0.85, pad: int = 4, max_dt: float | None = None,
                intercept: bool = False, time_reference: str = "energy", track: bool = True,
-               chunk: int = 16) -> dict:
+               chunk: int = 8) -> dict:
     """Moving-window cross-spectrum (doublet) on many trace pairs at once.
 
     Per window (length ``window``, advanced by ``step``; centres from the actual sample
