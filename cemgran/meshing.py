@@ -17,11 +17,24 @@ The mesh contract (gmsh physical groups = FreeFEM labels and regions):
 * curves: walls bottom 1, right 2, top 3, left 4 (the parts of the sample's boundary
   on each wall), 5 bead/bond interfaces, 6 the free surface facing the void.
 
-Geometry is built with gmsh's OpenCASCADE kernel: disks (cut flat by the walls they
-touch, see :mod:`cemgran.packing`) and bond strips are fragmented together so that
-the interfaces are shared curves, and the physical groups are assigned after the
-fragment from the bounding boxes/centres of the resulting entities. Triangles are
-checked counter-clockwise (signed area > 0) and reversed per surface if needed.
+Geometry (default ``kernel="geo"``): every curve is computed analytically and shared
+by construction — bead circles split at the ends of their bond interfaces and wall
+cuts, bonds bounded by their two interface arcs and two straight sides — so the
+interfaces are conforming without any boolean operation (0.1 s at paper scale).
+``kernel="occ"`` builds the same shapes with OpenCASCADE (disks cut by the walls,
+strips cut by their disks, one ``fragment``, physical groups assigned after it) as a
+cross-check; it takes ~8 s at paper scale. The 1D mesh of every curve is prescribed
+(uniform spacing: ``h_fine`` on bond curves, the periphery size elsewhere), which
+keeps gmsh from integrating the size field along 5000 curves (30 s); the 2D mesh
+follows Distance + Threshold fields. Triangles are checked counter-clockwise
+(signed area > 0) and reversed per surface if needed; element quality is gmsh's
+minimum SICN.
+
+Sizes. Loading mesh: ``mesh.h_fine`` on the bonds' curves (interfaces and sides),
+``periphery_factor · h_fine`` on the beads' free surfaces, both growing linearly to
+``mesh.h_coarse`` over ``mesh.grading_distance``. Wave mesh: ``mesh.h_wave``
+everywhere except the bonds, meshed at ``wave_bond_factor · h_wave`` (a 10-µm-thick
+bond meshed at ``h_wave`` would be slivers), back to ``h_wave`` within ``2 h_wave``.
 """
 
 from __future__ import annotations
@@ -139,51 +152,52 @@ def read_msh(path: str | Path) -> Msh:
     """
     path = Path(path)
     lines = path.read_text().split("\n")
-    i = 0
     nodes = None
-    node_index: dict[int, int] = {}
-    tris, ttags, edges, etags = [], [], [], []
+    tris = ttags = edges = etags = None
     fmt_ok = False
+    i = 0
     while i < len(lines):
         head = lines[i].strip()
         if head == "$MeshFormat":
-            version = lines[i + 1].split()[0]
+            version, binary = lines[i + 1].split()[:2]
             if not version.startswith("2."):
                 raise ValueError(f"{path}: MSH version {version}, expected 2.2")
-            if lines[i + 1].split()[1] != "0":
+            if binary != "0":
                 raise ValueError(f"{path}: binary MSH is not supported")
             fmt_ok = True
             i += 2
         elif head == "$Nodes":
             n = int(lines[i + 1])
-            block = np.array([lines[i + 2 + k].split() for k in range(n)], dtype=float)
+            block = np.array(" ".join(lines[i + 2:i + 2 + n]).split(), dtype=float)
+            block = block.reshape(n, 4)
             ids = block[:, 0].astype(np.int64)
-            node_index = {int(t): k for k, t in enumerate(ids)}
+            lookup = np.full(ids.max() + 1, -1, dtype=np.int64)
+            lookup[ids] = np.arange(n)
             nodes = block[:, 1:3].copy()
             i += 2 + n
         elif head == "$Elements":
             n = int(lines[i + 1])
-            for k in range(n):
-                parts = lines[i + 2 + k].split()
-                etype, ntags = int(parts[1]), int(parts[2])
-                tag = int(parts[3]) if ntags > 0 else 0
-                conn = [node_index[int(v)] for v in parts[3 + ntags:]]
-                if etype == 2:
-                    tris.append(conn)
-                    ttags.append(tag)
-                elif etype == 1:
-                    edges.append(conn)
-                    etags.append(tag)
+            rows = lines[i + 2:i + 2 + n]
+            # Element lines differ in length: index the flat token array by line offsets.
+            counts = np.array([r.strip().count(" ") + 1 for r in rows], dtype=np.int64)
+            flat = np.array(" ".join(r.strip() for r in rows).split(), dtype=np.int64)
+            off = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            etype, ntags = flat[off + 1], flat[off + 2]
+            tag = np.where(ntags > 0, flat[off + 3], 0)
+            start = off + 3 + ntags
+            t = etype == 2
+            e = etype == 1
+            tris = lookup[flat[start[t][:, None] + np.arange(3)]]
+            ttags = tag[t]
+            edges = lookup[flat[start[e][:, None] + np.arange(2)]]
+            etags = tag[e]
             i += 2 + n
         else:
             i += 1
-    if not fmt_ok or nodes is None:
+    if not fmt_ok or nodes is None or tris is None:
         raise ValueError(f"{path}: not an MSH 2.2 mesh")
-    return Msh(nodes=nodes,
-               triangles=np.asarray(tris, dtype=np.int64).reshape(-1, 3),
-               triangle_tags=np.asarray(ttags, dtype=np.int64),
-               edges=np.asarray(edges, dtype=np.int64).reshape(-1, 2),
-               edge_tags=np.asarray(etags, dtype=np.int64))
+    return Msh(nodes=nodes, triangles=tris.reshape(-1, 3), triangle_tags=ttags,
+               edges=edges.reshape(-1, 2), edge_tags=etags)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -646,7 +660,7 @@ def _summarise_areas(mesh_rep: dict, bead_tags: list[int], bond_tags: list[int],
 
 def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "geo",
                threads: int = 1, periphery_factor: float = 2.5,
-               wave_bond_factor: float = 0.5) -> dict:
+               wave_bond_factor: float = 0.5, figures: bool = True) -> dict:
     """Build both meshes of a run: ``DIR/mesh/{loading,wave}.msh``, labels and report.
 
     Parameters
@@ -671,6 +685,9 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
         Wave mesh: size on the bonds' curves = this × ``mesh.h_wave``, back to
         ``h_wave`` within ``2 h_wave``: a bond only ~10 µm thick meshed at ``h_wave``
         would be slivers.
+    figures : bool
+        Also draw ``DIR/figures/fig3_loading_mesh.png`` and ``fig8_wave_mesh.png``
+        (a window of at most 4 × 2.5 mm in the middle of the cell, as Figures 3 and 8).
 
     Returns
     -------
@@ -726,6 +743,18 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
                                        h_wb, m.h_wave, m.h_wave, 2 * m.h_wave)
     for key in ("loading", "wave"):
         _summarise_areas(report[key], lab["beads"], lab["bonds"], bead_exact, bond_exact)
+    if figures:
+        from .figures.packing import plot_mesh
+
+        tf = time.perf_counter()
+        wx, wy = min(4.0, W), min(2.5, H)
+        window = (W / 2 - wx / 2, W / 2 + wx / 2, H / 2 - wy / 2, H / 2 + wy / 2)
+        for key, fig in (("loading", "fig3_loading_mesh.png"), ("wave", "fig8_wave_mesh.png")):
+            rep = report[key]
+            plot_mesh(mesh_dir / f"{key}.msh", out_dir / "figures" / fig, window=window,
+                      title=f"{key} mesh (window): {rep['triangles']} triangles, "
+                            f"{rep['nodes']} nodes, min SICN {rep['min_sicn']:.2f}")
+        report["figure_time_s"] = round(time.perf_counter() - tf, 3)
     report["total_time_s"] = round(time.perf_counter() - t0, 3)
     atomic_write_text(mesh_dir / "labels.json", json.dumps(lab, indent=1) + "\n")
     atomic_write_text(mesh_dir / "report.json", json.dumps(report, indent=1) + "\n")

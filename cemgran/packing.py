@@ -8,10 +8,12 @@ Construction (:func:`generate_packing`, pure and seeded):
    (the rescaled radii may leave the drawn range by that factor, a few %).
 2. Positions: a soft-disk quench. Centres start uniformly at random; an overlap
    energy ``Σ (Ri + Rj + g − dij)₊²`` with the skin ``g`` slightly above ``g_min`` is
-   minimised with L-BFGS-B, walls entering as bounds on the centres. The quench
-   from random positions is isotropic (no growth direction, no gravity), which
-   the bond fabric inherits. If the target is too dense for one quench, the radii
-   are grown to their final size in a few steps.
+   minimised with L-BFGS-B, walls entering as bounds on the centres, while the
+   radii grow to full size in three steps (0.9, 0.96, 1). The quench from random
+   positions is isotropic (no growth direction, no gravity), which the bond fabric
+   inherits. When it jams short of zero energy (small, wall-dominated samples),
+   radii of random bead pairs are swapped and a swap is kept when it lowers the
+   energy: the drawn radius set is unchanged, only who sits where.
 3. Walls (documented choice): a bead whose gap to a wall is below
    ``packing.wall_contact_gap`` is moved onto the wall and cut flat by it to the
    depth ``packing.wall_cut``: its centre lies at ``R − wall_cut`` from the wall and
@@ -791,7 +793,7 @@ def fabric_statistics(pk: Packing, n_angle_bins: int = 36, n_length_bins: int = 
         over [0, 2π) counting each bond at θ and θ + π (panel b, a probability
         density in 1/rad); ``length_edges`` / ``length_density`` (panel c, 1/mm);
         the fabric tensor ``F = ⟨n ⊗ n⟩`` and its anisotropy ``2 (λ1 − λ2)/(λ1 + λ2)``
-        (0 for an isotropic fabric, ≈ 2√(1/M)·... for M random directions), its
+        (0 for an isotropic fabric; its rms is 2/√M for M random directions), its
         principal direction, the correlation between length and cos 2θ, and
         summary numbers (count, fraction, ratio, gaps below 0.05 mm, wall beads).
     """

@@ -117,14 +117,28 @@ def plot_mesh(path: str | Path, out: str | Path, window: tuple | None = None,
 
     m = read_msh(path)
     fig, ax = plt.subplots(figsize=(12, 4.8) if window is None else (8, 6))
-    is_bond = m.triangle_tags >= BOND_TAG0
-    ax.tripcolor(m.nodes[:, 0], m.nodes[:, 1], m.triangles, facecolors=is_bond.astype(float),
+    tris, ttags, edges, etags = m.triangles, m.triangle_tags, m.edges, m.edge_tags
+    if window is not None:
+        # Draw only what the window shows (a paper-scale mesh has ~10⁵ triangles).
+        x0, x1, y0, y1 = window
+        pad = 0.05 * max(x1 - x0, y1 - y0)
+
+        def inside(pts):
+            return ((pts[..., 0] > x0 - pad) & (pts[..., 0] < x1 + pad)
+                    & (pts[..., 1] > y0 - pad) & (pts[..., 1] < y1 + pad)).any(axis=-1)
+
+        keep = inside(m.nodes[tris])
+        tris, ttags = tris[keep], ttags[keep]
+        keep = inside(m.nodes[edges])
+        edges, etags = edges[keep], etags[keep]
+    is_bond = ttags >= BOND_TAG0
+    ax.tripcolor(m.nodes[:, 0], m.nodes[:, 1], tris, facecolors=is_bond.astype(float),
                  cmap=plt.matplotlib.colors.ListedColormap(["0.85", "salmon"]),
                  edgecolors="0.35", lw=0.1 if window is None else 0.3)
     for tag, colour in WALL_COLOURS.items():
-        sel = m.edge_tags == tag
+        sel = etags == tag
         if np.any(sel):
-            seg = m.nodes[m.edges[sel]]
+            seg = m.nodes[edges[sel]]
             ax.add_collection(LineCollection(seg, colors=colour, lw=0.8,
                                              label=f"{tag}: {WALL_NAMES[tag]}"))
     ax.set_aspect("equal")
