@@ -761,12 +761,13 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     fsub = f[lo:hi + 1]
     out = []
     fre = []
-    g = np.zeros(R.shape[:1] + idx.shape)
+    g = np.zeros(R.shape[:1] + (idx.shape[0], nw - 1))
     buf = np.zeros(R.shape[:1] + idx.shape[:1] + (nfft,))   # zero-padded once (faster
+    basis = np.stack([np.full(nw, 1.0 / nw), xc / (xc * xc).sum()], axis=1)
     for X in (R, C):                                          # than rfft(n=nfft) padding)
         S = X[:, idx]
-        S = S - S.mean(axis=2, keepdims=True)
-        S = S - ((S * xc).sum(axis=2, keepdims=True) / (xc * xc).sum()) * xc
+        cf = np.einsum("ijk,kl->ijl", S, basis, optimize=False)   # mean and slope
+        S -= cf[:, :, :1] + cf[:, :, 1:] * xc
         np.multiply(S, tap, out=buf[:, :, :nw])
         F = sfft.rfft(buf, axis=2)[:, :, lo:hi + 1]
         np.multiply(S, dtap, out=buf[:, :, :nw])
@@ -778,14 +779,14 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
         # Kept power-weighted (numerator here, smoothed below): stable at nulls.
         fre.append(fsub * (F.real ** 2 + F.imag ** 2)
                    - (Fd.imag * F.real - Fd.real * F.imag) / (2 * np.pi))
-        g += np.gradient(S, axis=2) ** 2
+        g += np.diff(S, axis=2) ** 2                          # s'² at half samples
     Fr, Fc = out
     # lapse time the window's delay refers to: centroid of the tapered derivative energy
     # (a delay estimate weights local delays by w² s'²); the geometric centre is biased
     # when the coda decays inside the window
-    g *= tap ** 2
+    g *= (0.5 * (tap[1:] + tap[:-1])) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
-        toff = (g * np.arange(nw)).sum(axis=2) / g.sum(axis=2)
+        toff = (g * (np.arange(nw - 1) + 0.5)).sum(axis=2) / g.sum(axis=2)
     toff = np.where(np.isfinite(toff), toff, (nw - 1) / 2)
     X = Fr * np.conj(Fc)                             # phase = 2π f δt, δt = t_cur - t_ref
     Pr = (Fr * np.conj(Fr)).real
