@@ -259,3 +259,22 @@ def test_plot_mesh_and_zoom(small_run, tmp_path):
     assert p.stat().st_size > 20000 and p.with_suffix(".pdf").is_file()
     z = plot_mesh(out / "mesh" / "wave.msh", tmp_path / "fig8.png", window=(1, 3, 0, 1.5))
     assert z.is_file()
+
+
+def test_mesh_stage_runs_in_a_worker_thread(tmp_path):
+    # gmsh must not install its SIGINT handler (signal only works in the main thread).
+    import threading
+
+    result = {}
+
+    def work():
+        try:
+            result["report"] = mesh_stage(preset("block"), tmp_path, figures=False)
+        except Exception as exc:  # noqa: BLE001 - reported below
+            result["error"] = exc
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join(60)
+    assert "error" not in result, result.get("error")
+    assert result["report"]["loading"]["triangles"] > 100
