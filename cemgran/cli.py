@@ -126,29 +126,33 @@ def cmd_probe(args) -> int:
 
 
 def cmd_dvv(args) -> int:
-    import obspy
-
     from .dvv import measure_pair
+    from .traces import read_stream
 
     def _one(path: str):
-        st = obspy.read(path)
+        st = read_stream(path, summed=args.receiver is None)
+        if args.receiver is not None:
+            if not 0 <= args.receiver < len(st):
+                raise ValueError(f"--receiver {args.receiver} is out of range: {path} holds "
+                                 f"{len(st)} traces")
+            return st[args.receiver]
         if len(st) != 1:
-            raise ValueError(f"{path} holds {len(st)} traces; give a file with one trace")
+            raise ValueError(f"{path} holds {len(st)} traces; pick one with --receiver N")
         return st[0]
 
     ref, cur = _one(args.ref), _one(args.cur)
     params = {k: v for k, v in dict(tmin=args.tmin, tmax=args.tmax, fmin=args.fmin,
                                     fmax=args.fmax, window=args.window, step=args.step,
                                     max_stretch=args.max_stretch).items() if v is not None}
-    result = measure_pair(ref, cur, method=args.method, **params)
-    d = result.to_dict()
+    result = measure_pair(ref, cur, method=args.method, units=args.units, **params)
+    d = result.to_dict(details=args.details)
     if args.json:
-        print(json.dumps(d, indent=2, default=float))
+        print(json.dumps(d, indent=2))
     else:
-        extra = f"cc = {d['cc']:.4f}" if "cc" in d and d["cc"] is not None else \
-            f"coherence = {d.get('coherence', float('nan')):.4f}"
+        quality = (f"cc = {d['cc']:.4f}" if d.get("cc") is not None
+                   else f"coherence = {d.get('coherence') or float('nan'):.4f}")
         print(f"dv/v = {100 * d['dvv']:+.4f} % ± {100 * d['error']:.4f} % "
-              f"({args.method}, {extra})")
+              f"({args.method}, {quality})")
     return 0
 
 
@@ -231,16 +235,25 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="probes run side by side")
     p.set_defaults(func=cmd_probe)
 
-    p = sub.add_parser("dvv", help="dv/v between two traces obspy can read")
+    p = sub.add_parser("dvv", help="dv/v between two traces (probe.h5, cemgran exports, or "
+                       "any file obspy reads)")
     p.add_argument("ref", help="reference trace file")
     p.add_argument("cur", help="current trace file")
     p.add_argument("--method", choices=("stretching", "mwcs"), default="stretching")
-    for name, unit in (("tmin", "s"), ("tmax", "s"), ("fmin", "Hz"), ("fmax", "Hz"),
-                       ("window", "s"), ("step", "s")):
-        p.add_argument(f"--{name}", type=float, help=f"{name} ({unit}, in the file's time base)")
+    p.add_argument("--units", choices=("s", "us"), default="s",
+                   help="unit of the time options (frequencies in Hz with s, MHz with us)")
+    for name, what in (("tmin", "start of the lapse-time window"),
+                       ("tmax", "end of the lapse-time window (0: end of record)"),
+                       ("fmin", "lowest frequency"), ("fmax", "highest frequency"),
+                       ("window", "MWCS window length"), ("step", "MWCS window step")):
+        p.add_argument(f"--{name}", type=float, help=what)
     p.add_argument("--max-stretch", type=float, dest="max_stretch",
                    help="largest |dv/v| searched by stretching")
+    p.add_argument("--receiver", type=int, help="receiver index in a multi-trace file "
+                   "(default: a probe.h5 is summed over its receivers)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--details", action="store_true",
+                   help="include per-window / per-trial arrays in the JSON")
     p.set_defaults(func=cmd_dvv)
 
     p = sub.add_parser("render", help="render a FreeFEM program to run by hand")

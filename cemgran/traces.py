@@ -272,7 +272,9 @@ def write_asdf_like(stream: Stream, path: str | Path, provenance_attrs: dict | N
         wf = h.create_group("Waveforms")
         for k, tr in enumerate(stream):
             st = tr.stats
-            g = wf.require_group(f"{st.network}.{st.station}")
+            # "." alone (no network, no station) would name the parent group itself in HDF5.
+            key = f"{st.network}.{st.station}"
+            g = wf.require_group(key if key != "." else "_._")
             ds = g.create_dataset(f"{tr.id}__{k:05d}", data=np.asarray(tr.data, np.float64))
             ds.attrs["starttime"] = np.int64(st.starttime.ns)
             ds.attrs["sampling_rate"] = np.float64(st.sampling_rate)

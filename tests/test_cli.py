@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from cemgran.cli import main
 from cemgran.config import load_config
 
@@ -40,3 +42,53 @@ def test_console_script_help():
     assert out.returncode == 0
     for cmd in ("config", "pack", "mesh", "load", "probe", "dvv", "render", "run", "report"):
         assert cmd in out.stdout
+
+
+def _coda(t_us, seed=3):
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    out = np.zeros_like(t_us)
+    for f, ph in zip(rng.uniform(1.0, 2.0, 30), rng.uniform(0, 6.28, 30)):
+        out += np.sin(2 * np.pi * f * t_us + ph)
+    return out * np.exp(-t_us / 20)
+
+
+def test_dvv_command_recovers_a_known_stretch(tmp_path, capsys):
+    import json
+
+    import numpy as np
+    from obspy import Stream, Trace, UTCDateTime
+
+    from cemgran.traces import write_asdf_like
+
+    fs_hz = 25e6
+    t_us = np.arange(0, 40, 1e6 / fs_hz)
+    eps = 3e-3                                  # current medium 0.3 % faster
+    paths = []
+    for name, data in (("ref", _coda(t_us)), ("cur", _coda(t_us * (1 + eps)))):
+        tr = Trace(data=data, header={"sampling_rate": fs_hz, "starttime": UTCDateTime(0),
+                                      "station": name.upper()})
+        paths.append(write_asdf_like(Stream([tr]), tmp_path / f"{name}.h5"))
+    assert main(["dvv", str(paths[0]), str(paths[1]), "--method", "stretching", "--json",
+                 "--units", "us", "--tmin", "2", "--tmax", "38"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["dvv"] == pytest.approx(eps, abs=1e-5)
+    assert out["cc"] > 0.99 and out["error"] > 0
+    assert main(["dvv", str(paths[0]), str(paths[1]), "--method", "mwcs", "--units", "us",
+                 "--fmin", "1.0", "--fmax", "2.0", "--window", "4", "--step", "1",
+                 "--tmin", "2", "--tmax", "38"]) == 0
+    line = capsys.readouterr().out
+    assert line.startswith("dv/v = +0.3")
+
+
+def test_dvv_command_rejects_mismatched_rates(tmp_path, capsys):
+    import numpy as np
+    from obspy import Stream, Trace
+
+    from cemgran.traces import write_asdf_like
+
+    a = write_asdf_like(Stream([Trace(np.ones(100), {"sampling_rate": 1e6})]), tmp_path / "a.h5")
+    b = write_asdf_like(Stream([Trace(np.ones(100), {"sampling_rate": 2e6})]), tmp_path / "b.h5")
+    assert main(["dvv", str(a), str(b)]) == 1
+    assert "different sampling rates" in capsys.readouterr().err

@@ -14,16 +14,15 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from . import save_figure
+
 __all__ = ["fig12_velocity", "fig13_d_macro", "fig14_doublet", "fig16_anisotropy",
            "mwcs_diagnostic", "stretching_diagnostic"]
 
 
 def _save(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    return path
+    return save_figure(fig, path, dpi)
 
 
 def _arr(x: Any, name: str, n: int | None = None) -> np.ndarray:
