@@ -457,8 +457,12 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
     ----------
     mesh_source : {"auto", "wave", "loading"}
         For ``initial``: ``auto``/``wave`` uses ``DIR/mesh/wave.msh`` (uniform, d = 0) as is;
-        ``loading`` re-meshes ``DIR/mesh/loading.msh`` uniformly with adaptmesh, exactly as a
-        loading state is (isolates the bias of the re-meshing). Other states always come from
+        ``loading`` re-meshes the loading stage's own ``states/initial`` (or, before the
+        loading stage ran, ``DIR/mesh/loading.msh``) uniformly with adaptmesh, exactly as
+        every loading state is. The two differ by a re-meshing bias (about −0.65 % in V on
+        the paper and small samples: the gmsh wave mesh and an adaptmesh of the graded
+        loading mesh resolve the thin bonds differently), so a dV/V series against the
+        initial state should use ``loading``. Other states always come from
         ``DIR/loading/states/<state>/{mesh.msh,damage.txt}`` re-meshed at ``mesh.h_wave``.
     """
     out = Path(out_dir)
@@ -467,6 +471,9 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
         raise ConfigError("mesh_source", mesh_source, '"auto", "wave" or "loading"')
     if state == "initial":
         if mesh_source == "loading":
+            sdir = out / "loading" / "states" / "initial"
+            if (sdir / "mesh.msh").is_file() and (sdir / "damage.txt").is_file():
+                return StateInput(sdir / "mesh.msh", "freefem", sdir / "damage.txt", h)
             return StateInput(require_file(out / "mesh" / "loading.msh", "cemgran mesh"),
                               "gmsh", None, h)
         return StateInput(require_file(out / "mesh" / "wave.msh", "cemgran mesh"), "gmsh",
