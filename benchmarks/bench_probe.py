@@ -1,11 +1,13 @@
 """Benchmark of the wave probing stage: sizes, factorisation, time per step, memory.
 
 For each probe it prints the degrees of freedom, the number of steps, the factorisation
-time (the first solve, done once), the median-free figures FreeFEM measures itself (best
-of three lone back-substitutions, mean time per Newmark step including the receiver
-product and the trace output) and their ratio, the wall time of the whole probe (re-mesh,
-assembly, factorisation, loop, HDF5) and the peak resident memory of the FreeFEM process.
-Each probe runs in a fresh worker process so that the peak memory is its own.
+time (the first solve, done once), two figures FreeFEM measures itself with clock() (CPU
+seconds): a lone back-substitution (best of three) and the mean time of a Newmark step
+(matrix-vector product, back-substitution, receiver product, trace output), and their
+ratio; then the wall time of the whole probe (re-mesh, assembly, factorisation, loop,
+HDF5) and the peak resident memory of the FreeFEM process. Each probe runs in a fresh
+worker process so that the peak memory is its own. On a shared machine the wall time
+includes the waits for a core; the CPU figures do not.
 
 Usage::
 
