@@ -175,6 +175,31 @@ def summed_trace(traces: np.ndarray, receiver_region: np.ndarray | None = None) 
     return traces[np.asarray(receiver_region) > 0].sum(axis=0)
 
 
+def coherent_fraction(traces: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Share of the trace energy that is coherent along the reception wall.
+
+    ``(mean_i x_i)² / mean_i x_i²`` summed over the time samples ``mask``: 1 for a plane
+    front (every receiver records the same signal), about 1/n for n independent signals.
+    A coda of multiply scattered waves depends on the position and scores low; the
+    reverberations of a coherent wave score high (section 3.3: the summed trace "enhances
+    the coherent arrivals" while the codas "tend to cancel").
+
+    Parameters
+    ----------
+    traces : (n, nt) array
+        Traces of the receivers that touch the sample.
+    mask : (nt,) bool array, optional
+        Time samples to use (default: all).
+    """
+    x = np.asarray(traces, dtype=float)
+    if mask is not None:
+        x = x[:, np.asarray(mask, dtype=bool)]
+    total = float(np.mean(x ** 2))
+    if total == 0:
+        raise ValueError("coherent_fraction: the traces are zero on the selected samples")
+    return float(np.mean(x.mean(axis=0) ** 2) / total)
+
+
 def bead_gathers(receiver_bead: np.ndarray) -> dict[int, np.ndarray]:
     """Receiver indices grouped by the bead they sit on (Figure 10a), in wall order."""
     receiver_bead = np.asarray(receiver_bead)

@@ -22,6 +22,7 @@ from cemgran.probing import (
     WaveMaterials,
     auto_dt,
     auto_duration,
+    coherent_fraction,
     probe_dir,
     probe_tasks,
     pulse,
@@ -137,6 +138,17 @@ def test_bad_inputs_are_rejected_before_running(tmp_path):
         run_wave(tmp_path, mesh, materials=m, frequency_MHz=1.5, dt_us=0.2, nsteps=3)
     with pytest.raises(FileNotFoundError, match="cemgran"):
         run_wave(tmp_path, tmp_path / "none.msh", materials=m, frequency_MHz=1.5, nsteps=3)
+
+
+def test_coherent_fraction_separates_front_from_coda():
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 10, 2001)
+    front = np.tile(np.sin(2 * np.pi * t), (50, 1))
+    assert coherent_fraction(front) == pytest.approx(1.0)
+    coda = rng.standard_normal((50, len(t)))
+    assert coherent_fraction(coda) == pytest.approx(1 / 50, rel=0.2)
+    mixed = front + coda
+    assert coherent_fraction(mixed, t < 5) == pytest.approx(1 / 3, rel=0.2)  # 0.5 / 1.5
 
 
 def test_first_peak_picker_on_a_sampled_pulse():
