@@ -658,9 +658,20 @@ def _summarise_areas(mesh_rep: dict, bead_tags: list[int], bond_tags: list[int],
     mesh_rep["region_areas"] = {"beads": bead_mesh.tolist(), "bonds": bond_mesh.tolist()}
 
 
+def _option(value: float | None, section, key: str, default: float) -> float:
+    if value is not None:
+        out = float(value)
+    else:
+        out = float(getattr(section, key, default))
+    if not out > 0:
+        raise ValueError(f"mesh.{key} = {out!r} is invalid; allowed: > 0")
+    return out
+
+
 def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "geo",
-               threads: int = 1, periphery_factor: float = 2.5,
-               wave_bond_factor: float = 0.5, figures: bool = True) -> dict:
+               threads: int = 1, periphery_factor: float | None = None,
+               wave_bond_factor: float | None = None, wave_grading: float | None = None,
+               figures: bool = True) -> dict:
     """Build both meshes of a run: ``DIR/mesh/{loading,wave}.msh``, labels and report.
 
     Parameters
@@ -678,13 +689,17 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
         ``fragment`` (slower; a cross-check).
     threads : int
         gmsh threads for the 2D meshing of the surfaces.
-    periphery_factor : float
+    periphery_factor : float, optional
         Loading mesh: size on the beads' free surfaces = this × ``mesh.h_fine``
         (capped at ``mesh.h_coarse``); the bonds and their interfaces get ``h_fine``.
-    wave_bond_factor : float
-        Wave mesh: size on the bonds' curves = this × ``mesh.h_wave``, back to
-        ``h_wave`` within ``2 h_wave``: a bond only ~10 µm thick meshed at ``h_wave``
-        would be slivers.
+        Default: ``cfg.mesh.periphery_factor`` if the config has it, else 3.
+    wave_bond_factor : float, optional
+        Wave mesh: size on the bonds' curves = this × ``mesh.h_wave`` (a bond only
+        ~10 µm thick meshed at ``h_wave`` would be slivers, and its area would be off
+        by the chord error). Default: ``cfg.mesh.wave_bond_factor`` or 0.3.
+    wave_grading : float, optional
+        Wave mesh: the bond size grows back to ``h_wave`` over this × ``h_wave``.
+        Default: ``cfg.mesh.wave_grading`` or 1.
     figures : bool
         Also draw ``DIR/figures/fig3_loading_mesh.png`` and ``fig8_wave_mesh.png``
         (a window of at most 4 × 2.5 mm in the middle of the cell, as Figures 3 and 8).
@@ -726,6 +741,10 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
             return build_packing_geo(gmsh, pk)
 
     lab = labels(n_beads, n_bonds)
+    # Keyword, else a config key of that name (once the config has it), else default.
+    periphery_factor = _option(periphery_factor, m, "periphery_factor", 3.0)
+    wave_bond_factor = _option(wave_bond_factor, m, "wave_bond_factor", 0.3)
+    wave_grading = _option(wave_grading, m, "wave_grading", 1.0)
     h_per = min(m.h_coarse, periphery_factor * m.h_fine)
     h_wb = min(m.h_wave, wave_bond_factor * m.h_wave)
     report["h_periphery_mm"] = h_per
@@ -740,7 +759,7 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
         report["loading"] = mesh_geometry(gmsh, geo, mesh_dir / "loading.msh",
                                           m.h_fine, h_per, m.h_coarse, m.grading_distance)
         report["wave"] = mesh_geometry(gmsh, geo, mesh_dir / "wave.msh",
-                                       h_wb, m.h_wave, m.h_wave, 2 * m.h_wave)
+                                       h_wb, m.h_wave, m.h_wave, wave_grading * m.h_wave)
     for key in ("loading", "wave"):
         _summarise_areas(report[key], lab["beads"], lab["bonds"], bead_exact, bond_exact)
     if figures:

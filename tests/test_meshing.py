@@ -126,7 +126,7 @@ def test_region_areas_match_the_analytic_areas(small_run):
     cfg, out, report = small_run
     pk = read_packing(out / "packing.h5")
     mc = cfg.mesh
-    sizes = {"loading": (mc.h_fine, min(mc.h_coarse, 2.5 * mc.h_fine)),
+    sizes = {"loading": (mc.h_fine, report["h_periphery_mm"]),
              "wave": (report["h_wave_bond_mm"], mc.h_wave)}
     for name, (hb, ho) in sizes.items():
         ra = read_msh(out / "mesh" / f"{name}.msh").region_areas()
@@ -159,9 +159,11 @@ def test_loading_mesh_is_graded_and_wave_mesh_uniform(small_run):
             assert np.median(edge[in_bond]) < 1.6 * lo
             assert np.max(edge[~in_bond]) > 0.6 * hi
         else:
-            # Bead triangles all of about h_wave (no core/periphery contrast).
+            # Bead triangles of about h_wave (no core/periphery contrast); only the
+            # bonds and their immediate surroundings are finer.
             assert np.percentile(edge[~in_bond], 95) < 1.5 * hi
-            assert np.percentile(edge[~in_bond], 5) > 0.4 * hi
+            assert 0.6 * hi < np.median(edge[~in_bond]) < 1.3 * hi
+            assert np.median(edge[in_bond]) < 0.6 * hi
 
 
 def test_occ_fragment_kernel_gives_the_same_sample(small_run, tmp_path):
