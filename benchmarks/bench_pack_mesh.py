@@ -18,6 +18,10 @@ from cemgran.config import preset, with_value
 from cemgran.meshing import mesh_stage
 from cemgran.packing import fabric_statistics, generate_packing, write_packing
 
+# The mesh sizes proposed for the paper preset (see the meshing report).
+RECOMMENDED = {"mesh__h_fine": 0.03, "mesh__h_coarse": 0.25, "mesh__grading_distance": 0.25,
+               "mesh__h_wave": 0.12}
+
 
 def _cfg(**over):
     cfg = preset("paper")
@@ -79,6 +83,9 @@ def main() -> None:
               f"top/left {w['bottom']}/{w['right']}/{w['top']}/{w['left']}")
         print(HEADER)
         print(row("paper defaults", runs[1]))
+        rec = [pack_and_mesh(_cfg(**RECOMMENDED), work, args.threads) for _ in range(3)]
+        rec.sort(key=lambda r: r["total_s"])
+        print(row("recommended sizes (median)", rec[1]))
         if args.quick:
             print(NOTE)
             return
@@ -101,7 +108,7 @@ def main() -> None:
             print(row(f"h_f {hf} h_c {hc} d {gd}", r))
         print("\n== wave mesh size h_wave mm")
         print(HEADER)
-        for hw in (0.06, 0.08, 0.1, 0.12):
+        for hw in (0.06, 0.08, 0.1, 0.12, 0.15):
             r = pack_and_mesh(_cfg(mesh__h_wave=hw), work, args.threads)
             print(row(f"h_wave {hw}", r))
         print(NOTE)
