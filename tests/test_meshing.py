@@ -280,3 +280,21 @@ def test_mesh_stage_runs_in_a_worker_thread(tmp_path):
     t.join(60)
     assert "error" not in result, result.get("error")
     assert result["report"]["loading"]["triangles"] > 100
+
+
+@pytest.mark.slow
+def test_paper_meshes(tmp_path):
+    cfg = preset("paper")
+    pack_stage(cfg, tmp_path)
+    rep = mesh_stage(cfg, tmp_path, figures=False)
+    pk = read_packing(tmp_path / "packing.h5")
+    for name in ("loading", "wave"):
+        r = rep[name]
+        assert r["min_sicn"] > 0.3
+        m = read_msh(tmp_path / "mesh" / f"{name}.msh")
+        assert np.all(m.signed_areas() > 0)
+        assert set(m.triangle_tags) == set(range(1, 383)) | set(range(BOND_TAG0,
+                                                                       BOND_TAG0 + 956))
+        assert r["bond_area_mesh_mm2"] == pytest.approx(pk.area.sum(), rel=0.02)
+        assert r["bead_area_mesh_mm2"] == pytest.approx(pk.bead_area.sum(), rel=0.01)
+    assert rep["total_time_s"] < 120
