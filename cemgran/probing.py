@@ -43,6 +43,9 @@ WALL_LABELS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 # direction → (emitting wall, receiving wall, lateral walls)
 DIRECTION_LABELS = {"y": (3, 1, (2, 4)), "x": (4, 2, (1, 3))}
 STEPS_PER_PERIOD = 40          # auto dt = 1/(40 f)
+# Element size in the bonds of a re-meshed state, relative to mesh.h_wave: the value of
+# cfg.mesh.wave_bond_factor when that key exists (the gmsh wave mesh uses the same factor).
+WAVE_BOND_FACTOR = 0.3
 TRANSITS = 3                   # auto duration = 3 transits at the slowest speed + the pulse
 MAX_SNAPSHOTS = 20
 
@@ -242,7 +245,8 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
                  mesh_format: str | None = None, damage_file: str | Path | None = None,
                  remesh_h: float = 0.0, energy_every: int = 0, snapshot_steps: tuple = (),
                  solver: str = "MUMPS", state: str = "custom",
-                 thickness_hint: float | None = None) -> tuple[Path, str]:
+                 thickness_hint: float | None = None,
+                 bond_size_factor: float = 1.0) -> tuple[Path, str]:
     """Validate the inputs, copy them into ``work_dir`` and render ``wave.edp`` there.
 
     Parameters are those of :func:`run_wave` (without the run controls).
@@ -262,6 +266,8 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         raise ConfigError("solver", solver, '"MUMPS" or "default"')
     if remesh_h < 0:
         raise ConfigError("remesh_h", remesh_h, ">= 0 mm (0: no re-meshing)")
+    if not 0.05 <= bond_size_factor <= 1:
+        raise ConfigError("bond_size_factor", bond_size_factor, "0.05 to 1 (1: uniform)")
     dt = float(dt_us) if dt_us else auto_dt(frequency_MHz)
     _check_positive("dt_us", dt, "µs")
     if dt > 1 / (8 * frequency_MHz):
@@ -305,6 +311,8 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         # bounding box; a generous margin, since adaptmesh truncates silently at nbvx.
         x0, x1, y0, y1 = _mesh_bbox(local_mesh, mesh_format)
         nbvx = int(4 * (x1 - x0) * (y1 - y0) / (remesh_h ** 2 * math.sqrt(3) / 2)) + 20000
+        if bond_size_factor < 1:
+            nbvx *= 3       # the refined bonds: a few per cent of the area at (1/0.3)² density
 
     src_lab, rec_lab, lat = DIRECTION_LABELS[direction]
     m = materials
@@ -321,6 +329,7 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         "mesh_format": mesh_format, "mesh_file": local_mesh.name,
         "damage_file": local_damage.name if local_damage else "",
         "remesh_h": float(remesh_h), "nbvx": nbvx, "solver": solver,
+        "bond_size_factor": float(bond_size_factor),
     }
     return render("wave.edp.j2", work / "wave.edp", **context)
 
@@ -333,7 +342,8 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
              remesh_h: float = 0.0, energy_every: int = 0, snapshot_steps: tuple = (),
              solver: str = "MUMPS", timeout: float | None = None,
              progress: Progress | None = None, state: str = "custom",
-             thickness_hint: float | None = None) -> WaveResult:
+             thickness_hint: float | None = None,
+             bond_size_factor: float = 1.0) -> WaveResult:
     """Render and run ``wave.edp.j2`` on one mesh; read its outputs back.
 
     Parameters
@@ -379,6 +389,9 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         Name of the state (written in the program's header).
     thickness_hint : float, optional
         Sample extent along the probing axis used by the automatic duration, mm.
+    bond_size_factor : float
+        With ``remesh_h``: element size in the bonds relative to ``remesh_h`` (1: the
+        paper's uniform mesh; < 1 refines the thin bonds, graded back to ``remesh_h``).
 
     Returns
     -------
@@ -390,7 +403,7 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         n_receivers=n_receivers, amplitude_MPa=amplitude_MPa, mesh_format=mesh_format,
         damage_file=damage_file, remesh_h=remesh_h, energy_every=energy_every,
         snapshot_steps=snapshot_steps, solver=solver, state=state,
-        thickness_hint=thickness_hint)
+        thickness_hint=thickness_hint, bond_size_factor=bond_size_factor)
     work = program.parent
     for old in [*work.glob("snap_*.txt"), *(work / n for n in (
             "traces.txt", "energy.txt", "summary.txt", "receivers.txt", "wave_mesh.msh"))]:
@@ -543,7 +556,8 @@ def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
 
 def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, d: str,
                      materials: WaveMaterials | None = None, mesh_source: str = "auto",
-                     state_files: StateInput | None = None) -> dict:
+                     state_files: StateInput | None = None,
+                     bond_size_factor: float | None = None) -> dict:
     """Keyword arguments of :func:`prepare_wave` for one probe of the run."""
     si = state_files or state_input(cfg, run_dir, state, mesh_source)
     mats = materials or WaveMaterials.from_config(cfg)
@@ -554,14 +568,17 @@ def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, 
             "direction": d, "dt_us": dt, "nsteps": math.ceil(duration / dt - 1e-9),
             "n_receivers": cfg.probe.n_receivers, "amplitude_MPa": cfg.probe.amplitude_MPa,
             "mesh_format": si.mesh_format, "damage_file": si.damage_file,
-            "remesh_h": si.remesh_h, "state": state}
+            "remesh_h": si.remesh_h, "state": state,
+            "bond_size_factor": (getattr(cfg.mesh, "wave_bond_factor", WAVE_BOND_FACTOR)
+                                 if bond_size_factor is None else bond_size_factor)}
 
 
 def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: float,
                 direction: str, progress: Progress | None = None, *,
                 materials: WaveMaterials | None = None, mesh_source: str = "auto",
                 snapshots_us: tuple[float, ...] = (), energy_every: int = 0,
-                state_files: StateInput | None = None, tag: str = "") -> Path:
+                state_files: StateInput | None = None, tag: str = "",
+                bond_size_factor: float | None = None) -> Path:
     """Probe one state at one frequency along one axis; write ``probe.h5``.
 
     Parameters
@@ -590,6 +607,12 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         Bypass the run-directory lookup (tests, foreign meshes).
     tag : str
         Suffix of the output directory (e.g. ``"-loadingmesh"``).
+    bond_size_factor : float, optional
+        Element size in the bonds of a re-meshed state relative to ``mesh.h_wave``;
+        default ``cfg.mesh.wave_bond_factor`` or 0.3 (1: uniform as in the paper). On the
+        small sample a uniform adaptmesh at h_wave = 0.08 mm smears the thin bonds (bond
+        area +2.7 %) and lowers V by 1.1 % against a converged mesh; 0.3 brings both
+        within 0.1 % for 2.2 times the dofs.
 
     Returns
     -------
@@ -606,7 +629,7 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     strain = state_strain(cfg, state)
     f = float(frequency_MHz)
     kwargs = _stage_arguments(cfg, out_dir, state, f, direction, materials, mesh_source,
-                              state_files)
+                              state_files, bond_size_factor)
     dt = kwargs["dt_us"]
     snap_steps = tuple(round(t / dt) for t in snapshots_us)
     pdir = probe_dir(out_dir, state, f, direction)

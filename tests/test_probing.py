@@ -216,14 +216,7 @@ def test_uniform_damage_scales_speed_as_sqrt_one_minus_d(tmp_path):
 def test_energy_is_constant_after_the_pulse(tmp_path):
     # A bead in a damaged bond matrix: heterogeneous, reflections everywhere, no absorption.
     cfg, _, _ = _bond_and_glass()
-    mesh = freefem_mesh(tmp_path, "bead", """
-border b1(t=0, 2) { x=t; y=0; label=1; }
-border b2(t=0, 1) { x=2; y=t; label=2; }
-border b3(t=2, 0) { x=t; y=1; label=3; }
-border b4(t=1, 0) { x=0; y=t; label=4; }
-border bc(t=0, 2*pi) { x=1+0.3*cos(t); y=0.5+0.3*sin(t); label=5; }
-mesh Th = buildmesh(b1(30) + b2(15) + b3(30) + b4(15) + bc(30));
-Th = change(Th, fregion = ((x-1)^2 + (y-0.5)^2 < 0.09) ? 1 : 100001);""")
+    mesh = freefem_mesh(tmp_path, "bead", BEAD_IN_MATRIX)
     dmg = tmp_path / "d.txt"
     (tmp_path / "d.edp").write_text('mesh Th = readmesh("bead.msh");\nfespace Dh(Th, P1dc);\n'
                                     'Dh d = 0.5*y;\n{ ofstream o("d.txt"); o << d[]; }\n')
@@ -238,6 +231,36 @@ Th = change(Th, fregion = ((x-1)^2 + (y-0.5)^2 < 0.09) ? 1 : 100001);""")
     assert (after.max() - after.min()) / after.max() < 1e-6
     # during the pulse the source does work: the energy grows from 0
     assert E[t < 0.5 / f].max() < after.max()
+
+
+BEAD_IN_MATRIX = """
+border b1(t=0, 2) { x=t; y=0; label=1; }
+border b2(t=0, 1) { x=2; y=t; label=2; }
+border b3(t=2, 0) { x=t; y=1; label=3; }
+border b4(t=1, 0) { x=0; y=t; label=4; }
+border bc(t=0, 2*pi) { x=1+0.3*cos(t); y=0.5+0.3*sin(t); label=5; }
+mesh Th = buildmesh(b1(30) + b2(15) + b3(30) + b4(15) + bc(30));
+Th = change(Th, fregion = ((x-1)^2 + (y-0.5)^2 < 0.09) ? 1 : 100001);"""
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_remeshing_keeps_regions_and_refines_bonds(tmp_path):
+    cfg = preset("block")
+    mesh = freefem_mesh(tmp_path, "bead", BEAD_IN_MATRIX)
+    m = WaveMaterials.from_config(cfg)
+    out = {}
+    for bf in (1.0, 0.5):
+        res = run_wave(tmp_path / f"p{bf}", mesh, materials=m, frequency_MHz=1.5, nsteps=2,
+                       remesh_h=0.05, bond_size_factor=bf, n_receivers=4)
+        out[bf] = res.summary
+        assert res.summary["n_regions"] == 2
+        assert res.summary["area_mm2"] == pytest.approx(2.0, rel=1e-3)
+        # the bead keeps its area: the interface survives the re-meshing
+        assert res.summary["bond_area_mm2"] == pytest.approx(2 - math.pi * 0.09, rel=0.01)
+    # uniform: about area / (h² √3/4) triangles; refined bonds: (1/0.5)² more there
+    assert out[1.0]["n_triangles"] == pytest.approx(2.0 / (0.05**2 * math.sqrt(3) / 4), rel=0.3)
+    assert out[0.5]["n_triangles"] > 2.5 * out[1.0]["n_triangles"]
 
 
 @needs_freefem
