@@ -273,11 +273,15 @@ def test_arrival_time_converges_when_dt_and_h_are_halved(tmp_path):
     for k, h in enumerate((0.05, 0.025)):
         c = with_value(cfg, "mesh.h_wave", h)
         mesh_stage(c, tmp_path / f"m{k}")
+        # along x (2 mm): on 1 mm the first-peak picker's own scatter (±0.1 %) on the
+        # unstructured mesh is of the order of the tolerance
         res = run_wave(tmp_path / f"p{k}", tmp_path / f"m{k}" / "mesh" / "wave.msh",
-                       materials=bond, frequency_MHz=f, dt_us=auto_dt(f) / 2 ** k,
-                       duration_us=1.0 / bond.cp_bond + 1 / f, n_receivers=10)
+                       materials=bond, frequency_MHz=f, direction="x",
+                       dt_us=auto_dt(f) / 2 ** k, duration_us=2.0 / bond.cp_bond + 1 / f,
+                       n_receivers=10)
         tofs.append(time_of_flight(res, f))
-    assert tofs[1] == pytest.approx(tofs[0], rel=0.002)
+    assert tofs[1] == pytest.approx(tofs[0], rel=0.002)          # measured 0.04 %
+    assert 2.0 / tofs[1] == pytest.approx(bond.cp_bond, rel=0.002)
 
 
 @needs_freefem
