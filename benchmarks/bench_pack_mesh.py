@@ -96,7 +96,7 @@ def main() -> None:
                                                      args.threads)))
         print("\n== g_min (mm): gaps, bond lengths and mesh quality")
         print(HEADER)
-        for g in (0.005, 0.01, 0.02, 0.04):
+        for g in (0.005, 0.01, 0.02, 0.03):
             r = pack_and_mesh(_cfg(packing__g_min=g), work, args.threads)
             print(row(f"g_min {g}", r) + f"   bonds<50µm {r['stats']['bonds_length_below_0.05mm']}")
         print("\n== loading mesh sizes (h_fine, h_coarse, grading) mm")

@@ -388,6 +388,16 @@ def _fraction_scale(radius: np.ndarray, cut: np.ndarray, depth: float, target: f
     return brentq(f, 0.5, 2.0, xtol=1e-15, rtol=1e-15)
 
 
+def _overlapping_beads(x: np.ndarray, r: np.ndarray, skin: float) -> np.ndarray:
+    """Indices of the beads overlapping a neighbour (within the skin)."""
+    pairs = cKDTree(x).query_pairs(2 * r.max() + skin, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros(0, dtype=np.int64)
+    d = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    ov = r[pairs].sum(1) + skin - d > 1e-6 * skin
+    return np.unique(pairs[ov])
+
+
 def _relax_swapping(rng: np.random.Generator, x: np.ndarray, r: np.ndarray, skin: float,
                     bounds_of, prepare, max_swaps: int) -> tuple[np.ndarray, np.ndarray,
                                                                 float, int]:
@@ -402,10 +412,15 @@ def _relax_swapping(rng: np.random.Generator, x: np.ndarray, r: np.ndarray, skin
     tries = 0
     tol = (1e-3 * skin) ** 2
     while e > tol and tries < max_swaps:
-        i, j = rng.choice(len(r), 2, replace=False)
         tries += 1
-        if r[i] == r[j]:
+        # Swap a bead caught in an overlap with a smaller bead anywhere: a random pair
+        # would rarely touch the jammed spot of a large sample.
+        jammed = _overlapping_beads(x, r, skin)
+        i = int(rng.choice(jammed)) if len(jammed) else int(rng.integers(len(r)))
+        smaller = np.flatnonzero(r < r[i])
+        if len(smaller) == 0:
             continue
+        j = int(rng.choice(smaller))
         r2 = r.copy()
         r2[[i, j]] = r2[[j, i]]
         b2 = bounds_of(r2)
@@ -418,13 +433,17 @@ def _relax_swapping(rng: np.random.Generator, x: np.ndarray, r: np.ndarray, skin
 
 def place_beads(rng: np.random.Generator, radius: np.ndarray, width: float, height: float,
                 skin: float, depth: float, contact_gap: float, target_area: float,
-                max_swaps: int = 2000
+                max_swaps: int | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Quench random centres to a non-overlapping state; cut the wall beads.
 
+    ``max_swaps`` bounds the radius-swap trials (default ``40000 / N`` within
+    [100, 1000], so that an unreachable fraction fails within ~30 s at paper scale).
     Returns centres (N, 2), final radii (rescaled to ``target_area``), cut (N, 4), info.
     """
     n = len(radius)
+    if max_swaps is None:
+        max_swaps = max(100, min(1000, 40000 // max(n, 1)))
     info: dict = {"swaps": 0}
     t0 = time.perf_counter()
     no_cut = np.zeros((n, 4), dtype=bool)
@@ -763,9 +782,14 @@ def generate_packing(cfg) -> Packing:
     radius *= math.sqrt(target / np.sum(np.pi * radius**2))
     # The skin keeps gaps a hair above g_min after the quench's final tolerance.
     skin = p.g_min * (1 + 1e-3) + 1e-6
-    with single_thread_blas():
-        center, radius, cut, info = place_beads(rng, radius, c.width, c.height, skin,
-                                                p.wall_cut, p.wall_contact_gap, target)
+    try:
+        with single_thread_blas():
+            center, radius, cut, info = place_beads(rng, radius, c.width, c.height, skin,
+                                                    p.wall_cut, p.wall_contact_gap, target)
+    except PackingError as exc:
+        raise PackingError(f"packing.packing_fraction = {p.packing_fraction} with "
+                           f"packing.g_min = {p.g_min} mm, {p.n_beads} beads in "
+                           f"{c.width} × {c.height} mm: {exc}") from None
     pk_area = bead_areas(radius, cut, p.wall_cut).sum()
     pair, w, lam, binfo = make_bonds(center, radius, cut, pk_area, p.n_bonds,
                                      p.bond_bead_area_ratio, p.g_min)
