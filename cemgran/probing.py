@@ -496,11 +496,12 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
     mesh_source : {"auto", "wave", "loading"}
         For ``initial``: ``auto``/``wave`` uses ``DIR/mesh/wave.msh`` (uniform, d = 0) as is;
         ``loading`` re-meshes the loading stage's own ``states/initial`` (or, before the
-        loading stage ran, ``DIR/mesh/loading.msh``) uniformly with adaptmesh, exactly as
-        every loading state is. The two differ by a re-meshing bias (about −0.65 % in V on
-        the paper and small samples: the gmsh wave mesh and an adaptmesh of the graded
-        loading mesh resolve the thin bonds differently), so a dV/V series against the
-        initial state should use ``loading``. Other states always come from
+        loading stage ran, ``DIR/mesh/loading.msh``) with adaptmesh, exactly as every
+        loading state is. Measured re-meshing bias of V (wave.msh → adaptmesh, 0.15 MHz,
+        y, undeformed paper sample): −0.68 % with a uniform adaptmesh at h_wave (the thin
+        bonds are smeared), +0.01 % with the bonds refined to 0.3 h_wave (the default).
+        A dV/V series against the initial state is like-for-like with ``loading``.
+        Other states always come from
         ``DIR/loading/states/<state>/{mesh.msh,damage.txt}`` re-meshed at ``mesh.h_wave``.
     """
     out = Path(out_dir)
