@@ -177,12 +177,29 @@ class MeshConfig:
         Distance from a bond over which the size grows from fine to coarse.
     h_wave : float
         Uniform size of the wave mesh.
+    periphery_factor : float
+        Loading mesh size on bead free surfaces, in units of ``h_fine``.
+    wave_bond_factor : float
+        Wave mesh size in bonds, in units of ``h_wave`` (a uniform ``h_wave`` turns
+        10-µm bonds into slivers).
+    wave_grading : float
+        Distance over which the wave mesh grows from the bond size back to ``h_wave``,
+        in units of ``h_wave``.
+
+    Notes
+    -----
+    The paper-scale defaults (measured by ``benchmarks/bench_pack_mesh.py``): loading mesh
+    127k triangles (min SICN 0.44), wave mesh 121k triangles / 505k P2 dofs (min SICN 0.44),
+    pack + meshes about 10 s on 2 cores.
     """
 
-    h_fine: float = 0.02
-    h_coarse: float = 0.15
-    grading_distance: float = 0.3
-    h_wave: float = 0.06
+    h_fine: float = 0.03
+    h_coarse: float = 0.25
+    grading_distance: float = 0.25
+    h_wave: float = 0.12
+    periphery_factor: float = 3.0
+    wave_bond_factor: float = 0.3
+    wave_grading: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -574,9 +591,12 @@ def validate(cfg: RunConfig) -> RunConfig:
                f"of radius {p.r_min}-{p.r_max} mm fill {p.packing_fraction:.3f} of the cell")
 
     m = cfg.mesh
-    for key in ("h_fine", "h_coarse", "h_wave", "grading_distance"):
+    for key in ("h_fine", "h_coarse", "h_wave", "grading_distance", "periphery_factor",
+                "wave_grading"):
         _check(getattr(m, key) > 0, f"mesh.{key}", getattr(m, key), "> 0 mm")
     _check(m.h_fine <= m.h_coarse, "mesh.h_fine", m.h_fine, f"<= mesh.h_coarse = {m.h_coarse}")
+    _check(0 < m.wave_bond_factor <= 1, "mesh.wave_bond_factor", m.wave_bond_factor,
+           "0 < value <= 1")
     _check(m.h_coarse <= min(c.width, c.height) / 4, "mesh.h_coarse", m.h_coarse,
            f"<= a quarter of the smaller cell side ({min(c.width, c.height) / 4} mm)")
 
