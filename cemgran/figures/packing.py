@@ -9,6 +9,8 @@ import numpy as np
 from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.patches import Polygon
 
+from . import save_figure
+
 WALL_COLOURS = {1: "tab:blue", 2: "tab:green", 3: "tab:purple", 4: "tab:orange",
                 5: "tab:red", 6: "0.3"}
 WALL_NAMES = {1: "bottom wall", 2: "right wall", 3: "top wall", 4: "left wall",
@@ -16,12 +18,7 @@ WALL_NAMES = {1: "bottom wall", 2: "right wall", 3: "top wall", 4: "left wall",
 
 
 def _save(fig, out: str | Path) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
-    fig.savefig(out.with_suffix(".pdf"))
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def _draw_packing(ax, pk) -> None:
