@@ -1,4 +1,4 @@
-"""The ``cemgran`` command: one sub-command per stage, plus ``config``, ``render``, ``dvv``, ``run``.
+"""The ``cemgran`` command: a sub-command per stage, plus ``config``, ``render``, ``dvv``, ``run``.
 
 Every command that builds a configuration takes ``--preset``, ``--config FILE`` and
 repeated ``--set dotted.key=value``; the configuration is validated before anything

@@ -447,7 +447,8 @@ def _coerce(key: str, hint: Any, value: Any) -> Any:
         if hint is str:
             return str(value)
     except (TypeError, ValueError):
-        raise ConfigError(key, value, f"a value of type {getattr(hint, '__name__', hint)}")
+        raise ConfigError(key, value,
+                          f"a value of type {getattr(hint, '__name__', hint)}") from None
     return value
 
 

@@ -22,9 +22,9 @@ import subprocess
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
 
 import jinja2
 
@@ -156,7 +156,7 @@ def render(template: str, out: str | Path, **context) -> tuple[Path, str]:
         text = env.get_template(template).render(**context)
     except jinja2.TemplateNotFound:
         names = sorted(p.name for p in TEMPLATE_DIR.glob("*.j2"))
-        raise FileNotFoundError(f"template {template!r} not found; available: {names}")
+        raise FileNotFoundError(f"template {template!r} not found; available: {names}") from None
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = [text]
@@ -212,7 +212,8 @@ def parse_error(output: str) -> tuple[int | None, str]:
             line = int(m.group(1))
             break
     msg = ""
-    for rx in (r"(Compile error : .*)", r"(Exec error : .*)", r"(Assertion fail .*)", r"(Load error : .*)",
+    for rx in (r"(Compile error : .*)", r"(Exec error : .*)", r"(Assertion fail .*)",
+               r"(Load error : .*)",
                r"(Error: .*)", r"(Error .*)"):
         m = re.search(rx, output)
         if m:

@@ -77,7 +77,8 @@ class Reporter:
         self._last[stage] = now
         parts = " ".join(f"{k}={v}" for k, v in fields.items() if k != "elapsed_s")
         if fraction is not None:
-            parts += f" ({100 * fraction:.0f}%, left {format_duration(eta(self.elapsed(stage), fraction))})"
+            left = format_duration(eta(self.elapsed(stage), fraction))
+            parts += f" ({100 * fraction:.0f}%, left {left})"
         self.info(f"{stage}: {parts}")
 
     def callback(self, stage: str, total_key: str | None = None,

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import h5py
 import numpy as np
@@ -168,12 +168,13 @@ def states_markdown(analysis: dict) -> str:
            f"{analysis.get('direction')})", "",
            "| state | strain (%) | d_ave (%) | thickness (mm) | V (m/s) | V stats (m/s) | "
            "dV/V (%) | d_macro (%) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    def pct(r, k):
+        return "—" if r.get(k) is None else f"{100 * r[k]:.3f}"
+
     for r in rows:
-        def pct(k):
-            return "—" if r.get(k) is None else f"{100 * r[k]:.3f}"
-        out.append(f"| {r['name']} | {100 * r['strain']:.3f} | {pct('d_ave')} | "
+        out.append(f"| {r['name']} | {100 * r['strain']:.3f} | {pct(r, 'd_ave')} | "
                    f"{r['thickness_mm']:.4f} | {r['V_mps']:.1f} | {r['V_stats_mps']:.1f} | "
-                   f"{pct('dV_over_V')} | {pct('d_macro')} |")
+                   f"{pct(r, 'dV_over_V')} | {pct(r, 'd_macro')} |")
     return "\n".join(out) + "\n"
 
 

@@ -18,8 +18,9 @@ import platform
 import re
 import shutil
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import h5py
 import numpy as np
@@ -111,7 +112,7 @@ def provenance(config: Any = None, program_hash: str | None = None,
         "python_version": platform.python_version(),
         "numpy_version": np.__version__,
         "h5py_version": h5py.__version__,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
     }
     if config is not None:

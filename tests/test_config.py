@@ -4,8 +4,16 @@ import math
 
 import pytest
 
-from cemgran.config import (PRESETS, ConfigError, RunConfig, load_config, parse_override,
-                            preset, state_name, validate)
+from cemgran.config import (
+    PRESETS,
+    ConfigError,
+    RunConfig,
+    load_config,
+    parse_override,
+    preset,
+    state_name,
+    validate,
+)
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -115,5 +123,7 @@ def test_small_preset_bead_count_matches_its_fraction():
 
 def test_runconfig_is_frozen():
     cfg = RunConfig()
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.name = "x"  # type: ignore[misc]
