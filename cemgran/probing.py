@@ -1,9 +1,11 @@
 """Elastic wave probing of a stored state (section 3 of the paper, x/y probing of section 4).
 
 A state of the sample (the undamaged initial mesh, or a deformed, damaged snapshot of the
-loading stage) is re-meshed uniformly, given the linear elastic properties
+loading stage) is re-meshed at the uniform size ``mesh.h_wave`` (bonds refined to
+0.3 h_wave, as the gmsh wave mesh), given the linear elastic properties
 
-    ρ* = ρ_g, λ* = λ_g, μ* = μ_g in the grains;  ρ* = ρ_b, λ* = (1−d)λ_b, μ* = (1−d)μ_b in the bonds,
+    ρ* = ρ_g, λ* = λ_g, μ* = μ_g                  in the grains,
+    ρ* = ρ_b, λ* = (1−d)λ_b, μ* = (1−d)μ_b        in the bonds,
 
 and probed by a single-sine normal traction pulse σ(t) = A sin(2πft), 0 ≤ t ≤ 1/f, on the
 emitting wall (``y``: top, label 3; ``x``: left, label 4). The opposite wall is rigid and
@@ -422,7 +424,8 @@ def _mesh_bbox(path: Path, fmt: str) -> tuple[float, float, float, float]:
     else:
         nv = int(lines[0].split()[0])
         xy = np.loadtxt(lines[1:1 + nv], usecols=(0, 1), ndmin=2)
-    return float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max())
+    x, y = xy[:, 0], xy[:, 1]
+    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
 
 
 def read_wave_outputs(work: str | Path, program_sha256: str = "") -> WaveResult:
@@ -445,7 +448,8 @@ def read_wave_outputs(work: str | Path, program_sha256: str = "") -> WaveResult:
     region = np.rint(rec[:, 3]).astype(np.int64)
     inside = rec[:, 4] > 0.5
     region = np.where(inside, region, 0)
-    return WaveResult(time=data[:, 0], source=data[:, 1], traces=np.ascontiguousarray(data[:, 2:].T),
+    return WaveResult(time=data[:, 0], source=data[:, 1],
+                      traces=np.ascontiguousarray(data[:, 2:].T),
                       receiver_position=rec[:, 0], receiver_xy=rec[:, 1:3],
                       receiver_region=region, summary=summary, energy=energy,
                       snapshots=snaps, work_dir=work, program_sha256=program_sha256)
