@@ -1,0 +1,109 @@
+"""The analytic plane-strain oedometer and the loading stage's pure helpers (no FreeFEM)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cemgran.config import preset, with_value
+from cemgran.loading import (CURVE_COLUMNS, damage_law, initial_modulus, latest_checkpoint,
+                             oedometer_analytic, read_curve, state_steps, truncate_curve,
+                             yield_radius_factor)
+
+B = preset("block").bonds
+LAM, MU, K = B.lame_lambda, B.lame_mu, B.yield_MPa
+BULK = LAM + 2 * MU / 3
+
+
+def test_elastic_branch_is_p_wave_modulus_in_log_strain():
+    eps = np.linspace(0, 0.04, 41)
+    r = oedometer_analytic(eps, LAM, MU, K)
+    np.testing.assert_allclose(r["stress"], (LAM + 2 * MU) * -np.log1p(-eps), rtol=1e-12)
+    # lateral stresses: sigma_xx = sigma_zz = -lambda e
+    np.testing.assert_allclose(r["sxx"], -LAM * -np.log1p(-eps), rtol=1e-12)
+
+
+@pytest.mark.parametrize("vm, e_y", [("sqrt3/2", K / (2 * MU)), ("sqrt2/3", 3 * K / (4 * MU))])
+def test_yield_onset_and_plateau(vm, e_y):
+    r0 = oedometer_analytic([0.0], LAM, MU, K, von_mises=vm)
+    assert r0["strain_yield"] == pytest.approx(1 - math.exp(-e_y), rel=1e-12)
+    e = np.linspace(e_y * 1.01, e_y + 0.05, 50)
+    r = oedometer_analytic(1 - np.exp(-e), LAM, MU, K, von_mises=vm)
+    # perfect plasticity: the post-yield tangent is the bulk modulus
+    np.testing.assert_allclose(np.diff(r["stress"]) / np.diff(e), BULK, rtol=1e-9)
+    # the deviator sits on the yield circle: sigma_xx - sigma_yy = k (standard) or 3k/2 (printed)
+    expected = K if vm == "sqrt3/2" else 1.5 * K
+    np.testing.assert_allclose(r["sxx"] - r["syy"], expected, rtol=1e-12)
+    # plastic strain rate: d eps_p / d e = 2/3 before damage
+    np.testing.assert_allclose(r["eps_p"], (2 / 3) * (e - e_y), rtol=1e-6, atol=1e-12)
+
+
+def test_damage_onset_and_softening_follow_the_law():
+    eps = np.linspace(0, 0.2, 4001)
+    r = oedometer_analytic(eps, LAM, MU, K, damage=True, eps_act=0.005, eps_max=0.185)
+    first = eps[np.argmax(r["d"] > 0)]
+    assert first == pytest.approx(r["strain_damage"], abs=1e-4)
+    np.testing.assert_allclose(r["d"], damage_law(r["eps_p"], 0.005, 0.185, 0.8), atol=1e-12)
+    plastic = r["eps_p"] > 0
+    np.testing.assert_allclose(r["q"][plastic], math.sqrt(2 / 3) * K * (1 - r["d"][plastic]),
+                               rtol=1e-12)
+    # damage makes the curve softer than perfect plasticity
+    r0 = oedometer_analytic(eps, LAM, MU, K)
+    assert np.all(r["stress"][-100:] < r0["stress"][-100:] - 1.0)
+
+
+def test_snap_back_is_refused():
+    with pytest.raises(ValueError, match="snap-back"):
+        oedometer_analytic(np.linspace(0, 0.12, 50), LAM, MU, K, damage=True,
+                           eps_act=0.005, eps_max=0.05)
+
+
+def test_conventions_and_damage_law():
+    assert yield_radius_factor("sqrt3/2") == pytest.approx(math.sqrt(2 / 3))
+    assert yield_radius_factor("sqrt2/3") == pytest.approx(math.sqrt(3 / 2))
+    with pytest.raises(ValueError, match="von_mises"):
+        yield_radius_factor("sqrt3")
+    d = damage_law([0.0, 0.02, 0.11, 0.2, 0.5], 0.02, 0.2, 0.8)
+    np.testing.assert_allclose(d, [0, 0, 0.4, 0.8, 0.8])
+
+
+def test_state_steps_nearest_and_distinct():
+    cfg = preset("small")
+    steps = state_steps(cfg)
+    inc = cfg.loading.final_strain / cfg.loading.n_steps
+    for step, name, s in steps:
+        assert abs(step * inc - s) <= inc / 2 + 1e-15
+    assert steps[0] == (0, "initial", 0.0)
+    bad = with_value(cfg, "loading.states", (0.0, 0.0040, 0.0041))
+    with pytest.raises(ValueError, match="same load step"):
+        state_steps(bad)
+
+
+def test_curve_parsing_dedupes_and_truncates(tmp_path):
+    p = tmp_path / "curve.txt"
+    row = lambda step, s: " ".join([str(step), str(step * 1e-3), str(s)] +
+                                   ["0"] * (len(CURVE_COLUMNS) - 3))
+    p.write_text("# header\n" + "\n".join([row(1, 5.0), row(2, 9.0), row(2, 10.0), row(3, 15.0),
+                                            "4 0.004 1"]) + "\n")
+    c = read_curve(p)
+    np.testing.assert_array_equal(c["step"], [1, 2, 3])
+    np.testing.assert_array_equal(c["stress"], [5.0, 10.0, 15.0])
+    truncate_curve(p, 2)
+    np.testing.assert_array_equal(read_curve(p)["step"], [1, 2])
+
+
+def test_latest_checkpoint_ignores_incomplete(tmp_path):
+    for step, complete in ((5, True), (10, True), (15, False)):
+        d = tmp_path / "ckpt" / f"step_{step}"
+        d.mkdir(parents=True)
+        (d / "mesh.msh").write_text("x")
+        (d / "state.txt").write_text("data\nEND\n" if complete else "data\n")
+    assert latest_checkpoint(tmp_path) == 10
+
+
+def test_initial_modulus_through_origin():
+    e = np.linspace(1e-4, 2e-3, 20)
+    s = 12600.0 * e
+    s[10:] = s[10] + 1000 * (e[10:] - e[10])
+    n_pl = (np.arange(20) >= 10).astype(float)
+    assert initial_modulus(e, s, n_pl) == pytest.approx(12600.0, rel=1e-12)

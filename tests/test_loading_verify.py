@@ -1,0 +1,119 @@
+"""FreeFEM verification programs of the loading stage against analytic solutions.
+
+``edp/verify_oedometer.edp``: a homogeneous plane-strain oedometer of bond material;
+``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps.
+"""
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from cemgran.config import preset
+from cemgran.freefem import EDP_DIR, run, write_pref
+from cemgran.loading import oedometer_analytic
+
+pytestmark = pytest.mark.freefem
+if shutil.which("FreeFem++") is None:
+    pytest.skip("FreeFem++ is not installed", allow_module_level=True)
+
+B = preset("block").bonds
+LAM, MU, K = B.lame_lambda, B.lame_mu, B.yield_MPa
+M, BULK = LAM + 2 * MU, LAM + 2 * MU / 3
+
+
+def _program(tmp_path, name):
+    for f in EDP_DIR.glob("*.idp"):
+        shutil.copy(f, tmp_path / f.name)
+    shutil.copy(EDP_DIR / name, tmp_path / name)
+    write_pref(tmp_path)
+    return tmp_path / name
+
+
+def oedometer(tmp_path, **args):
+    prog = _program(tmp_path, "verify_oedometer.edp")
+    argv = []
+    for k, v in args.items():
+        argv += [f"-{k}", str(v)]
+    run(prog, args=argv + ["-out", "oedo.txt"], timeout=120)
+    a = np.loadtxt(tmp_path / "oedo.txt")
+    cols = ("step", "strain", "log_strain", "stress", "sxx", "syy", "szz", "sxy", "eps_p", "d",
+            "iters", "residual")
+    return {c: a[:, i] for i, c in enumerate(cols)}
+
+
+@pytest.fixture(scope="module")
+def perfect(tmp_path_factory):
+    return oedometer(tmp_path_factory.mktemp("oedo"), emax=0.08, steps=80, nx=2, ny=1)
+
+
+def test_elastic_slope_is_lambda_plus_2mu(perfect):
+    el = (perfect["strain"] > 0) & (perfect["strain"] <= 0.008)
+    # engineering strain: within 0.5 % (the curvature of the log strain is eps/2)
+    np.testing.assert_allclose(perfect["stress"][el] / perfect["strain"][el], M, rtol=5e-3)
+    # log strain (what the Jaumann integration follows; midpoint rule error O(de^2))
+    np.testing.assert_allclose(perfect["stress"][el] / perfect["log_strain"][el], M, rtol=1e-6)
+
+
+def test_yield_onset_plateau_and_bulk_tangent(perfect):
+    r = oedometer_analytic(perfect["strain"], LAM, MU, K)
+    first = perfect["strain"][np.argmax(perfect["eps_p"] > 0)]
+    inc = perfect["strain"][1]
+    assert r["strain_yield"] <= first < r["strain_yield"] + inc
+    np.testing.assert_allclose(perfect["stress"], r["stress"], rtol=1e-2, atol=1e-9)
+    pl = perfect["eps_p"] > 0
+    # deviator held at the yield limit: sigma_xx - sigma_yy = k (standard von Mises)
+    np.testing.assert_allclose((perfect["sxx"] - perfect["syy"])[pl], K, rtol=1e-2)
+    tangent = np.diff(perfect["stress"][pl]) / np.diff(perfect["log_strain"][pl])
+    np.testing.assert_allclose(tangent, BULK, rtol=1e-2)
+    np.testing.assert_allclose(perfect["eps_p"], r["eps_p"], rtol=1e-2, atol=2e-5)
+
+
+def test_printed_von_mises_yields_later(tmp_path):
+    out = oedometer(tmp_path, emax=0.1, steps=50, nx=2, ny=1, vm=0)
+    r = oedometer_analytic(out["strain"], LAM, MU, K, von_mises="sqrt2/3")
+    assert r["strain_yield"] == pytest.approx(1 - math.exp(-3 * K / (4 * MU)))
+    first = out["strain"][np.argmax(out["eps_p"] > 0)]
+    assert r["strain_yield"] <= first < r["strain_yield"] + out["strain"][1]
+    np.testing.assert_allclose(out["stress"], r["stress"], rtol=1e-2, atol=1e-9)
+    pl = out["eps_p"] > 0
+    np.testing.assert_allclose((out["sxx"] - out["syy"])[pl], 1.5 * K, rtol=1e-2)
+
+
+def test_damage_follows_the_law(tmp_path):
+    law = dict(eps_act=0.005, eps_max=0.185, d_max=0.8)
+    out = oedometer(tmp_path, emax=0.12, steps=240, nx=2, ny=1, damage=1, epsact=0.005,
+                    epsmax=0.185, dmax=0.8)
+    r = oedometer_analytic(out["strain"], LAM, MU, K, damage=True, **law)
+    first = out["strain"][np.argmax(out["d"] > 0)]
+    inc = out["strain"][1]
+    assert r["strain_damage"] - inc <= first <= r["strain_damage"] + inc
+    np.testing.assert_allclose(out["stress"], r["stress"], rtol=1e-2, atol=1e-9)
+    late = out["d"] > 0.05
+    np.testing.assert_allclose(out["d"][late], r["d"][late], rtol=2e-2)
+    # explicit damage: the deviator follows k (1 - d) with d of the previous step
+    d_prev = np.concatenate([[0.0], out["d"][:-1]])
+    pl = out["eps_p"] > 0
+    np.testing.assert_allclose((out["sxx"] - out["syy"])[pl], K * (1 - d_prev[pl]), rtol=1e-6)
+
+
+def test_elastic_iteration_gives_the_same_curve(tmp_path):
+    a = oedometer(tmp_path, emax=0.07, steps=35, nx=2, ny=1, tangent=1)
+    b = oedometer(tmp_path, emax=0.07, steps=35, nx=2, ny=1, tangent=0)
+    np.testing.assert_allclose(a["stress"], b["stress"], rtol=1e-7)
+
+
+def test_objectivity_under_large_rigid_rotation(tmp_path):
+    prog = _program(tmp_path, "verify_objectivity.edp")
+    run(prog, args=["-angle", "120", "-steps", "240", "-out", "obj.txt"], timeout=120)
+    rows = {}
+    for line in (tmp_path / "obj.txt").read_text().splitlines()[1:]:
+        name, a, b = line.split()
+        rows[name] = (float(a), float(b))
+    for name in ("trace", "sigma1", "sigma2", "szz", "von_mises", "inplane_shear_radius"):
+        a, b = rows[name]
+        assert b == pytest.approx(a, rel=1e-3), name
+    assert rows["max_tensor_error"][1] < 1e-3 * 60
+    assert rows["eps_p_max"][1] == 0.0
+    assert rows["area"][1] == pytest.approx(2.0, rel=1e-9)
