@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import json
 import math
-
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -458,6 +457,8 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
     path = run_dir / "loading.h5"
     attrs = provenance(cfg, program_hash, **(extra_attrs or {}))
     with atomic_h5(path, attrs) as f:
+        for key, value in (extra_attrs or {}).items():
+            f.attrs[key] = value  # numbers stay numbers
         f.attrs["M0_GPa"] = m0 / 1e3
         f.attrs["strain_first_plastic"] = first_strain(strain, n_pl)
         f.attrs["strain_first_damage"] = first_strain(strain, n_dm)

@@ -6,9 +6,17 @@ import numpy as np
 import pytest
 
 from cemgran.config import preset, with_value
-from cemgran.loading import (CURVE_COLUMNS, damage_law, initial_modulus, latest_checkpoint,
-                             oedometer_analytic, read_curve, state_steps, truncate_curve,
-                             yield_radius_factor)
+from cemgran.loading import (
+    CURVE_COLUMNS,
+    damage_law,
+    initial_modulus,
+    latest_checkpoint,
+    oedometer_analytic,
+    read_curve,
+    state_steps,
+    truncate_curve,
+    yield_radius_factor,
+)
 
 B = preset("block").bonds
 LAM, MU, K = B.lame_lambda, B.lame_mu, B.yield_MPa
@@ -71,7 +79,7 @@ def test_state_steps_nearest_and_distinct():
     cfg = preset("small")
     steps = state_steps(cfg)
     inc = cfg.loading.final_strain / cfg.loading.n_steps
-    for step, name, s in steps:
+    for step, _name, s in steps:
         assert abs(step * inc - s) <= inc / 2 + 1e-15
     assert steps[0] == (0, "initial", 0.0)
     bad = with_value(cfg, "loading.states", (0.0, 0.0040, 0.0041))
@@ -81,8 +89,9 @@ def test_state_steps_nearest_and_distinct():
 
 def test_curve_parsing_dedupes_and_truncates(tmp_path):
     p = tmp_path / "curve.txt"
-    row = lambda step, s: " ".join([str(step), str(step * 1e-3), str(s)] +
-                                   ["0"] * (len(CURVE_COLUMNS) - 3))
+    def row(step, s):
+        return " ".join([str(step), str(step * 1e-3), str(s)] + ["0"] * (len(CURVE_COLUMNS) - 3))
+
     p.write_text("# header\n" + "\n".join([row(1, 5.0), row(2, 9.0), row(2, 10.0), row(3, 15.0),
                                             "4 0.004 1"]) + "\n")
     c = read_curve(p)

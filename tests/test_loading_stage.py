@@ -1,0 +1,146 @@
+"""The loading stage end to end: block preset against the analytic oedometer, resume
+after kill -9, and the reaction of one bond between two beads under mesh refinement."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from cemgran.config import preset, validate, with_value
+from cemgran.loading import load_stage, oedometer_analytic
+
+pytestmark = pytest.mark.freefem
+if shutil.which("FreeFem++") is None:
+    pytest.skip("FreeFem++ is not installed", allow_module_level=True)
+
+
+def block_cfg(**over):
+    cfg = preset("block")
+    for k, v in {"loading.checkpoint_every": 5, **over}.items():
+        cfg = with_value(cfg, k, v)
+    return validate(cfg)
+
+
+def mesh_block(cfg, d):
+    from cemgran.meshing import mesh_stage
+
+    mesh_stage(cfg, d)
+
+
+@pytest.fixture(scope="module")
+def block_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("block")
+    cfg = block_cfg()
+    mesh_block(cfg, d)
+    lines = []
+    path = load_stage(cfg, d, progress=lines.append)
+    return cfg, d, path, lines
+
+
+def test_block_follows_the_analytic_oedometer(block_run):
+    cfg, d, path, lines = block_run
+    b = cfg.bonds
+    with h5py.File(path) as f:
+        e = f["curve/strain"][:]
+        s = f["curve/stress"][:]
+        m0 = f.attrs["M0_GPa"] * 1e3
+        first_pl = f.attrs["strain_first_plastic"]
+        assert set(f["states"]) == {"initial", "e0.0300", "e0.0600"}
+        st = f["states/e0.0600"]
+        assert st["stress"].shape == (len(st["triangles"]), 3, 4)
+        assert st.attrs["height_mm"] == pytest.approx(cfg.cell.height * (1 - 0.06), rel=1e-9)
+        assert st["bond_damage"].shape == (1,)
+        np.testing.assert_array_equal(np.unique(st["region"][:]), [100001])
+    r = oedometer_analytic(e, b.lame_lambda, b.lame_mu, b.yield_MPa)
+    assert m0 == pytest.approx(b.M, rel=5e-3)
+    np.testing.assert_allclose(s, r["stress"], rtol=1e-3, atol=1e-9)
+    inc = cfg.loading.final_strain / cfg.loading.n_steps
+    assert r["strain_yield"] <= first_pl < r["strain_yield"] + inc
+    assert len(lines) == cfg.loading.n_steps and "d_ave" in lines[-1]
+    # the wave stage's inputs
+    for name in ("initial", "e0.0300", "e0.0600"):
+        sd = d / "loading" / "states" / name
+        assert (sd / "mesh.msh").is_file()
+        text = (sd / "damage.txt").read_text().split()
+        assert int(text[0]) == 3 * int((sd / "mesh.msh").read_text().split()[1])
+        assert (sd / "state.vtu").is_file()
+
+
+def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
+    cfg, d0, path0, _ = block_run
+    d = tmp_path / "run"
+    mesh_block(cfg, d)
+    code = ("import sys; from cemgran.config import preset, with_value, validate;"
+            "from cemgran.loading import load_stage;"
+            "cfg = preset('block');"
+            "cfg = validate(with_value(cfg, 'loading.checkpoint_every', 5));"
+            f"load_stage(cfg, {str(d)!r})")
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    target = d / "loading" / "ckpt" / "step_25" / "state.txt"
+    t0 = time.monotonic()
+    while not target.is_file() and time.monotonic() - t0 < 120 and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert target.is_file(), "the run did not reach its step-25 checkpoint"
+    assert not (d / "loading.h5").exists()
+    path = load_stage(cfg, d, resume=True)
+    with h5py.File(path) as f, h5py.File(path0) as g:
+        assert f.attrs["resumed_from_step"] >= 25
+        np.testing.assert_allclose(f["curve/stress"][:], g["curve/stress"][:], rtol=1e-10)
+        np.testing.assert_allclose(f["states/e0.0600/eps_p"][:], g["states/e0.0600/eps_p"][:],
+                                   rtol=1e-10, atol=1e-14)
+
+
+# ----------------------------------------------------------------------------- two beads
+
+
+def two_bead_run(root: Path, h_fine: float) -> float:
+    """One bond between two beads stacked along y; returns the wall force F (N/mm)."""
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import Packing, write_packing
+
+    R, cut, gap = 0.5, 0.01, 0.05
+    W = 1.2
+    x0 = R - cut
+    c1 = (x0, R - cut)
+    c2 = (x0, c1[1] + 2 * R + gap)
+    H = c2[1] + R - cut
+    cfg = preset("small")
+    for k, v in {"cell.width": W, "cell.height": H, "packing.n_beads": 2,
+                 "packing.n_bonds": 1, "packing.r_min": R, "packing.r_max": R,
+                 "packing.packing_fraction": 0.6, "packing.wall_cut": cut,
+                 "mesh.h_fine": h_fine, "mesh.h_coarse": 0.1, "mesh.grading_distance": 0.2,
+                 "mesh.h_wave": 0.1, "loading.final_strain": 0.004, "loading.n_steps": 8,
+                 "loading.states": (0.0, 0.004), "loading.adapt_every": 0}.items():
+        cfg = with_value(cfg, k, v)
+    cfg = validate(cfg)
+    cutm = np.array([[True, False, False, True], [False, False, True, True]])
+    pk = Packing(center=np.array([c1, c2]), radius=np.array([R, R]), cut=cutm,
+                 pair=np.array([[0, 1]]), halfwidth=np.array([0.4 * R]), width=W, height=H,
+                 wall_cut=cut, g_min=0.01, lam=0.4, seed=0)
+    d = root / f"h{h_fine}"
+    d.mkdir(parents=True)
+    write_packing(pk, d / "packing.h5", cfg)
+    mesh_stage(cfg, d)
+    with h5py.File(load_stage(cfg, d)) as f:
+        stress = f["curve/stress"][:]
+        n_pl = f["curve/n_plastic_bonds"][:]
+    assert n_pl[-1] == 1, "the bond should have yielded"
+    return float(stress[-1] * W)
+
+
+def test_two_bead_reaction_converges_under_refinement(tmp_path):
+    forces = [two_bead_run(tmp_path, h) for h in (0.04, 0.02, 0.01)]
+    assert all(f > 0 for f in forces)
+    assert abs(forces[2] - forces[1]) / forces[2] < 0.02, forces
+    # the coarsest mesh is within a few per cent too (measured: 0.3 % steps)
+    assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
