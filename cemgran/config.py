@@ -268,6 +268,10 @@ class ProbeConfig:
         Record length, µs; 0 chooses 3 transit times at the bond speed plus the pulse.
     snapshots_us : tuple of float
         Times at which the normal-stress field is saved (Figure 9), µs.
+    mesh_source : str
+        Mesh of the ``initial`` state: ``"loading"`` re-meshes the loading stage's initial
+        state exactly as every deformed state is (a like-for-like dV/V series), ``"wave"``
+        uses the gmsh ``mesh/wave.msh`` as is.
     timeout_s : float
         Wall-clock limit of one probe, s.
     """
@@ -280,6 +284,7 @@ class ProbeConfig:
     dt_us: float = 0.0
     duration_us: float = 0.0
     snapshots_us: tuple[float, ...] = (2.0, 2.64)
+    mesh_source: str = "loading"
     timeout_s: float = 3600.0
 
 
@@ -303,6 +308,10 @@ class DvvConfig:
         Largest |ε| searched by stretching.
     stretching_n : int
         Number of trial stretches of the grid search.
+    tof_threshold : float
+        The first peak is the first extremum above this fraction of the trace's maximum.
+    tof_half_window : float
+        Half-width of the least-squares parabola refining a peak, in pulse periods.
     """
 
     mwcs_window_us: float = 4.0
@@ -315,6 +324,8 @@ class DvvConfig:
     tmax_us: float = 0.0
     stretching_max: float = 0.05
     stretching_n: int = 1001
+    tof_threshold: float = 0.5
+    tof_half_window: float = 0.125
 
 
 @dataclass(frozen=True)
@@ -636,6 +647,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(pr.amplitude_MPa > 0, "probe.amplitude_MPa", pr.amplitude_MPa, "> 0 MPa")
     _check(pr.dt_us >= 0, "probe.dt_us", pr.dt_us, ">= 0 µs (0: automatic)")
     _check(pr.duration_us >= 0, "probe.duration_us", pr.duration_us, ">= 0 µs (0: automatic)")
+    _check(pr.mesh_source in ("loading", "wave", "auto"), "probe.mesh_source", pr.mesh_source,
+           '"loading" or "wave"')
     for t in pr.snapshots_us:
         _check(t >= 0, "probe.snapshots_us", list(pr.snapshots_us), "times >= 0 µs")
     fmax = max(pr.frequencies_MHz)
@@ -653,6 +666,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(0 < d.stretching_max < 0.5, "dvv.stretching_max", d.stretching_max,
            "0 < value < 0.5")
     _check(d.stretching_n >= 3, "dvv.stretching_n", d.stretching_n, ">= 3")
+    _check(0 < d.tof_threshold <= 1, "dvv.tof_threshold", d.tof_threshold, "0 < value <= 1")
+    _check(0 < d.tof_half_window <= 0.25, "dvv.tof_half_window", d.tof_half_window,
+           "0 < value <= 0.25 periods")
     return cfg
 
 

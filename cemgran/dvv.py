@@ -230,6 +230,35 @@ def _parabolic_peak(y: np.ndarray, i: np.ndarray) -> np.ndarray:
     return np.where(inner, off, 0.0)
 
 
+def _lsq_parabola_peak(y: np.ndarray, i: np.ndarray, m: int, iterations: int = 3
+                       ) -> np.ndarray:
+    """Sub-sample position (index units) of the maximum near index i of each row of y.
+
+    A least-squares parabola over the 2m+1 samples around the estimate, re-centred and
+    refitted: unlike the three-sample vertex it averages out ringing of a period of a
+    few samples (a ±1/8-period window suits a single-sine pulse). Rows whose window
+    leaves the record, or whose fit is not concave, keep the three-sample estimate.
+    """
+    n = y.shape[1]
+    rows = np.arange(y.shape[0])
+    k = np.arange(-m, m + 1, dtype=float)
+    pinv = np.linalg.pinv(np.vander(k, 3, increasing=True))      # (3, 2m+1): a, b, c
+    pos = i + _parabolic_peak(y, i)
+    ok = np.ones(len(i), dtype=bool)
+    for _ in range(iterations):
+        c = np.rint(pos).astype(int)
+        inside = (c - m >= 0) & (c + m <= n - 1)
+        cc = np.clip(c, m, n - 1 - m)
+        coef = y[rows[:, None], cc[:, None] + k.astype(int)[None, :]] @ pinv.T
+        concave = coef[:, 2] < 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            off = np.where(concave, -coef[:, 1] / (2 * coef[:, 2]), 0.0)
+        good = inside & concave & (np.abs(off) <= m)
+        ok &= good
+        pos = np.where(good, cc + off, pos)
+    return np.where(ok, pos, i + _parabolic_peak(y, i))
+
+
 def _uniform_step(time: np.ndarray, name: str = "time_us") -> tuple[float, float]:
     t = np.asarray(time, dtype=float)
     if t.ndim != 1 or t.size < 3:
@@ -244,7 +273,8 @@ def _uniform_step(time: np.ndarray, name: str = "time_us") -> tuple[float, float
     return float(t[0]), dt
 
 
-def first_peak_times(traces: Any, time_us: Any, threshold: float = 0.5) -> np.ndarray:
+def first_peak_times(traces: Any, time_us: Any, threshold: float = 0.5,
+                     half_window_us: float | None = None) -> np.ndarray:
     """Time of the first peak of each trace: first extremum with |x| >= threshold·max|x|.
 
     Parameters
@@ -254,11 +284,15 @@ def first_peak_times(traces: Any, time_us: Any, threshold: float = 0.5) -> np.nd
         Uniform sample times.
     threshold : float
         Fraction of each trace's maximum |amplitude| in (0, 1].
+    half_window_us : float, optional
+        Refine with a least-squares parabola over ±half_window_us around the peak
+        (``1/(8f)`` for a single-sine pulse of frequency f); default: the three-sample
+        parabola, which follows numerical ringing.
 
     Returns
     -------
     ndarray (n,)
-        Peak times with parabolic sub-sample refinement; NaN for an all-zero trace.
+        Peak times with sub-sample refinement; NaN for an all-zero trace.
     """
     X = _as_traces(traces, "traces")
     t0, dt = _uniform_step(time_us)
@@ -279,13 +313,17 @@ def first_peak_times(traces: Any, time_us: Any, threshold: float = 0.5) -> np.nd
     i = np.argmax(cand, axis=1)
     rows = np.arange(X.shape[0])
     sgn = np.sign(X[rows, i])
-    off = _parabolic_peak(X * sgn[:, None], i)
-    out = t0 + (i + off) * dt
+    if half_window_us is None:
+        pos = i + _parabolic_peak(X * sgn[:, None], i)
+    else:
+        m = max(1, int(round(_positive("half_window_us", half_window_us) / dt)))
+        pos = _lsq_parabola_peak(X * sgn[:, None], i, m)
+    out = t0 + pos * dt
     return np.where(has & (amax > 0), out, np.nan)
 
 
 def time_of_flight(trace: Any, time_us: Any, source: Any = None,
-                   threshold: float = 0.5) -> float:
+                   threshold: float = 0.5, half_window_us: float | None = None) -> float:
     """Time of flight from the first peak, µs.
 
     Parameters
@@ -299,6 +337,9 @@ def time_of_flight(trace: Any, time_us: Any, source: Any = None,
     threshold : float
         The first peak is the first extremum whose |amplitude| exceeds
         ``threshold × max|trace|`` (same rule on the source).
+    half_window_us : float, optional
+        Half-width of the least-squares parabola refining both peaks (see
+        :func:`first_peak_times`).
 
     Returns
     -------
@@ -309,14 +350,14 @@ def time_of_flight(trace: Any, time_us: Any, source: Any = None,
     x = np.asarray(trace, dtype=float)
     if x.ndim != 1:
         raise ValueError(f"trace: expected 1-D, got shape {x.shape}")
-    tp = first_peak_times(x, time_us, threshold)[0]
+    tp = first_peak_times(x, time_us, threshold, half_window_us)[0]
     if not np.isfinite(tp):
         raise ValueError("trace is identically zero: no first peak")
     if source is not None:
         s = np.asarray(source, dtype=float)
         if s.shape != x.shape:
             raise ValueError(f"source shape {s.shape} differs from trace shape {x.shape}")
-        ts = first_peak_times(s, time_us, threshold)[0]
+        ts = first_peak_times(s, time_us, threshold, half_window_us)[0]
         if not np.isfinite(ts):
             raise ValueError("source is identically zero: no first peak")
         tp -= ts
@@ -324,7 +365,7 @@ def time_of_flight(trace: Any, time_us: Any, source: Any = None,
 
 
 def tof_statistics(traces: Any, time_us: Any, source: Any = None,
-                   threshold: float = 0.5) -> dict:
+                   threshold: float = 0.5, half_window_us: float | None = None) -> dict:
     """Time-of-flight statistics over receivers.
 
     All-zero traces (receivers where the wall meets no bead) are left out.
@@ -336,9 +377,9 @@ def tof_statistics(traces: Any, time_us: Any, source: Any = None,
         ``sem`` (std/√n), ``tof`` (per-receiver array, NaN where left out), µs.
     """
     X = _as_traces(traces, "traces")
-    tp = first_peak_times(X, time_us, threshold)
+    tp = first_peak_times(X, time_us, threshold, half_window_us)
     if source is not None:
-        ts = time_of_flight(np.asarray(source, float), time_us, None, threshold)
+        ts = time_of_flight(np.asarray(source, float), time_us, None, threshold, half_window_us)
         tp = tp - ts
     ok = np.isfinite(tp)
     n = int(ok.sum())

@@ -40,8 +40,10 @@ def discover_probes(out: Path) -> list[dict]:
     return found
 
 
-def probe_velocity(rec: dict, threshold: float = 0.5) -> dict:
+def probe_velocity(rec: dict, threshold: float = 0.5, half_window: float = 0.125) -> dict:
     """Time of flight and velocity of one probe, from the summed trace and per receiver.
+
+    Peaks are refined by a least-squares parabola over ±``half_window`` pulse periods.
 
     Returns
     -------
@@ -51,10 +53,11 @@ def probe_velocity(rec: dict, threshold: float = 0.5) -> dict:
     """
     t, src = rec["time"], rec["source"]
     th = float(rec["attrs"]["thickness_mm"])
+    hw = half_window / float(rec["attrs"]["frequency_MHz"])
     summed = summed_trace(rec["traces"], rec["receiver_region"])
-    tof = dvv.time_of_flight(summed, t, src, threshold)
+    tof = dvv.time_of_flight(summed, t, src, threshold, hw)
     on = np.any(rec["traces"] != 0, axis=1)
-    stats = dvv.tof_statistics(rec["traces"][on], t, src, threshold)
+    stats = dvv.tof_statistics(rec["traces"][on], t, src, threshold, hw)
     return {"tof_us": tof, "tof_mean_us": stats["mean"], "tof_std_us": stats["std"],
             "n_receivers": stats["n"], "thickness_mm": th,
             "V_mps": 1e3 * dvv.velocity(th, tof),
@@ -108,7 +111,8 @@ def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: st
                     key=lambda p: p["strain"])
     rows = []
     for p in chosen:
-        v = probe_velocity(read_probe(p["path"]))
+        v = probe_velocity(read_probe(p["path"]), cfg.dvv.tof_threshold,
+                           cfg.dvv.tof_half_window)
         rows.append({"name": p["state"], "strain": p["strain"],
                      "d_ave": d_ave_at(info, p["strain"]), **v})
     if rows and rows[0]["strain"] == 0:

@@ -580,8 +580,8 @@ def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, 
 
 def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: float,
                 direction: str, progress: Progress | None = None, *,
-                materials: WaveMaterials | None = None, mesh_source: str = "auto",
-                snapshots_us: tuple[float, ...] = (), energy_every: int = 0,
+                materials: WaveMaterials | None = None, mesh_source: str | None = None,
+                snapshots_us: tuple[float, ...] | None = None, energy_every: int = 0,
                 state_files: StateInput | None = None, tag: str = "",
                 bond_size_factor: float | None = None) -> Path:
     """Probe one state at one frequency along one axis; write ``probe.h5``.
@@ -602,10 +602,11 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         Receives dicts ``{"step", "t", "nt", "state", "frequency", "direction", ...}``.
     materials : WaveMaterials, optional
         Override the phase properties (e.g. a glass block for verification).
-    mesh_source : {"auto", "wave", "loading"}
-        See :func:`state_input` (``loading`` measures the re-meshing bias on ``initial``).
-    snapshots_us : tuple of float
-        Times at which the normal-stress field is saved (Figure 9).
+    mesh_source : {"auto", "wave", "loading"}, optional
+        See :func:`state_input`; default ``cfg.probe.mesh_source``.
+    snapshots_us : tuple of float, optional
+        Times at which the normal-stress field is saved (Figure 9); default
+        ``cfg.probe.snapshots_us`` (times beyond the record are dropped).
     energy_every : int
         Record the discrete energy every this many steps (0: off).
     state_files : StateInput, optional
@@ -633,10 +634,15 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     _check_positive("frequency_MHz", frequency_MHz, "MHz")
     strain = state_strain(cfg, state)
     f = float(frequency_MHz)
+    if mesh_source is None:
+        mesh_source = cfg.probe.mesh_source
+    if snapshots_us is None:
+        snapshots_us = cfg.probe.snapshots_us
     kwargs = _stage_arguments(cfg, out_dir, state, f, direction, materials, mesh_source,
                               state_files, bond_size_factor)
     dt = kwargs["dt_us"]
-    snap_steps = tuple(round(t / dt) for t in snapshots_us)
+    snap_steps = tuple(s for s in (round(t / dt) for t in snapshots_us)
+                       if 0 < s <= kwargs["nsteps"])
     pdir = probe_dir(out_dir, state, f, direction)
     pdir = pdir.with_name(pdir.name + tag)
     label = {"state": state, "frequency": f"{f:g}", "direction": direction}

@@ -546,3 +546,21 @@ def test_figures_are_written(tmp_path, clean_pairs):
         assert p.is_file() and p.stat().st_size > 5000
     with pytest.raises(ValueError, match="velocity_mps"):
         figs.fig12_velocity(e, v[:2], tmp_path / "bad.png")
+
+
+def test_windowed_parabola_picker_ignores_numerical_ringing():
+    # FEM traces ring at a few samples' period; the three-sample vertex follows the ringing.
+    f, t0 = 1.5, 0.4321
+    t = np.arange(0, 3, 1 / (40 * f))
+    lobe = 2 * np.where((t >= t0) & (t <= t0 + 1 / f), np.sin(2 * np.pi * f * (t - t0)), 0.0)
+    s = lobe + 0.03 * np.sin(2 * np.pi * 13 * f * t)
+    true = t0 + 1 / (4 * f)
+    windowed = dvv.first_peak_times(s, t, half_window_us=1 / (8 * f))[0]
+    three = dvv.first_peak_times(s, t)[0]
+    assert abs(windowed - true) * f < 5e-4           # 0.05 % of a period
+    assert abs(three - true) * f > 5e-3              # what the refinement fixes
+    src = np.where(t <= 1 / f, np.sin(2 * np.pi * f * t), 0.0)
+    tof = dvv.time_of_flight(s, t, src, half_window_us=1 / (8 * f))
+    assert tof == pytest.approx(t0, abs=5e-4 / f)
+    with pytest.raises(ValueError, match="half_window_us"):
+        dvv.first_peak_times(s, t, half_window_us=-1.0)
