@@ -1,0 +1,104 @@
+"""Benchmark of the loading stage: time per load step, total, dofs, factorisations,
+Newton iterations, remeshes and peak memory, for the three iteration matrices
+(consistent tangent reused across steps, full Newton, elastic stiffness).
+
+    python benchmarks/bench_loading.py [--preset small] [--steps 12] [--dir /tmp/bench]
+    python benchmarks/bench_loading.py --summarise RUN_DIR   # figures of a finished / running run
+
+Prints a table; not a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cemgran.config import preset, validate, with_value
+from cemgran.loading import CURVE_COLUMNS, load_stage, read_curve
+
+
+def summarise(run_dir: Path) -> dict:
+    """Per-step figures from ``DIR/loading/curve.txt`` (works on a run still going)."""
+    c = read_curve(run_dir / "loading" / "curve.txt")
+    wall = np.diff(np.concatenate([[0.0], c["wall_time"]]))
+    log = (run_dir / "loading" / "freefem.log")
+    fac = None
+    if log.is_file():
+        for line in log.read_text().splitlines()[::-1]:
+            if line.startswith("PROGRESS") and "factor=" in line:
+                fac = int(line.split("factor=")[1].split()[0])
+                break
+    return {"steps": len(c["step"]), "strain": float(c["strain"][-1]),
+            "cpu_per_step_median_s": float(statistics.median(wall)) if len(wall) else float("nan"),
+            "cpu_total_s": float(c["wall_time"][-1]) if len(wall) else 0.0,
+            "ndof": int(c["ndof"][-1]), "nt": int(c["nt"][-1]),
+            "iterations_per_step": float(np.mean(c["iterations"])),
+            "remeshes": int(c["remeshed"].sum()), "factorisations": fac}
+
+
+def run_mode(cfg, root: Path, tangent: str) -> dict:
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    d = root / tangent
+    if not (d / "mesh" / "loading.msh").is_file():
+        d.mkdir(parents=True, exist_ok=True)
+        if cfg.packing.kind != "block":
+            pack_stage(cfg, d)
+        mesh_stage(cfg, d)
+    t0 = time.perf_counter()
+    load_stage(cfg, d, tangent=tangent)
+    out = summarise(d)
+    out["wall_total_s"] = time.perf_counter() - t0
+    # ru_maxrss of the children (the FreeFEM process), KiB on Linux
+    out["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--steps", type=int, default=12, help="load steps to run (of n_steps)")
+    ap.add_argument("--dir", type=Path, default=Path("/tmp/cemgran-bench-loading"))
+    ap.add_argument("--modes", default="consistent,newton,elastic")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--summarise", type=Path, help="only summarise an existing run directory")
+    a = ap.parse_args(argv)
+    if a.summarise:
+        s = summarise(a.summarise)
+        for k, v in s.items():
+            print(f"{k:>24s}  {v}")
+        return 0
+    cfg = preset(a.preset)
+    for text in a.overrides:
+        k, v = text.split("=", 1)
+        cfg = with_value(cfg, k, eval(v))  # noqa: S307 - a developer's command line
+    inc = cfg.loading.final_strain / cfg.loading.n_steps
+    n = min(a.steps, cfg.loading.n_steps)
+    cfg = with_value(cfg, "loading.final_strain", inc * n)
+    cfg = with_value(cfg, "loading.n_steps", n)
+    cfg = with_value(cfg, "loading.states", (0.0, inc * n))
+    cfg = validate(cfg)
+    rows = {}
+    for mode in a.modes.split(","):
+        rows[mode] = run_mode(cfg, a.dir / a.preset, mode)
+    keys = ["steps", "ndof", "nt", "iterations_per_step", "factorisations", "remeshes",
+            "cpu_per_step_median_s", "cpu_total_s", "wall_total_s", "peak_rss_GiB"]
+    print(f"loading benchmark: preset {a.preset}, {n} steps to strain {inc * n:.4g}")
+    print(f"{'':>24s}" + "".join(f"{m:>14s}" for m in rows))
+    for k in keys:
+        vals = [rows[m][k] for m in rows]
+        print(f"{k:>24s}" + "".join(f"{v:>14.4g}" if isinstance(v, float) else f"{v!s:>14s}"
+                                    for v in vals))
+    _ = CURVE_COLUMNS
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
