@@ -48,6 +48,81 @@ def fig3_8(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pa
     return out
 
 
+def fig4_5_6(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figures 4, 5, 6: stress-strain with d_ave, stress maps, damage map (last state)."""
+    from .loading import fig4_stress_strain, fig5_stress_maps, fig6_damage_map
+
+    h5 = require_file(run_dir / "loading.h5", "cemgran load")
+    out = [fig4_stress_strain(h5, rdir / "fig04_stress_strain.png")]
+    if _has_states(h5):
+        out += [fig5_stress_maps(h5, rdir / "fig05_stress_maps.png"),
+                fig6_damage_map(h5, rdir / "fig06_damage.png")]
+    return out
+
+
+def _has_states(h5: Path) -> bool:
+    import h5py
+
+    with h5py.File(h5, "r") as f:
+        return "states" in f and len(f["states"]) > 0
+
+
+def fig15(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Figure 15: damage against bond angle per state (c) and x-/y-bond damage (d).
+
+    The maps of panels (a, b) are Figures 5 and 6 of the same run (its last state).
+    """
+    import h5py
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .. import damage
+    from . import save_figure
+
+    h5 = require_file(run_dir / "loading.h5", "cemgran load")
+    pk = run_dir / "packing.h5"
+    if cfg.packing.kind == "block" or not pk.is_file():
+        return []
+    with h5py.File(pk, "r") as f:
+        angles = f["bonds/angle"][()]
+    with h5py.File(h5, "r") as f:
+        if "states" not in f:
+            return []
+        states = sorted(((float(g.attrs["strain"]), g["bond_damage"][()])
+                         for g in f["states"].values() if "bond_damage" in g),
+                        key=lambda s: s[0])
+        strain_curve, area_curve = f["curve/strain"][()], f["curve/area"][()]
+    states = [s for s in states if s[0] > 0]
+    if not states:
+        return []
+    fig, (c, d) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for strain, integral in states:
+        h = damage.damage_angle_histogram(angles, integral, bins=18)
+        c.plot(np.degrees(h["centres"]), h["sum"], "o-", ms=3,
+               label=f"{100 * strain:.2f} %")
+    c.set_xlabel("bond angle θ (deg, mod 180; x-bonds at 0)")
+    c.set_ylabel(r"$\int d$ over the bonds of the bin (mm²)")
+    c.set_title("(c) damage against bond orientation", fontsize=10)
+    c.legend(fontsize=7, title=r"$\varepsilon_{macro}$", title_fontsize=7)
+    xs, dx, dy = [], [], []
+    for strain, integral in states:
+        a = float(np.interp(strain, strain_curve, area_curve))
+        x, y = damage.class_damage(integral, angles, a)
+        xs.append(100 * strain)
+        dx.append(100 * x)
+        dy.append(100 * y)
+    d.plot(xs, dx, "o-", color="tab:red", label="x-bonds [−π/6, π/6]")
+    d.plot(xs, dy, "s-", color="tab:blue", label="y-bonds [π/3, 2π/3]")
+    d.set_xlabel(r"$\varepsilon_{macro}$ (%)")
+    d.set_ylabel(r"$d_{ave}$ of the class (%)")
+    d.set_title(f"(d) compression along {cfg.loading.axis}", fontsize=10)
+    d.legend(fontsize=8)
+    for ax in (c, d):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return [save_figure(fig, rdir / "fig15_damage_anisotropy.png")]
+
+
 def fig9(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
     """Figure 9: normal-stress snapshots, undamaged vs the most damaged state, per frequency."""
     import h5py
@@ -151,6 +226,8 @@ def fig16(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
 MAKERS = {
     "Figure 2 (packing statistics)": fig2,
     "Figures 3 and 8 (meshes)": fig3_8,
+    "Figures 4, 5, 6 (loading curve, stress and damage maps)": fig4_5_6,
+    "Figure 15 (damage anisotropy)": fig15,
     "Figure 9 (stress snapshots)": fig9,
     "Figure 10 (receiver gather)": fig10,
     "Figure 11 (one receiver, several states)": fig11,
