@@ -88,20 +88,22 @@ def _attr(v: Any) -> Any:
 
 def read_probe(path: str | Path) -> ProbeData:
     """Read a ``probe.h5`` (layout of the probing stage), checking shapes and the time axis."""
+    from .probing import read_probe as read_probe_file
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: run `cemgran probe` first")
-    with h5py.File(path, "r") as h:
-        missing = [k for k in ("traces", "time", "receiver_position", "receiver_bead", "source")
-                   if k not in h]
-        if missing:
-            raise ValueError(f"{path}: missing dataset(s) {missing}")
-        p = ProbeData(traces=np.asarray(h["traces"][()], float),
-                      time_us=np.asarray(h["time"][()], float),
-                      receiver_position=np.asarray(h["receiver_position"][()], float),
-                      receiver_bead=np.asarray(h["receiver_bead"][()]).astype(np.int64),
-                      source=np.asarray(h["source"][()], float),
-                      attrs={k: _attr(v) for k, v in h.attrs.items()}, path=str(path))
+    raw = read_probe_file(path)
+    missing = [k for k in ("traces", "time", "receiver_position", "receiver_bead", "source")
+               if k not in raw]
+    if missing:
+        raise ValueError(f"{path}: missing dataset(s) {missing}")
+    p = ProbeData(traces=np.asarray(raw["traces"], float),
+                  time_us=np.asarray(raw["time"], float),
+                  receiver_position=np.asarray(raw["receiver_position"], float),
+                  receiver_bead=np.asarray(raw["receiver_bead"]).astype(np.int64),
+                  source=np.asarray(raw["source"], float),
+                  attrs={k: _attr(v) for k, v in raw["attrs"].items()}, path=str(path))
     nr, nt = p.traces.shape if p.traces.ndim == 2 else (None, None)
     if nr is None or p.time_us.shape != (nt,) or p.source.shape != (nt,):
         raise ValueError(f"{path}: traces {p.traces.shape}, time {p.time_us.shape}, source "
@@ -222,15 +224,12 @@ def bead_gathers(probe: ProbeData | str | Path) -> dict[int, dict]:
         bead index → ``{"indices", "position_mm", "traces" (k, nt), "mean" (nt,)}``,
         beads in order of position along the wall.
     """
+    from .probing import bead_gathers as gather_indices
+
     p = _as_probe(probe)
-    out = {}
-    beads = [b for b in np.unique(p.receiver_bead) if b >= 0]
-    beads.sort(key=lambda b: float(np.mean(p.receiver_position[p.receiver_bead == b])))
-    for b in beads:
-        idx = np.flatnonzero(p.receiver_bead == b)
-        out[int(b)] = {"indices": idx, "position_mm": p.receiver_position[idx],
-                       "traces": p.traces[idx], "mean": p.traces[idx].mean(axis=0)}
-    return out
+    return {b: {"indices": idx, "position_mm": p.receiver_position[idx],
+                "traces": p.traces[idx], "mean": p.traces[idx].mean(axis=0)}
+            for b, idx in gather_indices(p.receiver_bead).items()}
 
 
 def bead_stream(probe: ProbeData | str | Path) -> Stream:
