@@ -71,6 +71,7 @@ def run_dir(tmp_path):
         c["packing_fraction"] = np.array([0.772, 0.774, 0.776])
         c["area"] = np.array([18.0, 17.93, 17.86])
         h.attrs.update(M0_GPa=12.6, strain_first_plastic=0.001, strain_first_damage=0.0013)
+        h.create_group("states")      # the snapshots (none in this synthetic run)
     return tmp_path
 
 
@@ -109,6 +110,7 @@ def test_report_writes_summary_table_and_figures(run_dir):
     assert (run_dir / "report" / "fig12_velocity.png").is_file()
     assert (run_dir / "report" / "fig12_velocity.pdf").is_file()  # PNG and PDF
     assert (run_dir / "report" / "fig14_doublet.png").is_file()
+    assert (run_dir / "report" / "fig04_stress_strain.png").is_file()
     # Figures needing files the synthetic run lacks are listed with their reason.
     assert any("Figure 2" in f["figure"] for f in summ["figures_not_made"])
 
