@@ -92,3 +92,26 @@ def test_dvv_command_rejects_mismatched_rates(tmp_path, capsys):
     b = write_asdf_like(Stream([Trace(np.ones(100), {"sampling_rate": 2e6})]), tmp_path / "b.h5")
     assert main(["dvv", str(a), str(b)]) == 1
     assert "different sampling rates" in capsys.readouterr().err
+
+
+def test_render_writes_runnable_programs_with_libraries(tmp_path, capsys):
+    from cemgran.meshing import mesh_stage
+
+    cfg = load_config("block")
+    (tmp_path / "config.toml").write_text(cfg.to_toml())
+    mesh_stage(cfg, tmp_path)
+    for template, out in (("quasistatic.edp.j2", tmp_path / "loading" / "quasistatic.edp"),
+                          ("wave.edp.j2", tmp_path / "probes" / "w" / "wave.edp")):
+        assert main(["render", template, "--out", str(out), "--run-dir", str(tmp_path)]) == 0
+        assert out.is_file() and (out.parent / "freefem++.pref").is_file()
+        text = out.read_text()
+        from cemgran.freefem import EDP_DIR
+
+        libs = [line.split('"')[1] for line in text.splitlines()
+                if line.startswith("include") and ".idp" in line]
+        own = [lib for lib in libs if (EDP_DIR / lib).is_file()]   # not FreeFEM's getARGV
+        assert own, "the program includes the project's macro libraries"
+        for lib in own:
+            assert (out.parent / lib).read_text() == (EDP_DIR / lib).read_text()
+        assert "FreeFem++ -nw" in capsys.readouterr().out
+    assert main(["render", "nope.edp.j2", "--out", str(tmp_path / "x.edp")]) == 2
