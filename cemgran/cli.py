@@ -91,9 +91,15 @@ def cmd_load(args) -> int:
 
     cfg = build_config(args)
     _save_config(cfg, args.out)
+    from .loading import LoadingIncomplete
+
     rep = _reporter(args.out)
-    path = load_stage(cfg, args.out, resume=args.resume,
-                      progress=rep.callback("load", "strain", cfg.loading.final_strain))
+    try:
+        path = load_stage(cfg, args.out, resume=args.resume,
+                          progress=rep.callback("load", "strain", cfg.loading.final_strain))
+    except LoadingIncomplete as exc:
+        print(f"cemgran: {exc}", file=sys.stderr)
+        return 3
     print(f"loading written to {path}")
     return 0
 

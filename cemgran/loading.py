@@ -509,6 +509,33 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
 # ----------------------------------------------------------------------------- stage
 
 
+class LoadingIncomplete(RuntimeError):
+    """The loading stopped before its final strain; ``loading.h5`` holds what it reached.
+
+    Attributes
+    ----------
+    path : Path
+        The ``loading.h5`` written from the steps and states reached.
+    strain : float
+        Last converged macroscopic strain.
+    final_strain : float
+        The strain the configuration asked for.
+    reason : str
+        The program's own ``ERROR`` line (step, strain, residual).
+    """
+
+    def __init__(self, path: Path, strain: float, final_strain: float, reason: str):
+        self.path, self.strain, self.final_strain, self.reason = path, strain, final_strain, reason
+        super().__init__(f"loading stopped at strain {100 * strain:.3f} % of "
+                         f"{100 * final_strain:.3f} %: {reason}; {path} holds the curve and "
+                         f"the states reached")
+
+
+# The program's exit code when a step does not converge after its cuts (or the mesh stays
+# distorted): what it reached is kept, the run is not lost.
+EXIT_NO_CONVERGENCE = 4
+
+
 def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
                progress: Callable[[dict], None] | None = None, tangent: str = "consistent",
                echo: Callable[[str], None] | None = None, **options) -> Path:
@@ -559,8 +586,24 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         truncate_curve(work / "curve.txt", start)
         args = ("-restart", str(start))
     t0 = time.monotonic()
-    output = run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
-                 log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"})
+    from .freefem import FreeFemError
+
+    try:
+        output = run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
+                     log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"})
+    except FreeFemError as exc:
+        curve = work / "curve.txt"
+        if exc.returncode != EXIT_NO_CONVERGENCE or not curve.is_file() \
+                or len(read_curve(curve)["step"]) == 0:
+            raise
+        reason = next((ln.strip() for ln in reversed(exc.tail.splitlines())
+                       if ln.startswith("ERROR")), exc.message)
+        reached = float(read_curve(curve)["strain"][-1])
+        path = write_loading_h5(cfg, run_dir, sha, {
+            "resumed_from_step": start if start else 0, "completed": 0,
+            "stopped_at_strain": reached, "stop_reason": reason,
+            "freefem_seconds": round(time.monotonic() - t0, 2)})
+        raise LoadingIncomplete(path, reached, cfg.loading.final_strain, reason) from None
     if "DONE steps=" not in output:
         # MUMPS aborts through MPI_ABORT with exit status 0: never trust a silent end.
         from .freefem import FreeFemError, parse_error
@@ -569,10 +612,11 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         raise FreeFemError(program, -1, line, msg, "\n".join(output.splitlines()[-40:]))
     elapsed = time.monotonic() - t0
     return write_loading_h5(cfg, run_dir, sha, {"resumed_from_step": start if start else 0,
+                                                "completed": 1,
                                                 "freefem_seconds": round(elapsed, 2)})
 
 
-__all__ = ["oedometer_analytic", "damage_law", "yield_radius_factor", "render_program",
+__all__ = ["LoadingIncomplete", "oedometer_analytic", "damage_law", "yield_radius_factor", "render_program",
            "template_context", "load_stage", "read_curve", "read_state_fields",
            "write_loading_h5", "latest_checkpoint", "state_steps", "initial_modulus",
            "von_mises", "write_vtu"]

@@ -179,8 +179,14 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
                 reporter: Reporter) -> None:
     func = _stage_function(name)
     if name == "load":
+        from .loading import LoadingIncomplete
+
         total = cfg.loading.final_strain
-        func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
+        try:
+            func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
+        except LoadingIncomplete as exc:
+            # What was reached is probed and reported; the report says where it stopped.
+            reporter.info(f"load: WARNING: {exc}. The run goes on with the states reached.")
     elif name == "probe":
         func(cfg, out, jobs=jobs, progress=reporter.callback("probe", "step", "nt"))
     elif name in ("measure", "report"):

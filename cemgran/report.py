@@ -178,12 +178,26 @@ def states_markdown(analysis: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def loading_status(cfg: RunConfig, out: Path) -> dict:
+    """Whether the loading reached its final strain: ``{completed, strain_reached, reason}``."""
+    path = out / "loading.h5"
+    if not path.is_file():
+        return {"completed": False, "strain_reached": 0.0, "reason": "the loading did not run"}
+    with h5py.File(path, "r") as f:
+        done = bool(int(f.attrs.get("completed", 1)))
+        reached = float(f["curve/strain"][-1])
+        reason = str(f.attrs.get("stop_reason", ""))
+    return {"completed": done, "strain_reached": reached,
+            "final_strain": cfg.loading.final_strain, "reason": reason}
+
+
 def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
     """``summary.json``: the issue's keys plus the comparison with the paper."""
     info = analysis.get("loading", {})
     values = run_values(cfg, out, analysis)
     return {
         "run": cfg.name,
+        "loading_status": loading_status(cfg, out),
         "M0_GPa": info.get("M0_GPa"),
         "strain_first_plastic": info.get("strain_first_plastic"),
         "strain_first_damage": info.get("strain_first_damage"),
@@ -235,6 +249,12 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
     summ["figures_not_made"] = [{"figure": n, "reason": r} for n, r in missing]
     atomic_write_text(rdir / "summary.json", json.dumps(summ, indent=2, default=float) + "\n")
     md = comparison_markdown(summ["comparison"], f"cemgran run '{cfg.name}' against the paper")
+    ls = summ["loading_status"]
+    if not ls["completed"]:
+        stop = (f"**The loading stopped at ε = {100 * ls['strain_reached']:.3f} % of "
+                f"{100 * cfg.loading.final_strain:.3f} %** ({ls['reason']}); the states "
+                "beyond were not computed.")
+        md = md.replace("\n\n", f"\n\n{stop}\n\n", 1)
     md += "\n" + states_markdown(analysis)
     if made:
         md += "\n## Figures\n\n" + "\n".join(f"- [{p.name}]({p.relative_to(rdir)})"

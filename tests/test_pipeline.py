@@ -112,3 +112,22 @@ def test_durations_and_eta():
     assert format_duration(3725) == "1h02m"
     assert eta(10.0, 0.25) == pytest.approx(30.0)
     assert format_duration(eta(1.0, 0.0)) == "?"
+
+
+def test_incomplete_loading_goes_on_with_the_states_reached(tmp_path, fake_stages):
+    from cemgran.loading import LoadingIncomplete
+
+    calls, table = fake_stages
+
+    def stops_early(cfg, out, **kw):
+        calls.append(("load", kw.get("resume")))
+        (out / "loading.h5").write_text("partial")
+        raise LoadingIncomplete(out / "loading.h5", 0.0047, 0.0158,
+                                "ERROR step=12 strain=0.0047 residual=0.02 cuts=5")
+
+    table["load"] = stops_early
+    rep = quiet(tmp_path)
+    status = pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
+    assert status["load"] == "ran" and status["report"] == "ran"
+    log = (tmp_path / "run.log").read_text()
+    assert "loading stopped at strain 0.470 % of 1.580 %" in log and "step=12" in log
