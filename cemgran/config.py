@@ -379,7 +379,10 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "mesh.h_coarse": 0.15,
         "mesh.h_wave": 0.08,
         "loading.n_steps": 40,
-        "loading.states": (0.0, 0.004, 0.008, 0.012, 0.0158),
+        "loading.states": (0.0, 0.002, 0.004, 0.008, 0.012, 0.0158),
+        # Re-mesh only a distorted mesh: the stress transfer of adaptmesh leaves the
+        # packing out of equilibrium and the next steps stop converging (see README).
+        "loading.adapt_every": 0,
         "loading.checkpoint_every": 5,
         "probe.n_receivers": 200,
         "probe.frequencies_MHz": (0.75, 1.5),

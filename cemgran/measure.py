@@ -138,6 +138,14 @@ def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency:
     if len(chosen) < 2:
         return []
     recs = [read_probe(p["path"]) for p in chosen]
+    # The automatic record length follows each state's thickness: compare the common part.
+    n = min(len(r["time"]) for r in recs)
+    dts = [float(r["time"][1] - r["time"][0]) for r in recs]
+    if max(dts) - min(dts) > 1e-9 * max(dts):
+        raise ValueError(f"doublet: the probes at {frequency} MHz have different time steps "
+                         f"{sorted(set(dts))} µs; set probe.dt_us to compare them")
+    for r in recs:
+        r["time"], r["traces"] = r["time"][:n], r["traces"][:, :n]
     t = recs[0]["time"]
     d = cfg.dvv
     # Only receivers that touch a bead in every state carry a signal to compare.
