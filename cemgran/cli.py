@@ -288,8 +288,23 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def terminate_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit, so a running FreeFEM program is killed with us.
+
+    FreeFEM runs in its own process group (a Ctrl-C reaches Python only); without this a
+    ``kill`` or a batch scheduler's time limit would leave it running.
+    """
+    import signal
+
+    def _exit(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _exit)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code (2 for a bad configuration, 1 for a failure)."""
+    terminate_on_sigterm()
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -94,3 +94,40 @@ def test_render_copies_libraries_and_pref(tmp_path, monkeypatch):
 
     with pytest.raises(jinja2.UndefinedError):
         freefem.render("t.edp.j2", tmp_path / "run" / "t.edp")
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_sigterm_to_cemgran_kills_the_running_program(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    slow = tmp_path / "slow.edp"
+    slow.write_text('cout << "PROGRESS step=1" << endl; cout.flush;\n'
+                    "real s = 0; for (int i = 0; i < 2000000000; i++) s += i;\n")
+    code = ("from cemgran.cli import terminate_on_sigterm; terminate_on_sigterm(); "
+            "from cemgran.freefem import run; "
+            f"run({str(slow)!r}, progress=lambda f: print('started', flush=True))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "started"
+
+    def freefem_running() -> bool:
+        for pid in os.listdir("/proc"):
+            if pid.isdigit():
+                try:
+                    if os.readlink(f"/proc/{pid}/cwd") == str(tmp_path):
+                        return True
+                except OSError:
+                    continue
+        return False
+
+    assert freefem_running()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) != 0
+    deadline = time.monotonic() + 10
+    while freefem_running() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not freefem_running()
