@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= runs/demo
 JOBS ?= 2
 
-.PHONY: install demo test test-all bench clean
+.PHONY: install freefem demo test test-all bench clean
 
 install: $(STAMP)
 	@command -v FreeFem++ >/dev/null 2>&1 || $(MAKE) --no-print-directory freefem
