@@ -87,12 +87,10 @@ def cmd_mesh(args) -> int:
 
 
 def cmd_load(args) -> int:
-    from .loading import load_stage
+    from .loading import LoadingIncomplete, load_stage
 
     cfg = build_config(args)
     _save_config(cfg, args.out)
-    from .loading import LoadingIncomplete
-
     rep = _reporter(args.out)
     try:
         path = load_stage(cfg, args.out, resume=args.resume,

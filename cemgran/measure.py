@@ -40,6 +40,15 @@ def discover_probes(out: Path) -> list[dict]:
     return found
 
 
+def select_probes(probes: list[dict], direction: str | None = None,
+                  frequency: float | None = None) -> list[dict]:
+    """The probes along ``direction`` at ``frequency`` (None: any), in loading order."""
+    return sorted((p for p in probes
+                   if (direction is None or p["direction"] == direction)
+                   and (frequency is None or math.isclose(p["frequency_MHz"], frequency))),
+                  key=lambda p: p["strain"])
+
+
 def probe_velocity(rec: dict, threshold: float = 0.5, half_window: float = 0.125) -> dict:
     """Time of flight and velocity of one probe, from the summed trace and per receiver.
 
@@ -106,9 +115,7 @@ def _bond_angles(out: Path) -> np.ndarray | None:
 def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
                    frequency: float) -> list[dict]:
     """Per state: V, dV/V, d_ave, d_macro (eq. 1) from the time of flight at ``frequency``."""
-    chosen = sorted((p for p in probes if p["direction"] == direction
-                     and math.isclose(p["frequency_MHz"], frequency)),
-                    key=lambda p: p["strain"])
+    chosen = select_probes(probes, direction, frequency)
     rows = []
     for p in chosen:
         v = probe_velocity(read_probe(p["path"]), cfg.dvv.tof_threshold,
@@ -132,9 +139,7 @@ def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: st
 def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency: float
                   ) -> list[dict]:
     """The doublet (MWCS) δv = δl − δt series over consecutive states (Figure 14)."""
-    chosen = sorted((p for p in probes if p["direction"] == direction
-                     and math.isclose(p["frequency_MHz"], frequency)),
-                    key=lambda p: p["strain"])
+    chosen = select_probes(probes, direction, frequency)
     if len(chosen) < 2:
         return []
     recs = [read_probe(p["path"]) for p in chosen]

@@ -14,17 +14,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..probing import bead_gathers, read_freefem_mesh, read_probe, summed_trace
+from . import save_figure
 
 STATE_COLOURS = ("black", "tab:red", "tab:green", "tab:blue", "tab:orange", "tab:purple")
 
 
 def _save(fig, out: str | Path) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
-    fig.savefig(out.with_suffix(".pdf"))
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def _label(attrs: dict) -> str:

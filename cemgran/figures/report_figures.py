@@ -17,11 +17,19 @@ from ..store import require_file
 
 def _probes(run_dir: Path, frequency: float | None = None, direction: str | None = None
             ) -> list[dict]:
-    from ..measure import discover_probes
+    """The run's probes along ``direction`` at ``frequency`` (None: any), in loading order."""
+    from ..measure import discover_probes, select_probes
 
-    return [p for p in discover_probes(run_dir)
-            if (frequency is None or math.isclose(p["frequency_MHz"], frequency))
-            and (direction is None or p["direction"] == direction)]
+    return select_probes(discover_probes(run_dir), direction, frequency)
+
+
+def _top_frequency_probes(cfg: RunConfig, run_dir: Path) -> list[dict]:
+    """Probes along the loading axis at the highest probed frequency, in loading order."""
+    ps = _probes(run_dir, direction=cfg.loading.axis)
+    if not ps:
+        return []
+    f = max(p["frequency_MHz"] for p in ps)
+    return [p for p in ps if math.isclose(p["frequency_MHz"], f)]
 
 
 def fig2(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
@@ -127,9 +135,12 @@ def fig9(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path
     """Figure 9: normal-stress snapshots, undamaged vs the most damaged state, per frequency."""
     import h5py
 
+    from ..measure import select_probes
+
+    along = _probes(run_dir, direction=cfg.loading.axis)
     rows = []
-    for f in sorted({p["frequency_MHz"] for p in _probes(run_dir, direction=cfg.loading.axis)}):
-        ps = sorted(_probes(run_dir, f, cfg.loading.axis), key=lambda p: p["strain"])
+    for f in sorted({p["frequency_MHz"] for p in along}):
+        ps = select_probes(along, frequency=f)
         with_snaps = []
         for p in ps:
             with h5py.File(p["path"], "r") as h:
@@ -148,23 +159,17 @@ def fig9(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path
 
 def fig10(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
     """Figure 10: receiver gather and summed trace, undamaged state, highest frequency."""
-    ps = _probes(run_dir, direction=cfg.loading.axis)
-    if not ps:
+    chosen = _top_frequency_probes(cfg, run_dir)
+    if not chosen:
         return []
-    f = max(p["frequency_MHz"] for p in ps)
-    first = min(_probes(run_dir, f, cfg.loading.axis), key=lambda p: p["strain"])
     from .probing import plot_gather
 
-    return [plot_gather(first["path"], rdir / "fig10_gather.png")]
+    return [plot_gather(chosen[0]["path"], rdir / "fig10_gather.png")]
 
 
 def fig11(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
     """Figure 11: one receiver's trace for several states, highest frequency."""
-    ps = _probes(run_dir, direction=cfg.loading.axis)
-    if not ps:
-        return []
-    f = max(p["frequency_MHz"] for p in ps)
-    chosen = sorted(_probes(run_dir, f, cfg.loading.axis), key=lambda p: p["strain"])
+    chosen = _top_frequency_probes(cfg, run_dir)
     if len(chosen) < 2:
         return []
     # The paper shows four states: the reference and three along the loading.
