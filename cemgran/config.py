@@ -218,6 +218,12 @@ class LoadingConfig:
         Strains at which snapshots (mesh, damage, plastic strain, stress) are kept.
     von_mises : str
         ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|) or ``"sqrt2/3"`` (as printed).
+    viscosity_MPa : float
+        Viscous regularisation η of the bonds' plastic flow, MPa: the stress may exceed
+        the yield radius by (1−d)·η·dγ/dε_macro (pseudo-time = macroscopic strain).
+        0 is the paper's rate-independent law; the default 0.1 MPa raises the peak
+        stress of the ``small`` preset by 7 % and lets Newton converge past it (a bead
+        hanging on fully plastic bonds is otherwise a mechanism).
     adapt_every : int
         Re-mesh with ``adaptmesh`` every this many steps (0: only when distorted).
     adapt_ratio : float
@@ -238,6 +244,7 @@ class LoadingConfig:
     states: tuple[float, ...] = (0.0, 0.002, 0.004, 0.0051, 0.0054, 0.0065, 0.0084,
                                  0.01, 0.012, 0.014, 0.0158)
     von_mises: str = "sqrt3/2"
+    viscosity_MPa: float = 0.1
     adapt_every: int = 10
     adapt_ratio: float = 0.25
     max_iterations: int = 25
@@ -402,6 +409,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.final_strain": 0.06,
         "loading.n_steps": 60,
         "loading.states": (0.0, 0.03, 0.06),
+        "loading.viscosity_MPa": 0.0,   # the analytic solutions are rate-independent
         "loading.adapt_every": 0,
         "probe.n_receivers": 100,
         "probe.frequencies_MHz": (1.5,),
@@ -630,6 +638,8 @@ def validate(cfg: RunConfig) -> RunConfig:
            "increasing, without repeats")
     _check(ld.von_mises in ("sqrt3/2", "sqrt2/3"), "loading.von_mises", ld.von_mises,
            '"sqrt3/2" or "sqrt2/3"')
+    _check(ld.viscosity_MPa >= 0, "loading.viscosity_MPa", ld.viscosity_MPa,
+           ">= 0 MPa (0: rate-independent)")
     _check(ld.adapt_every >= 0, "loading.adapt_every", ld.adapt_every, ">= 0")
     _check(0 < ld.adapt_ratio <= 1, "loading.adapt_ratio", ld.adapt_ratio, "0 < value <= 1")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")

@@ -199,7 +199,7 @@ def _labels(run_dir: Path) -> dict:
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
                      adapt_frac: float = 0.1, distort_ratio: float = 0.1,
-                     max_cuts: int = 4, penalty_factor: float = 100.0,
+                     max_cuts: int = 6, penalty_factor: float = 100.0,
                      reuse_rate: float = 0.2) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
@@ -250,6 +250,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         yield_MPa=float(b.yield_MPa), eps_act=float(b.eps_p_activation),
         eps_max=float(b.eps_p_max), d_max=float(b.d_max), damage=bool(b.damage),
         vm_radius=yield_radius_factor(ld.von_mises), von_mises=ld.von_mises,
+        viscosity=float(ld.viscosity_MPa),
         bond_tag0=int(labels.get("bond_tag0", BOND_TAG0)),
         n_bonds=int(len(labels.get("bonds", [BOND_TAG0]))),
         tangent_mode={"elastic": 0, "newton": 1, "consistent": 2}[tangent], tangent=tangent,

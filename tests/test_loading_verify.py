@@ -81,6 +81,22 @@ def test_printed_von_mises_yields_later(tmp_path):
     np.testing.assert_allclose((out["sxx"] - out["syy"])[pl], 1.5 * K, rtol=1e-2)
 
 
+def test_viscous_regularisation_holds_the_steady_overstress(tmp_path):
+    eta = 5.0
+    out = oedometer(tmp_path, emax=0.09, steps=90, nx=2, ny=1, visc=eta)
+    ref = oedometer(tmp_path, emax=0.09, steps=90, nx=2, ny=1, visc=0)
+    # elastic range untouched
+    el = out["eps_p"] == 0
+    np.testing.assert_allclose(out["stress"][el], ref["stress"][el], rtol=1e-12)
+    # steady flow (the transient decays over e ~ eta / 2 mu ~ 0.002 after yield at 0.05):
+    # |s| - R = eta dgamma/d strain_macro, dgamma/de = sqrt(2/3), de/d strain = l0 / l
+    late = out["strain"] >= 0.07
+    overstress = eta / (1 - out["strain"][late])
+    np.testing.assert_allclose((out["sxx"] - out["syy"])[late], K + overstress, rtol=1e-3)
+    # and the plastic flow is slower than without viscosity by the share of the overstress
+    assert 0 < out["eps_p"][-1] < ref["eps_p"][-1]
+
+
 def test_damage_follows_the_law(tmp_path):
     law = dict(eps_act=0.005, eps_max=0.185, d_max=0.8)
     out = oedometer(tmp_path, emax=0.12, steps=240, nx=2, ny=1, damage=1, epsact=0.005,
