@@ -156,25 +156,25 @@ def class_damage_table(bond_integrals: Any, angles: Any, sample_area: float,
         ``"mean_x"`` etc., the class integral over the class's bond area (mean damage
         inside the class's bonds), and ``"n_x"`` etc., the bond counts.
     """
-    I = np.asarray(bond_integrals, float)
+    integ = np.asarray(bond_integrals, float)
     cls = bond_class(angles)
-    if I.shape != cls.shape:
-        raise ValueError(f"{I.shape[0] if I.ndim else 0} damage integrals for "
+    if integ.shape != cls.shape:
+        raise ValueError(f"{integ.shape[0] if integ.ndim else 0} damage integrals for "
                          f"{cls.shape[0] if cls.ndim else 0} bond angles")
     if not sample_area > 0:
         raise ValueError(f"sample_area = {sample_area!r} is invalid; allowed: > 0 (mm²)")
     out: dict[str, float] = {}
     for c in BOND_CLASSES:
         m = cls == c
-        out[c] = float(I[m].sum() / sample_area)
+        out[c] = float(integ[m].sum() / sample_area)
         out[f"n_{c}"] = int(m.sum())
-    out["total"] = float(I.sum() / sample_area)
+    out["total"] = float(integ.sum() / sample_area)
     if bond_areas is not None:
         A = np.asarray(bond_areas, float)
         for c in BOND_CLASSES:
             m = cls == c
             s = A[m].sum()
-            out[f"mean_{c}"] = float(I[m].sum() / s) if s > 0 else math.nan
+            out[f"mean_{c}"] = float(integ[m].sum() / s) if s > 0 else math.nan
     return out
 
 
@@ -214,14 +214,14 @@ def damage_angle_histogram(angles: Any, bond_integrals: Any, bins: int = 18,
         lo = -np.pi / 2
     else:
         lo = 0.0
-    I = np.asarray(bond_integrals, float)
-    if I.shape != a.shape:
-        raise ValueError(f"{I.size} damage integrals for {a.size} angles")
+    integ = np.asarray(bond_integrals, float)
+    if integ.shape != a.shape:
+        raise ValueError(f"{integ.size} damage integrals for {a.size} angles")
     edges = lo + np.linspace(0.0, np.pi, int(bins) + 1)
     k = np.clip(np.floor((a - lo) / np.pi * bins).astype(int), 0, bins - 1)
-    s = np.bincount(k, weights=I, minlength=bins)
+    s = np.bincount(k, weights=integ, minlength=bins)
     n = np.bincount(k, minlength=bins)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(n > 0, s / np.maximum(n, 1), np.nan)
     return {"edges": edges, "centres": 0.5 * (edges[1:] + edges[:-1]), "sum": s, "count": n,
-            "mean": mean, "angle": a, "integral": I}
+            "mean": mean, "angle": a, "integral": integ}

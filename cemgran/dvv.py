@@ -208,8 +208,9 @@ def _window_indices(tmin: float, tmax: float, t0: float, fs: float, n: int) -> t
     i0 = max(0, math.ceil((tmin - t0) * fs - 1e-9))
     i1 = min(n - 1, math.floor((tmax - t0) * fs + 1e-9))
     if i1 - i0 + 1 < 8:
-        raise ValueError(f"empty window: [tmin, tmax] = [{tmin}, {tmax}] holds {max(0, i1 - i0 + 1)} "
-                         f"samples of the record [{t0}, {t0 + (n - 1) / fs}]; allowed: >= 8")
+        raise ValueError(f"empty window: [tmin, tmax] = [{tmin}, {tmax}] holds "
+                         f"{max(0, i1 - i0 + 1)} samples of the record "
+                         f"[{t0}, {t0 + (n - 1) / fs}]; allowed: >= 8")
     return i0, i1
 
 
@@ -1167,7 +1168,8 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
               "fmax": fmax, "smoothing": smoothing, "min_coherence": float(min_coherence),
               "tmin": tmin, "tmax": tmax, "t0": t0, "taper": float(taper), "pad": pad,
               "max_dt": None if max_dt is None else float(max_dt), "intercept": bool(intercept),
-              "search": search, "track": bool(track), "time_reference": time_reference, "window_samples": nw,
+              "search": search, "track": bool(track), "time_reference": time_reference,
+              "window_samples": nw,
               "model": "dt = t_cur - t_ref = a t (+ b); dvv = -2a/(2+a)"}
     return {"dvv": dvv, "error": err, "dt_over_t": a_, "dt_over_t_error": ea, "intercept": b_,
             "coherence": coh_used, "n_used": n_used, "times": times, "lapse": T, "dt": dt,

@@ -612,12 +612,17 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         line, msg = parse_error(output)
         raise FreeFemError(program, -1, line, msg, "\n".join(output.splitlines()[-40:]))
     elapsed = time.monotonic() - t0
+    done = next(ln for ln in reversed(output.splitlines()) if ln.startswith("DONE steps="))
+    counts = {f"program_{k}": int(float(v)) for k, v in
+              (kv.split("=") for kv in done.split()[1:]) if k != "seconds"}
     return write_loading_h5(cfg, run_dir, sha, {"resumed_from_step": start if start else 0,
                                                 "completed": 1,
-                                                "freefem_seconds": round(elapsed, 2)})
+                                                "freefem_seconds": round(elapsed, 2),
+                                                **counts})
 
 
-__all__ = ["LoadingIncomplete", "oedometer_analytic", "damage_law", "yield_radius_factor", "render_program",
+__all__ = ["LoadingIncomplete", "oedometer_analytic", "damage_law", "yield_radius_factor",
+           "render_program",
            "template_context", "load_stage", "read_curve", "read_state_fields",
            "write_loading_h5", "latest_checkpoint", "state_steps", "initial_modulus",
            "von_mises", "write_vtu"]

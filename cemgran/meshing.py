@@ -344,7 +344,7 @@ def build_packing_geo(gmsh, pk) -> Geometry:
                 curves[FREE_TAG].append(c)
         else:
             ends = [(point(a0, kind, ref), point(a1, kind, ref)) for a0, a1, kind, ref in ivs]
-            for k, (a0, a1, kind, ref) in enumerate(ivs):
+            for k, (_a0, a1, kind, ref) in enumerate(ivs):
                 p0, p1 = ends[k]
                 if kind == "bond":
                     c = geo.addCircleArc(p0, ctr, p1)

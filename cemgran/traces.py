@@ -39,7 +39,8 @@ from .store import atomic_h5, atomic_write_text, provenance
 
 __all__ = [
     "ProbeData", "bead_gathers", "bead_stream", "probe_to_stream", "read_asdf_like",
-    "read_mseed_rescaled", "read_probe", "read_stream", "source_trace", "stream_to_array", "summed_trace",
+    "read_mseed_rescaled", "read_probe", "read_stream", "source_trace", "stream_to_array",
+    "summed_trace",
     "trace_time_us", "write_asdf_like", "write_mseed_rescaled",
 ]
 

@@ -144,3 +144,37 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[2] - forces[1]) / forces[2] < 0.02, forces
     # the coarsest mesh is within a few per cent too (measured: 0.3 % steps)
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
+
+
+# ----------------------------------------------------------------------------- small packing
+
+
+def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
+    """The regression of the plastic plateau: without the viscous regularisation Newton
+    stops at 0.59 % (a bead hanging on fully plastic bonds), without the ALE mesh motion
+    a flowing bond inverts its triangles at 0.67 %."""
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    cfg = preset("small")
+    pack_stage(cfg, tmp_path)
+    mesh_stage(cfg, tmp_path)
+    with h5py.File(load_stage(cfg, tmp_path)) as f:
+        assert f.attrs["completed"] == 1
+        strain = f["curve/strain"][:]
+        stress = f["curve/stress"][:]
+        d_ave = f["curve/d_ave"][:]
+        n_dm = f["curve/n_damaged_bonds"][:]
+        states = sorted(f["states"])
+        ale = int(f.attrs["program_ale_moves"])
+        m0 = float(f.attrs["M0_GPa"]) * 1e3
+    assert strain[-1] == pytest.approx(cfg.loading.final_strain, rel=1e-9)
+    assert len(states) == len(cfg.loading.states)
+    assert ale > 0                           # the plateau needs the ALE motion
+    early = strain <= 0.0015
+    np.testing.assert_allclose(stress[early], m0 * strain[early], rtol=0.02)  # linear start
+    late = strain >= 0.008
+    assert np.all(stress[late] < 0.7 * m0 * strain[late])  # then a plateau far below it
+    assert stress[-1] > 0.7 * stress.max()                 # which does not collapse
+    assert np.all(np.diff(d_ave) >= -1e-12) and d_ave[-1] > 0.005
+    assert n_dm[-1] >= 5

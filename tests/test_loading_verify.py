@@ -1,7 +1,8 @@
 """FreeFEM verification programs of the loading stage against analytic solutions.
 
 ``edp/verify_oedometer.edp``: a homogeneous plane-strain oedometer of bond material;
-``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps.
+``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps;
+``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip.
 """
 
 import math
@@ -133,3 +134,14 @@ def test_objectivity_under_large_rigid_rotation(tmp_path):
     assert rows["max_tensor_error"][1] < 1e-3 * 60
     assert rows["eps_p_max"][1] == 0.0
     assert rows["area"][1] == pytest.approx(2.0, rel=1e-9)
+
+
+def test_ale_mesh_increment_is_lagrangian_outside_the_bonds_and_harmonic_inside(tmp_path):
+    prog = _program(tmp_path, "verify_ale.edp")
+    run(prog, args=["-out", "ale.txt"], timeout=60)
+    got = dict(ln.split() for ln in (tmp_path / "ale.txt").read_text().splitlines())
+    got = {k: float(v) for k, v in got.items()}
+    assert got["affine_err"] < 1e-12      # an affine motion is kept exactly
+    assert got["lagr_err"] < 1e-12        # beads, walls, interfaces follow the material
+    assert got["harm_res"] < 1e-9         # discrete-harmonic inside the bond
+    assert got["smoothed"] > 1e-5         # and it did differ from the material motion there

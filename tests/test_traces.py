@@ -64,7 +64,8 @@ def test_probe_to_stream_one_trace_per_receiver_in_real_seconds(probe):
     np.testing.assert_allclose(traces.trace_time_us(tr), p.time_us, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(tr.data, p.traces[4])
     cg = tr.stats.cemgran
-    assert cg.receiver_bead == 0 and cg.receiver_position_mm == pytest.approx(p.receiver_position[4])
+    assert cg.receiver_bead == 0
+    assert cg.receiver_position_mm == pytest.approx(p.receiver_position[4])
     assert cg.state == "e0.0051" and cg.strain == 0.0051 and cg.frequency_MHz == 1.5
     assert tr.id == "CG.R0004..SYY"
     assert "probe_to_stream" in tr.stats.processing[0]
