@@ -41,7 +41,9 @@ def fig4_stress_strain(h5: str | Path, out: str | Path) -> Path:
         emax = e.max() if not zoom else min(e.max(), 3 * max(e_dm if e_dm == e_dm else 0, 0.2))
         sel = e <= emax + 1e-12
         ax.plot(e[sel], s[sel], "k.-", ms=3, lw=1, label="σ_macro")
-        ef = np.linspace(0, emax, 50)
+        # the fit line stops a little above the largest stress, so the curve keeps the axes
+        e_fit = min(emax, 1.25 * s[sel].max() / (m0 * 1e3 / 100)) if m0 > 0 else emax
+        ef = np.linspace(0, e_fit, 50)
         ax.plot(ef, m0 * 1e3 * ef / 100, "r-", lw=1,
                 label=f"linear fit M0 = {m0:.2f} GPa (paper {PAPER_M0_GPA})")
         for st in states:
