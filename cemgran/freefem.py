@@ -225,6 +225,32 @@ def parse_error(output: str) -> tuple[int | None, str]:
     return line, msg or "no message (see the output)"
 
 
+def _libc_prctl():
+    """libc's prctl, loaded once here (not between fork and exec), or None."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _libc_prctl()
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL when the parent (this Python process) dies.
+
+    FreeFEM runs in its own session (a Ctrl-C reaches Python only) and would otherwise
+    outlive a Python process that ends without reaching its clean-up: seen with a SIGTERM
+    to a paper-scale ``cemgran run``, and always so with kill -9.
+    """
+    if _PRCTL is not None:
+        _PRCTL(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
 def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = None,
         progress: Callable[[dict[str, str]], None] | None = None,
         log: str | Path | None = None, echo: Callable[[str], None] | None = None,
@@ -262,7 +288,7 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     full_env.setdefault("OMP_NUM_THREADS", "1")
     proc = subprocess.Popen(cmd, cwd=program.parent, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, bufsize=1, env=full_env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_die_with_parent)
     lines: list[str] = []
     tail: deque[str] = deque(maxlen=40)
     logf = open(log, "a") if log else None

@@ -98,7 +98,8 @@ def test_render_copies_libraries_and_pref(tmp_path, monkeypatch):
 
 @needs_freefem
 @pytest.mark.freefem
-def test_sigterm_to_cemgran_kills_the_running_program(tmp_path):
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGKILL"])
+def test_killing_cemgran_kills_the_running_program(tmp_path, signame):
     import os
     import signal
     import subprocess
@@ -125,7 +126,7 @@ def test_sigterm_to_cemgran_kills_the_running_program(tmp_path):
         return False
 
     assert freefem_running()
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(getattr(signal, signame))
     assert proc.wait(timeout=20) != 0
     deadline = time.monotonic() + 10
     while freefem_running() and time.monotonic() < deadline:
