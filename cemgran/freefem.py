@@ -291,7 +291,7 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
                             start_new_session=True, preexec_fn=_die_with_parent)
     lines: list[str] = []
     tail: deque[str] = deque(maxlen=40)
-    logf = open(log, "a") if log else None
+    logf = open(log, "a", buffering=1) if log else None  # line-buffered: tail -f works
     timed_out = threading.Event()
 
     def _kill():
