@@ -199,7 +199,7 @@ def _labels(run_dir: Path) -> dict:
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
                      adapt_frac: float = 0.1, distort_ratio: float = 0.1,
-                     max_cuts: int = 6, penalty_factor: float = 100.0,
+                     max_cuts: int = 6, penalty_factor: float = 1.0,
                      reuse_rate: float = 0.2) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
@@ -223,7 +223,11 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     max_cuts : int
         Halvings of a load step before the run stops with an error.
     penalty_factor : float
-        Grain-wall contact penalty, in units of E_beads / h_fine.
+        Grain-wall contact penalty, in units of E_beads / h_fine. At 1 a contact
+        pressure of 100 MPa penetrates by 100 h/E = 5e-5 mm on the paper's mesh; at 100
+        each newly touching node made Newton overshoot (relative residual 0.94-0.99 on
+        every halving at step 19 of ``paper-x``, which then stalled), at 1 the halved
+        step converges in 4-6 iterations.
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
