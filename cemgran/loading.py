@@ -536,6 +536,49 @@ class LoadingIncomplete(RuntimeError):
                          f"the states reached")
 
 
+def explain_stop(reason: str, packing_file: str | Path | None) -> str:
+    """The program's ``ERROR`` line, with the bond or bead its ``region=`` tag names.
+
+    The loading program ends a distorted-mesh stop with ``region=R at=(x,y) area=A of A0``
+    (the triangle the move crushes). This adds what ``R`` is in the packing: a bond, its
+    two beads and its initial gap, or a bead, so a user can find it on the figures.
+
+    Parameters
+    ----------
+    reason : str
+        The ``ERROR`` line.
+    packing_file : path-like or None
+        The run's ``packing.h5``; without it the line is returned as it is.
+
+    Returns
+    -------
+    str
+    """
+    import re
+
+    m = re.search(r"region=(\d+)", reason)
+    if m is None or packing_file is None or not Path(packing_file).is_file():
+        return reason
+    tag = int(m.group(1))
+    import h5py
+
+    with h5py.File(packing_file, "r") as f:
+        if tag >= BOND_TAG0 and "bonds/pair" in f:
+            j = tag - BOND_TAG0
+            if j >= len(f["bonds/pair"]):
+                return reason
+            a, b = (int(i) for i in f["bonds/pair"][j])
+            gap = float(f["bonds/length"][j])
+            what = (f"bond {j} between beads {a} and {b} (initial gap {1e3 * gap:.1f} µm) "
+                    "is crushed: the beads it joins come into contact, which the model "
+                    "does not handle")
+        elif 1 <= tag <= len(f["beads/radius"]):
+            what = f"bead {tag - 1}"
+        else:
+            return reason
+    return f"{reason} [{what}]"
+
+
 # The program's exit code when a step does not converge after its cuts (or the mesh stays
 # distorted): what it reached is kept, the run is not lost.
 EXIT_NO_CONVERGENCE = 4
@@ -603,6 +646,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
             raise
         reason = next((ln.strip() for ln in reversed(exc.tail.splitlines())
                        if ln.startswith("ERROR")), exc.message)
+        reason = explain_stop(reason, run_dir / "packing.h5")
         reached = float(read_curve(curve)["strain"][-1])
         path = write_loading_h5(cfg, run_dir, sha, {
             "resumed_from_step": start if start else 0, "completed": 0,
@@ -625,8 +669,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
                                                 **counts})
 
 
-__all__ = ["LoadingIncomplete", "oedometer_analytic", "damage_law", "yield_radius_factor",
-           "render_program",
+__all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_law",
+           "yield_radius_factor", "render_program",
            "template_context", "load_stage", "read_curve", "read_state_fields",
            "write_loading_h5", "latest_checkpoint", "state_steps", "initial_modulus",
            "von_mises", "write_vtu"]

@@ -116,3 +116,26 @@ def test_initial_modulus_through_origin():
     s[10:] = s[10] + 1000 * (e[10:] - e[10])
     n_pl = (np.arange(20) >= 10).astype(float)
     assert initial_modulus(e, s, n_pl) == pytest.approx(12600.0, rel=1e-12)
+
+
+def test_explain_stop_names_the_crushed_bond_and_its_beads(tmp_path):
+    import h5py
+
+    from cemgran.loading import explain_stop
+
+    pk = tmp_path / "packing.h5"
+    with h5py.File(pk, "w") as f:
+        f["beads/radius"] = np.array([0.3, 0.4, 0.5])
+        f["bonds/pair"] = np.array([[0, 1], [1, 2]])
+        f["bonds/length"] = np.array([0.02, 0.0125])
+    line = ("ERROR step=41 strain=0.008 residual=1e-07 distorted mesh region=100002 at=(1,2)"
+            " area=-1e-07 of 1e-06")
+    got = explain_stop(line, pk)
+    assert got.startswith(line)
+    assert "bond 1 between beads 1 and 2 (initial gap 12.5 µm)" in got
+    assert "bead 2" in explain_stop(line.replace("100002", "3"), pk)
+    # Nothing to add: no region, an unknown tag, or no packing file.
+    assert explain_stop("ERROR step=3 cuts=7", pk) == "ERROR step=3 cuts=7"
+    unknown = line.replace("100002", "100009")
+    assert explain_stop(unknown, pk) == unknown
+    assert explain_stop(line, tmp_path / "missing.h5") == line

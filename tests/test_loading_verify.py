@@ -145,3 +145,12 @@ def test_ale_mesh_increment_is_lagrangian_outside_the_bonds_and_harmonic_inside(
     assert got["lagr_err"] < 1e-12        # beads, walls, interfaces follow the material
     assert got["harm_res"] < 1e-9         # discrete-harmonic inside the bond
     assert got["smoothed"] > 1e-5         # and it did differ from the material motion there
+    # WorstTriangle: with no move, the smallest triangle and its own area ...
+    assert got["still_area_change"] == 0.0
+    assert got["still_is_smallest"] < 1e-12
+    # ... and for a bond vertex pushed through the interface, an inverted bond triangle
+    # holding that vertex, whose centroid lies in the bond (0.8 < x < 1.2).
+    assert got["crush_has_vertex"] == 1
+    assert got["crush_region"] == 100001
+    assert got["crush_area"] < 0
+    assert 0.8 < got["crush_x"] < 1.2 and 0 < got["crush_y"] < 1
