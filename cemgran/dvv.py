@@ -366,19 +366,46 @@ def time_of_flight(trace: Any, time_us: Any, source: Any = None,
 
 
 def tof_statistics(traces: Any, time_us: Any, source: Any = None,
-                   threshold: float = 0.5, half_window_us: float | None = None) -> dict:
+                   threshold: float = 0.5, half_window_us: float | None = None,
+                   guide_us: float | None = None, search_us: float | None = None) -> dict:
     """Time-of-flight statistics over receivers.
 
     All-zero traces (receivers where the wall meets no bead) are left out.
 
+    Parameters
+    ----------
+    traces, time_us, source, threshold, half_window_us
+        As in :func:`time_of_flight`.
+    guide_us : float, optional
+        Absolute time of the coherent arrival (e.g. the first peak of the summed trace).
+        Each receiver's first peak is then searched in ``guide_us ± search_us`` only,
+        with the threshold relative to the largest amplitude there. Without it, a
+        receiver whose coherent arrival is weaker than ``threshold`` times a later coda
+        peak is picked on the coda (on the undamaged ``paper`` sample at 0.15 MHz, 5 %
+        of the receivers are picked more than 0.7 µs late and the mean velocity is 10 %
+        below the summed trace's).
+    search_us : float, optional
+        Half-width of that search window (default: none, the whole record).
+
     Returns
     -------
     dict
-        ``mean``, ``std`` (sample standard deviation), ``n`` (receivers used),
-        ``sem`` (std/√n), ``tof`` (per-receiver array, NaN where left out), µs.
+        ``mean``, ``std`` (sample standard deviation), ``median``, ``n`` (receivers
+        used), ``sem`` (std/√n), ``tof`` (per-receiver array, NaN where left out), µs.
     """
     X = _as_traces(traces, "traces")
-    tp = first_peak_times(X, time_us, threshold, half_window_us)
+    if guide_us is not None:
+        if search_us is None:
+            raise ValueError("tof_statistics: guide_us needs search_us (the window half-width)")
+        t = np.asarray(time_us, dtype=float)
+        inside = (t >= guide_us - _positive("search_us", search_us)) & (t <= guide_us + search_us)
+        if inside.sum() < 3:
+            raise ValueError(f"tof_statistics: the window {guide_us} ± {search_us} µs holds "
+                             f"{int(inside.sum())} samples of the record "
+                             f"[{t[0]}, {t[-1]}] µs; at least 3 are needed")
+        tp = first_peak_times(X[:, inside], t[inside], threshold, half_window_us)
+    else:
+        tp = first_peak_times(X, time_us, threshold, half_window_us)
     if source is not None:
         ts = time_of_flight(np.asarray(source, float), time_us, None, threshold, half_window_us)
         tp = tp - ts
@@ -388,7 +415,8 @@ def tof_statistics(traces: Any, time_us: Any, source: Any = None,
         raise ValueError("tof_statistics: every trace is identically zero")
     mean = float(np.mean(tp[ok]))
     std = float(np.std(tp[ok], ddof=1)) if n > 1 else 0.0
-    return {"mean": mean, "std": std, "n": n, "sem": std / math.sqrt(n), "tof": tp}
+    return {"mean": mean, "std": std, "median": float(np.median(tp[ok])), "n": n,
+            "sem": std / math.sqrt(n), "tof": tp}
 
 
 def velocity(thickness: Any, tof: Any) -> np.ndarray | float:

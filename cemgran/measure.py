@@ -53,6 +53,8 @@ def probe_velocity(rec: dict, threshold: float = 0.5, half_window: float = 0.125
     """Time of flight and velocity of one probe, from the summed trace and per receiver.
 
     Peaks are refined by a least-squares parabola over ±``half_window`` pulse periods.
+    Each receiver's peak is searched within half a period of the summed trace's (the
+    coherent arrival), so a strong coda peak on one receiver is not taken for it.
 
     Returns
     -------
@@ -65,8 +67,11 @@ def probe_velocity(rec: dict, threshold: float = 0.5, half_window: float = 0.125
     hw = half_window / float(rec["attrs"]["frequency_MHz"])
     summed = summed_trace(rec["traces"], rec["receiver_region"])
     tof = dvv.time_of_flight(summed, t, src, threshold, hw)
+    arrival = float(dvv.first_peak_times(summed, t, threshold, hw)[0])
     on = np.any(rec["traces"] != 0, axis=1)
-    stats = dvv.tof_statistics(rec["traces"][on], t, src, threshold, hw)
+    stats = dvv.tof_statistics(rec["traces"][on], t, src, threshold, hw,
+                               guide_us=arrival,
+                               search_us=0.5 / float(rec["attrs"]["frequency_MHz"]))
     return {"tof_us": tof, "tof_mean_us": stats["mean"], "tof_std_us": stats["std"],
             "n_receivers": stats["n"], "thickness_mm": th,
             "V_mps": 1e3 * dvv.velocity(th, tof),

@@ -480,6 +480,23 @@ def test_tof_statistics_over_receivers():
     assert np.isnan(s["tof"][-1])
 
 
+def test_guided_tof_statistics_ignore_a_strong_coda_on_some_receivers():
+    t = np.arange(0, 20, 0.04)
+    delays = 4.0 + np.linspace(-0.1, 0.1, 20)
+    X = np.array([_pulse(t, d) for d in delays])
+    X[::4] = 0.4 * X[::4] + _pulse(t, 9.0)          # 5 receivers: coda twice the arrival
+    free = dvv.tof_statistics(X, t)
+    assert free["mean"] > 5.0                        # unguided: picked on the coda
+    assert free["median"] == pytest.approx(4.0, abs=0.1)
+    g = dvv.tof_statistics(X, t, guide_us=4.0, search_us=1 / 3)
+    assert g["mean"] == pytest.approx(4.0, abs=2e-3)
+    np.testing.assert_allclose(g["tof"], delays, atol=3e-3)
+    with pytest.raises(ValueError, match="search_us"):
+        dvv.tof_statistics(X, t, guide_us=4.0)
+    with pytest.raises(ValueError, match="samples"):
+        dvv.tof_statistics(X, t, guide_us=40.0, search_us=0.1)
+
+
 # ----------------------------------------------------------------------------- doublet series
 
 
