@@ -540,7 +540,7 @@ def explain_stop(reason: str, packing_file: str | Path | None) -> str:
     """The program's ``ERROR`` line, with the bond or bead its ``region=`` tag names.
 
     The loading program ends a distorted-mesh stop with ``region=R at=(x,y) area=A of A0``
-    (the triangle the move crushes). This adds what ``R`` is in the packing: a bond, its
+    (the triangle the move inverts). This adds what ``R`` is in the packing: a bond, its
     two beads and its initial gap, or a bead, so a user can find it on the figures.
 
     Parameters
@@ -569,9 +569,10 @@ def explain_stop(reason: str, packing_file: str | Path | None) -> str:
                 return reason
             a, b = (int(i) for i in f["bonds/pair"][j])
             gap = float(f["bonds/length"][j])
-            what = (f"bond {j} between beads {a} and {b} (initial gap {1e3 * gap:.1f} µm) "
-                    "is crushed: the beads it joins come into contact, which the model "
-                    "does not handle")
+            what = (f"the triangle is in bond {j}, between beads {a} and {b}, initial gap "
+                    f"{1e3 * gap:.1f} µm: the bond is squeezed flat where neither the ALE "
+                    "motion nor a re-mesh can follow it (thicker bonds, a larger "
+                    "packing.g_min, delay this)")
         elif 1 <= tag <= len(f["beads/radius"]):
             what = f"bead {tag - 1}"
         else:

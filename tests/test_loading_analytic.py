@@ -132,7 +132,7 @@ def test_explain_stop_names_the_crushed_bond_and_its_beads(tmp_path):
             " area=-1e-07 of 1e-06")
     got = explain_stop(line, pk)
     assert got.startswith(line)
-    assert "bond 1 between beads 1 and 2 (initial gap 12.5 µm)" in got
+    assert "bond 1, between beads 1 and 2, initial gap 12.5 µm" in got
     assert "bead 2" in explain_stop(line.replace("100002", "3"), pk)
     # Nothing to add: no region, an unknown tag, or no packing file.
     assert explain_stop("ERROR step=3 cuts=7", pk) == "ERROR step=3 cuts=7"

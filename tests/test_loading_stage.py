@@ -1,6 +1,7 @@
 """The loading stage end to end: block preset against the analytic oedometer, resume
 after kill -9, and the reaction of one bond between two beads under mesh refinement."""
 
+import math
 import os
 import shutil
 import signal
@@ -144,6 +145,46 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[2] - forces[1]) / forces[2] < 0.02, forces
     # the coarsest mesh is within a few per cent too (measured: 0.3 % steps)
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
+
+
+def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_path):
+    """Two beads joined at 60 degrees by a 10-um bond: at 0.8-0.9 % the bond's corner is
+    squeezed flat and neither the ALE motion, a re-mesh (bamg fails on it) nor halving
+    helps. The stage must keep what it reached and say where, not crash (the single try
+    block around the mesh round trip and adaptmesh made FreeFEM segfault here)."""
+    from cemgran.loading import LoadingIncomplete
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import Packing, write_packing
+
+    R, cut, gap = 0.5, 0.01, 0.01
+    ang = math.radians(60)
+    c1 = (R - cut, R - cut)
+    c2 = (c1[0] + (2 * R + gap) * math.cos(ang), c1[1] + (2 * R + gap) * math.sin(ang))
+    W, H = c2[0] + R - cut, c2[1] + R - cut
+    cfg = preset("small")
+    for k, v in {"cell.width": W, "cell.height": H, "packing.n_beads": 2,
+                 "packing.n_bonds": 1, "packing.r_min": R, "packing.r_max": R,
+                 "packing.packing_fraction": 0.6, "packing.wall_cut": cut,
+                 "mesh.h_fine": 0.03, "mesh.h_coarse": 0.1, "mesh.grading_distance": 0.2,
+                 "mesh.h_wave": 0.1, "loading.final_strain": 0.03, "loading.n_steps": 30,
+                 "loading.states": (0.0, 0.03), "loading.adapt_every": 0}.items():
+        cfg = with_value(cfg, k, v)
+    cfg = validate(cfg)
+    cutm = np.array([[True, False, False, True], [False, True, True, False]])
+    pk = Packing(center=np.array([c1, c2]), radius=np.array([R, R]), cut=cutm,
+                 pair=np.array([[0, 1]]), halfwidth=np.array([0.2 * R]), width=W, height=H,
+                 wall_cut=cut, g_min=gap, lam=0.2, seed=0)
+    write_packing(pk, tmp_path / "packing.h5", cfg)
+    mesh_stage(cfg, tmp_path)
+    with pytest.raises(LoadingIncomplete) as info:
+        load_stage(cfg, tmp_path)
+    stop = info.value
+    assert 0.005 < stop.strain < 0.02
+    assert "distorted mesh region=100001" in stop.reason
+    assert "bond 0, between beads 0 and 1, initial gap 10.0 µm" in stop.reason
+    with h5py.File(stop.path) as f:
+        assert f.attrs["completed"] == 0
+        assert f["curve/strain"][-1] == pytest.approx(stop.strain)
 
 
 # ----------------------------------------------------------------------------- small packing
