@@ -104,6 +104,21 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
 # ----------------------------------------------------------------------------- two beads
 
 
+def two_bead_config(W: float, H: float, R: float, cut: float, h_fine: float,
+                    final_strain: float, n_steps: int):
+    """The ``small`` preset recast for two beads of radius R in a W x H cell."""
+    cfg = preset("small")
+    for k, v in {"cell.width": W, "cell.height": H, "packing.n_beads": 2,
+                 "packing.n_bonds": 1, "packing.r_min": R, "packing.r_max": R,
+                 "packing.packing_fraction": 0.6, "packing.wall_cut": cut,
+                 "mesh.h_fine": h_fine, "mesh.h_coarse": 0.1, "mesh.grading_distance": 0.2,
+                 "mesh.h_wave": 0.1, "loading.final_strain": final_strain,
+                 "loading.n_steps": n_steps, "loading.states": (0.0, final_strain),
+                 "loading.adapt_every": 0}.items():
+        cfg = with_value(cfg, k, v)
+    return validate(cfg)
+
+
 def two_bead_run(root: Path, h_fine: float) -> float:
     """One bond between two beads stacked along y; returns the wall force F (N/mm)."""
     from cemgran.meshing import mesh_stage
@@ -115,15 +130,7 @@ def two_bead_run(root: Path, h_fine: float) -> float:
     c1 = (x0, R - cut)
     c2 = (x0, c1[1] + 2 * R + gap)
     H = c2[1] + R - cut
-    cfg = preset("small")
-    for k, v in {"cell.width": W, "cell.height": H, "packing.n_beads": 2,
-                 "packing.n_bonds": 1, "packing.r_min": R, "packing.r_max": R,
-                 "packing.packing_fraction": 0.6, "packing.wall_cut": cut,
-                 "mesh.h_fine": h_fine, "mesh.h_coarse": 0.1, "mesh.grading_distance": 0.2,
-                 "mesh.h_wave": 0.1, "loading.final_strain": 0.004, "loading.n_steps": 8,
-                 "loading.states": (0.0, 0.004), "loading.adapt_every": 0}.items():
-        cfg = with_value(cfg, k, v)
-    cfg = validate(cfg)
+    cfg = two_bead_config(W, H, R, cut, h_fine, 0.004, 8)
     cutm = np.array([[True, False, False, True], [False, False, True, True]])
     pk = Packing(center=np.array([c1, c2]), radius=np.array([R, R]), cut=cutm,
                  pair=np.array([[0, 1]]), halfwidth=np.array([0.4 * R]), width=W, height=H,
@@ -161,15 +168,7 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
     c1 = (R - cut, R - cut)
     c2 = (c1[0] + (2 * R + gap) * math.cos(ang), c1[1] + (2 * R + gap) * math.sin(ang))
     W, H = c2[0] + R - cut, c2[1] + R - cut
-    cfg = preset("small")
-    for k, v in {"cell.width": W, "cell.height": H, "packing.n_beads": 2,
-                 "packing.n_bonds": 1, "packing.r_min": R, "packing.r_max": R,
-                 "packing.packing_fraction": 0.6, "packing.wall_cut": cut,
-                 "mesh.h_fine": 0.03, "mesh.h_coarse": 0.1, "mesh.grading_distance": 0.2,
-                 "mesh.h_wave": 0.1, "loading.final_strain": 0.03, "loading.n_steps": 30,
-                 "loading.states": (0.0, 0.03), "loading.adapt_every": 0}.items():
-        cfg = with_value(cfg, k, v)
-    cfg = validate(cfg)
+    cfg = two_bead_config(W, H, R, cut, 0.03, 0.03, 30)
     cutm = np.array([[True, False, False, True], [False, True, True, False]])
     pk = Packing(center=np.array([c1, c2]), radius=np.array([R, R]), cut=cutm,
                  pair=np.array([[0, 1]]), halfwidth=np.array([0.2 * R]), width=W, height=H,
