@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -624,6 +625,12 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     start = None
     if resume and stamp.is_file() and stamp.read_text().strip() == sha:
         start = latest_checkpoint(work)
+    elif resume and stamp.is_file() and latest_checkpoint(work) is not None:
+        # A checkpoint of another program (a changed config or cemgran) would not give
+        # the uninterrupted run's result: say so, since the run starts over.
+        print(f"cemgran load: the loading program changed since {work / 'ckpt'} was "
+              f"written (sha {stamp.read_text().strip()[:12]} → {sha[:12]}); its "
+              f"checkpoints are discarded and the loading starts over", file=sys.stderr)
     if start is None:
         for sub in ("ckpt", "states"):
             shutil.rmtree(work / sub, ignore_errors=True)

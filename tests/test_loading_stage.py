@@ -101,6 +101,21 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
                                    rtol=1e-10, atol=1e-14)
 
 
+def test_resume_with_a_changed_program_says_it_starts_over(tmp_path, capsys):
+    cfg = block_cfg(**{"loading.final_strain": 0.01, "loading.n_steps": 10,
+                       "loading.states": (0.0, 0.01)})
+    d = tmp_path / "run"
+    mesh_block(cfg, d)
+    load_stage(cfg, d)
+    capsys.readouterr()
+    with h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
+        assert f.attrs["resumed_from_step"] == 0
+    assert "program changed" in capsys.readouterr().err
+    with h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
+        assert f.attrs["resumed_from_step"] == 10   # same program: from its last checkpoint
+    assert "program changed" not in capsys.readouterr().err
+
+
 # ----------------------------------------------------------------------------- two beads
 
 
