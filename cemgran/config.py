@@ -143,7 +143,13 @@ class PackingConfig:
     seed : int
         Seed of the random generator; same seed, same packing.
     g_min : float
-        Minimum gap between two beads (and the sample's minimum feature size), mm.
+        Minimum gap between two beads (and the sample's minimum feature size), mm. The
+        paper gives none (its bond lengths "tend towards zero", most below 0.05 mm). The
+        packing jams beads at this gap, so it is also the commonest bond length (46 % of
+        the bonds at 0.01 mm, 50 % at 0.03 mm). The default 0.03 mm: with 0.01 mm the
+        sample is stiffer than the paper's (M0 18.7 GPa against 12.6) and a bond is
+        squeezed flat at 0.80 % strain, which stops the ``paper`` loading; with 0.03 mm
+        M0 is 15.0 GPa and it reaches 1.26 %. ``small`` keeps 0.01 mm.
     wall_cut : float
         Depth by which a bead touching a wall is cut by it (flat contact), mm.
     wall_contact_gap : float
@@ -158,7 +164,7 @@ class PackingConfig:
     n_bonds: int = 956
     bond_bead_area_ratio: float = 0.0632
     seed: int = 1
-    g_min: float = 0.01
+    g_min: float = 0.03
     wall_cut: float = 0.01
     wall_contact_gap: float = 0.02
 
@@ -213,7 +219,8 @@ class LoadingConfig:
     final_strain : float
         Δl / l0 at the end of loading.
     n_steps : int
-        Number of load steps from 0 to ``final_strain`` (uniform increments).
+        Number of load steps from 0 to ``final_strain`` (uniform increments). ``paper``:
+        79 (Δε = 2e-4; each step halves itself where it must).
     states : tuple of float
         Strains at which snapshots (mesh, damage, plastic strain, stress) are kept.
     von_mises : str
@@ -225,7 +232,9 @@ class LoadingConfig:
         stress of the ``small`` preset by 7 % and lets Newton converge past it (a bead
         hanging on fully plastic bonds is otherwise a mechanism).
     adapt_every : int
-        Re-mesh with ``adaptmesh`` every this many steps (0: only when distorted).
+        Re-mesh with ``adaptmesh`` on |Dᵖ| every this many steps (0: only when a move
+        would distort the mesh, the default; every 10 steps took ``paper`` to 650k dofs
+        and 56 CPU-s per step by 0.8 %, past the time target).
     adapt_ratio : float
         Fine / coarse size ratio of the adapted mesh (the paper's 1/4).
     max_iterations : int
@@ -240,12 +249,12 @@ class LoadingConfig:
 
     axis: str = "y"
     final_strain: float = 0.0158
-    n_steps: int = 158
+    n_steps: int = 79
     states: tuple[float, ...] = (0.0, 0.002, 0.004, 0.0051, 0.0054, 0.0065, 0.0084,
                                  0.01, 0.012, 0.014, 0.0158)
     von_mises: str = "sqrt3/2"
     viscosity_MPa: float = 0.1
-    adapt_every: int = 10
+    adapt_every: int = 0
     adapt_ratio: float = 0.25
     max_iterations: int = 25
     tolerance: float = 1e-6
@@ -370,7 +379,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "name": "paper-x",
         "loading.axis": "x",
         "loading.final_strain": 0.0217,
-        "loading.n_steps": 217,
+        "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
@@ -382,6 +391,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "cell.height": 3.0,
         "packing.n_beads": 21,
         "packing.n_bonds": 40,
+        "packing.g_min": 0.01,
         "mesh.h_fine": 0.03,
         "mesh.h_coarse": 0.15,
         "mesh.h_wave": 0.08,
