@@ -23,6 +23,7 @@ Output: ``DIR/probes/<state>-<f>-<dir>/probe.h5`` (see :func:`probe_stage`).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -37,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, Material, RunConfig, state_name
-from .freefem import render, run
+from .freefem import EDP_DIR, TEMPLATE_DIR, render, run
 from .store import atomic_h5, provenance, require_file
 
 BOND_TAG0 = 100001
@@ -578,6 +579,24 @@ def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, 
                                  if bond_size_factor is None else bond_size_factor)}
 
 
+def probe_key(arguments: dict, **more) -> str:
+    """Digest of everything a probe's result depends on.
+
+    Its arguments (those of :func:`run_wave`), the contents of its input files (the state's
+    mesh and damage), the wave template and the FreeFEM libraries, and ``more``. A
+    ``probe.h5`` stamped with the same key is that probe's result: a resumed run keeps it.
+    """
+    h = hashlib.sha256()
+    plain = {k: v for k, v in arguments.items() if k not in ("mesh_file", "damage_file")}
+    h.update(json.dumps([plain, more], sort_keys=True, default=repr).encode())
+    for k in ("mesh_file", "damage_file"):
+        f = arguments.get(k)
+        h.update(Path(f).read_bytes() if f else b"none")
+    for f in [TEMPLATE_DIR / "wave.edp.j2", *sorted(EDP_DIR.glob("*.idp"))]:
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: float,
                 direction: str, progress: Progress | None = None, *,
                 materials: WaveMaterials | None = None, mesh_source: str | None = None,
@@ -620,6 +639,8 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         area +2.7 %) and lowers V by 1.1 % against a converged mesh; 0.3 brings both
         within 0.1 % for 2.2 times the dofs.
 
+    A ``probe.h5`` already there with the same :func:`probe_key` is kept (not recomputed).
+
     Returns
     -------
     Path
@@ -646,6 +667,15 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     pdir = probe_dir(out_dir, state, f, direction)
     pdir = pdir.with_name(pdir.name + tag)
     label = {"state": state, "frequency": f"{f:g}", "direction": direction}
+    key = probe_key(kwargs, energy_every=energy_every, snapshot_steps=list(snap_steps))
+    done = pdir / "probe.h5"
+    if done.is_file():
+        import h5py
+
+        with h5py.File(done, "r") as h:
+            same = h.attrs.get("probe_key") == key
+        if same:        # this very probe finished before (an interrupted run resumed)
+            return done
 
     def _progress(fields: dict) -> None:
         if progress:
@@ -658,7 +688,8 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     peak_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0  # MiB (Linux: kB)
     return write_probe(pdir / "probe.h5", res, cfg=cfg, state=state, strain=strain,
                        frequency_MHz=f, direction=direction, wall_s=wall, peak_rss_MiB=peak_rss,
-                       mesh_source=mesh_source, state_mesh=str(kwargs["mesh_file"]))
+                       mesh_source=mesh_source, state_mesh=str(kwargs["mesh_file"]),
+                       probe_key=key)
 
 
 def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, state: str,

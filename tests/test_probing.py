@@ -319,3 +319,19 @@ def test_verification_programs_pass(tmp_path, program):
         shutil.copyfile(EDP / name, tmp_path / name)
     out = run(tmp_path / program, timeout=120)
     assert "OK" in out
+
+
+def test_probe_key_follows_arguments_and_input_file_contents(tmp_path):
+    from cemgran.probing import probe_key
+
+    mesh, dmg = tmp_path / "mesh.msh", tmp_path / "damage.txt"
+    mesh.write_text("mesh v1")
+    dmg.write_text("0 0 0")
+    args = {"mesh_file": mesh, "damage_file": dmg, "frequency_MHz": 1.5, "direction": "y"}
+    k = probe_key(args, energy_every=0)
+    assert probe_key(dict(args), energy_every=0) == k             # deterministic
+    assert probe_key({**args, "frequency_MHz": 0.15}, energy_every=0) != k
+    assert probe_key(args, energy_every=5) != k
+    dmg.write_text("0 0.1 0")                                     # a re-run loading state
+    assert probe_key(args, energy_every=0) != k
+    assert probe_key({**args, "damage_file": None}, energy_every=0) != k

@@ -104,6 +104,23 @@ def test_probe_file_layout_and_attributes(block_run):
     assert (path.parent / "wave.edp").is_file() and (path.parent / "wave_mesh.msh").is_file()
 
 
+def test_a_finished_probe_is_kept_and_a_changed_one_rerun(block_run):
+    cfg, out = block_run
+    events = []
+    path = probe_stage(cfg, out, "initial", 1.5, "y", snapshots_us=(0.3,), tag="-keep")
+    stamp = path.stat().st_mtime_ns
+    again = probe_stage(cfg, out, "initial", 1.5, "y", progress=events.append,
+                        snapshots_us=(0.3,), tag="-keep")
+    assert again == path and path.stat().st_mtime_ns == stamp   # not recomputed
+    assert events == []
+    # a changed argument (here the pulse amplitude) re-runs it
+    louder = with_value(cfg, "probe.amplitude_MPa", 2.0)
+    probe_stage(louder, out, "initial", 1.5, "y", snapshots_us=(0.3,), tag="-keep")
+    assert path.stat().st_mtime_ns != stamp
+    with h5py.File(path) as h:
+        assert np.abs(h["source"][()]).max() == pytest.approx(2.0, rel=1e-6)
+
+
 def test_damaged_state_is_remeshed_and_slower(block_run):
     cfg, out = block_run
     v0 = velocity(probe_stage(cfg, out, "initial", 1.5, "x"))
