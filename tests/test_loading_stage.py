@@ -196,6 +196,9 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
     assert 0.005 < stop.strain < 0.02
     assert "distorted mesh region=100001" in stop.reason
     assert "bond 0, between beads 0 and 1, initial gap 10.0 µm" in stop.reason
+    # each halving of the distorted increment is in the log (progress while it halves)
+    log = (tmp_path / "loading" / "freefem.log").read_text()
+    assert log.count("halving the increment") >= 3
     with h5py.File(stop.path) as f:
         assert f.attrs["completed"] == 0
         assert f["curve/strain"][-1] == pytest.approx(stop.strain)
