@@ -146,7 +146,7 @@ class PackingConfig:
         Minimum gap between two beads (and the sample's minimum feature size), mm. The
         paper gives none (its bond lengths "tend towards zero", most below 0.05 mm). The
         packing jams beads at this gap, so it is also the commonest bond length (46 % of
-        the bonds at 0.01 mm, 50 % at 0.03 mm). The default 0.03 mm: with 0.01 mm the
+        the bonds at 0.01 mm, 66 % at 0.03 mm). The default 0.03 mm: with 0.01 mm the
         sample is stiffer than the paper's (M0 18.7 GPa against 12.6) and a bond is
         squeezed flat at 0.80 % strain, which stops the ``paper`` loading; with 0.03 mm
         M0 is 15.0 GPa and it reaches 1.26 %. ``small`` keeps 0.01 mm.

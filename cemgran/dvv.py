@@ -394,6 +394,7 @@ def tof_statistics(traces: Any, time_us: Any, source: Any = None,
         used), ``sem`` (std/√n), ``tof`` (per-receiver array, NaN where left out), µs.
     """
     X = _as_traces(traces, "traces")
+    Xw, tw = X, time_us                   # the part of the record searched for the peaks
     if guide_us is not None:
         if search_us is None:
             raise ValueError("tof_statistics: guide_us needs search_us (the window half-width)")
@@ -403,9 +404,8 @@ def tof_statistics(traces: Any, time_us: Any, source: Any = None,
             raise ValueError(f"tof_statistics: the window {guide_us} ± {search_us} µs holds "
                              f"{int(inside.sum())} samples of the record "
                              f"[{t[0]}, {t[-1]}] µs; at least 3 are needed")
-        tp = first_peak_times(X[:, inside], t[inside], threshold, half_window_us)
-    else:
-        tp = first_peak_times(X, time_us, threshold, half_window_us)
+        Xw, tw = X[:, inside], t[inside]
+    tp = first_peak_times(Xw, tw, threshold, half_window_us)
     if source is not None:
         ts = time_of_flight(np.asarray(source, float), time_us, None, threshold, half_window_us)
         tp = tp - ts

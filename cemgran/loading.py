@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import sys
 import time
@@ -555,8 +556,6 @@ def explain_stop(reason: str, packing_file: str | Path | None) -> str:
     -------
     str
     """
-    import re
-
     m = re.search(r"region=(\d+)", reason)
     if m is None or packing_file is None or not Path(packing_file).is_file():
         return reason
@@ -623,14 +622,15 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     program, sha = render_program(cfg, run_dir, tangent=tangent, **options)
     stamp = work / "ckpt" / "program.sha256"
     start = None
-    if resume and stamp.is_file() and stamp.read_text().strip() == sha:
+    stamped = stamp.read_text().strip() if resume and stamp.is_file() else None
+    if stamped == sha:
         start = latest_checkpoint(work)
-    elif resume and stamp.is_file() and latest_checkpoint(work) is not None:
+    elif stamped is not None and latest_checkpoint(work) is not None:
         # A checkpoint of another program (a changed config or cemgran) would not give
         # the uninterrupted run's result: say so, since the run starts over.
         print(f"cemgran load: the loading program changed since {work / 'ckpt'} was "
-              f"written (sha {stamp.read_text().strip()[:12]} → {sha[:12]}); its "
-              f"checkpoints are discarded and the loading starts over", file=sys.stderr)
+              f"written (sha {stamped[:12]} → {sha[:12]}); its checkpoints are discarded "
+              "and the loading starts over", file=sys.stderr)
     if start is None:
         for sub in ("ckpt", "states"):
             shutil.rmtree(work / sub, ignore_errors=True)
