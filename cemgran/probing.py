@@ -29,6 +29,7 @@ import math
 import re
 import resource
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -412,7 +413,31 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
             "traces.txt", "energy.txt", "summary.txt", "receivers.txt", "wave_mesh.msh"))]:
         old.unlink(missing_ok=True)
     run(program, timeout=timeout, progress=progress, log=work / "freefem.log")
-    return read_wave_outputs(work, program_sha256=sha)
+    res = read_wave_outputs(work, program_sha256=sha)
+    notice = wave_mesh_notice(res.summary, remesh_h, bond_size_factor)
+    if notice:
+        print(f"WARNING {work.name}: {notice}", file=sys.stderr, flush=True)
+    return res
+
+
+WAVE_MESH_KINDS = {0: "the state's own mesh", 1: "a uniform re-mesh", 2: "a graded re-mesh"}
+
+
+def wave_mesh_notice(summary: dict, remesh_h: float, bond_size_factor: float) -> str | None:
+    """What to tell the user when the wave mesh is not the one asked for, else None.
+
+    The wave program falls back from the graded re-mesh to a uniform one, then to the
+    state's own mesh, when bamg refuses a state (boundaries that touch or cross, a cement
+    free surface folded onto a bead); ``summary["wave_mesh_kind"]`` says which it made.
+    """
+    if remesh_h <= 0 or "wave_mesh_kind" not in summary:
+        return None
+    wanted = 2 if bond_size_factor < 1 else 1
+    got = int(summary["wave_mesh_kind"])
+    if got >= wanted:
+        return None
+    return (f"the state could not be re-meshed at h = {remesh_h:g} mm (bamg refused it: "
+            f"crossing boundaries?); it was probed on {WAVE_MESH_KINDS[got]}")
 
 
 def _mesh_bbox(path: Path, fmt: str) -> tuple[float, float, float, float]:

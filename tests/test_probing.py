@@ -29,6 +29,7 @@ from cemgran.probing import (
     receiver_bead,
     run_wave,
     state_strain,
+    wave_mesh_notice,
 )
 
 needs_freefem = pytest.mark.skipif(shutil.which("FreeFem++") is None, reason="no FreeFem++")
@@ -335,3 +336,46 @@ def test_probe_key_follows_arguments_and_input_file_contents(tmp_path):
     dmg.write_text("0 0.1 0")                                     # a re-run loading state
     assert probe_key(args, energy_every=0) != k
     assert probe_key({**args, "damage_file": None}, energy_every=0) != k
+
+
+
+# tests/data/folded_cement_corner.msh: 128 triangles cut (trunc, the cut labelled 3) from the
+# 1.2 % state of the paper preset (g_min 0.03 mm), where a bond's free surface has folded
+# onto a bead at (28.616, 0.651): its corner sits 0.75 um inside the bead's boundary. bamg
+# refuses to re-mesh it ("the boundary is crossing"); FreeFEM reads it.
+FOLDED = Path(__file__).parent / "data" / "folded_cement_corner.msh"
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_a_state_bamg_cannot_remesh_is_probed_on_its_own_mesh(tmp_path, capsys):
+    m = WaveMaterials.from_config(preset("block"))
+    res = run_wave(tmp_path / "p", FOLDED, materials=m, frequency_MHz=1.5, nsteps=2,
+                   remesh_h=0.05, bond_size_factor=0.3, n_receivers=4)
+    s = res.summary
+    assert s["wave_mesh_kind"] == 0, "the re-mesh should have failed on crossing boundaries"
+    assert s["n_triangles"] == s["n_triangles_state"] == 128
+    assert s["n_regions"] == 3
+    assert np.isfinite(res.traces).all()
+    assert "probed on the state's own mesh" in capsys.readouterr().err
+    # the same state, unfolded by moving the corner back out of the bead: re-meshed, graded
+    lines = FOLDED.read_text().splitlines()
+    nv = int(lines[0].split()[0])
+    for i in range(1, nv + 1):
+        x, y, lab = lines[i].split()
+        if abs(float(x) - 28.61626) < 1e-4 and abs(float(y) - 0.65102) < 1e-4:
+            lines[i] = f"{float(x)} {float(y) - 0.005} {lab}"
+    (tmp_path / "unfolded.msh").write_text("\n".join(lines) + "\n")
+    res = run_wave(tmp_path / "q", tmp_path / "unfolded.msh", materials=m, frequency_MHz=1.5,
+                   nsteps=2, remesh_h=0.05, bond_size_factor=0.3, n_receivers=4)
+    assert res.summary["wave_mesh_kind"] == 2
+    assert res.summary["n_triangles"] > 2 * res.summary["n_triangles_state"]
+    assert "WARNING" not in capsys.readouterr().err
+
+
+def test_wave_mesh_notice_names_the_fallback():
+    assert wave_mesh_notice({"wave_mesh_kind": 2}, 0.08, 0.3) is None
+    assert wave_mesh_notice({"wave_mesh_kind": 1}, 0.08, 1.0) is None
+    assert wave_mesh_notice({"wave_mesh_kind": 0}, 0.0, 1.0) is None       # no re-mesh asked
+    assert "uniform re-mesh" in wave_mesh_notice({"wave_mesh_kind": 1}, 0.08, 0.3)
+    assert "own mesh" in wave_mesh_notice({"wave_mesh_kind": 0}, 0.08, 1.0)
