@@ -43,7 +43,7 @@ PROGRAM = "quasistatic.edp"
 CURVE_COLUMNS = ("step", "strain", "stress", "d_ave", "packing_fraction", "n_plastic_bonds",
                  "n_damaged_bonds", "area", "nt", "nv", "ndof", "iterations", "residual",
                  "remeshed", "contact_length", "d_int_remesh_change", "bead_area",
-                 "d_int", "ep_max", "substeps", "wall_time")
+                 "d_int", "ep_max", "substeps", "wall_time", "body_contacts")
 
 
 # ----------------------------------------------------------------------------- analytic
@@ -202,7 +202,8 @@ def _labels(run_dir: Path) -> dict:
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
                      adapt_frac: float = 0.1, distort_ratio: float = 0.1,
                      max_cuts: int = 6, penalty_factor: float = 1.0,
-                     reuse_rate: float = 0.2) -> dict:
+                     reuse_rate: float = 0.2, body_contact: bool = True,
+                     contact_delta: float = 0.01) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -230,6 +231,14 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         each newly touching node made Newton overshoot (relative residual 0.94-0.99 on
         every halving at step 19 of ``paper-x``, which then stalled), at 1 the halved
         step converges in 4-6 iterations.
+    body_contact : bool
+        Contact between the free surfaces of two bodies (beads, bonds; node to segment,
+        same penalty as the walls). Without it a cement corner crosses into a bead (on
+        the paper preset, 0.75 µm at 1.2 %) and bamg then refuses to save or re-mesh the
+        state.
+    contact_delta : float
+        Search distance of the contact pairs, mm (a free-surface vertex and an edge of
+        another body nearer than this at the start of an increment).
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -238,6 +247,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         raise ValueError(f"reuse_rate = {reuse_rate!r} is invalid; allowed: 0 < value < 1")
     if not 0 < adapt_frac <= 1:
         raise ValueError(f"adapt_frac = {adapt_frac!r} is invalid; allowed: 0 < value <= 1")
+    if not contact_delta > 0:
+        raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
         raise ValueError(f"distort_ratio = {distort_ratio!r} is invalid; allowed: 0 < value < 1")
     run_dir = Path(run_dir).resolve()
@@ -267,6 +278,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         h_floor=float(0.5 * ld.adapt_ratio * cfg.mesh.h_fine),
         distort_ratio=float(distort_ratio), checkpoint_every=int(ld.checkpoint_every),
         penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
+        body_contact=bool(body_contact), contact_delta=float(contact_delta),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )
@@ -296,6 +308,8 @@ def read_curve(path: str | Path) -> dict[str, np.ndarray]:
         if not line.strip() or line.startswith("#"):
             continue
         vals = [float(v) for v in line.split()]
+        if len(vals) == len(CURVE_COLUMNS) - 1:
+            vals.append(float("nan"))  # written before body contacts were counted
         if len(vals) != len(CURVE_COLUMNS):
             continue  # a row cut by a kill
         rows[int(vals[0])] = vals
@@ -482,7 +496,8 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         g["n_damaged_bonds"] = n_dm.astype(np.int64)
         g["area"] = col("area", area0)
         for extra in ("nt", "ndof", "iterations", "residual", "remeshed", "contact_length",
-                      "d_int_remesh_change", "ep_max", "substeps", "wall_time"):
+                      "d_int_remesh_change", "ep_max", "substeps", "wall_time",
+                      "body_contacts"):
             g[extra] = curve[extra]
         sg = f.create_group("states")
         for step, name, s in state_steps(cfg):

@@ -101,6 +101,17 @@ def test_curve_parsing_dedupes_and_truncates(tmp_path):
     np.testing.assert_array_equal(read_curve(p)["step"], [1, 2])
 
 
+def test_curve_rows_written_before_body_contacts_still_read(tmp_path):
+    p = tmp_path / "curve.txt"
+    n = len(CURVE_COLUMNS)
+    old = " ".join(["1", "0.001", "5.0"] + ["0"] * (n - 4))          # one column fewer
+    new = " ".join(["2", "0.002", "9.0"] + ["0"] * (n - 4) + ["3"])
+    p.write_text("# header\n" + old + "\n" + new + "\n")
+    c = read_curve(p)
+    np.testing.assert_array_equal(c["step"], [1, 2])
+    assert np.isnan(c["body_contacts"][0]) and c["body_contacts"][1] == 3
+
+
 def test_latest_checkpoint_ignores_incomplete(tmp_path):
     for step, complete in ((5, True), (10, True), (15, False)):
         d = tmp_path / "ckpt" / f"step_{step}"

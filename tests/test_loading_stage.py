@@ -169,12 +169,8 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
 
 
-def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_path):
-    """Two beads joined at 60 degrees by a 10-um bond: at 0.8-0.9 % the bond's corner is
-    squeezed flat and neither the ALE motion, a re-mesh (bamg fails on it) nor halving
-    helps. The stage must keep what it reached and say where, not crash (the single try
-    block around the mesh round trip and adaptmesh made FreeFEM segfault here)."""
-    from cemgran.loading import LoadingIncomplete
+def squeezed_bond_case(root):
+    """Two beads joined at 60 degrees by a 10-um bond, packed and meshed in ``root``."""
     from cemgran.meshing import mesh_stage
     from cemgran.packing import Packing, write_packing
 
@@ -188,12 +184,23 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
     pk = Packing(center=np.array([c1, c2]), radius=np.array([R, R]), cut=cutm,
                  pair=np.array([[0, 1]]), halfwidth=np.array([0.2 * R]), width=W, height=H,
                  wall_cut=cut, g_min=gap, lam=0.2, seed=0)
-    write_packing(pk, tmp_path / "packing.h5", cfg)
-    mesh_stage(cfg, tmp_path)
+    write_packing(pk, root / "packing.h5", cfg)
+    mesh_stage(cfg, root)
+    return cfg
+
+
+def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_path):
+    """Without the body-to-body contact, at 0.8-0.9 % the bond's corner is squeezed flat
+    and neither the ALE motion, a re-mesh (bamg fails on it) nor halving helps. The stage
+    must keep what it reached and say where, not crash (the single try block around the
+    mesh round trip and adaptmesh made FreeFEM segfault here)."""
+    from cemgran.loading import LoadingIncomplete
+
+    cfg = squeezed_bond_case(tmp_path)
     with pytest.raises(LoadingIncomplete) as info:
-        load_stage(cfg, tmp_path)
+        load_stage(cfg, tmp_path, body_contact=False)
     stop = info.value
-    assert 0.005 < stop.strain < 0.02
+    assert 0.005 < stop.strain < 0.015
     assert "distorted mesh region=100001" in stop.reason
     assert "bond 0, between beads 0 and 1, initial gap 10.0 µm" in stop.reason
     # each halving of the distorted increment is in the log (progress while it halves)
@@ -202,6 +209,25 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
     with h5py.File(stop.path) as f:
         assert f.attrs["completed"] == 0
         assert f["curve/strain"][-1] == pytest.approx(stop.strain)
+        assert np.isfinite(f["curve/body_contacts"][:]).all()
+        assert (f["curve/body_contacts"][:] == 0).all()
+
+
+def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
+    """With the contact of the extruded cement on the beads (the default), the same bond
+    is loaded past 2 % (measured: stops at 2.3 % of 3 %, against 0.8-0.9 % without)."""
+    from cemgran.loading import LoadingIncomplete
+
+    cfg = squeezed_bond_case(tmp_path)
+    try:
+        path = load_stage(cfg, tmp_path)
+        reached = cfg.loading.final_strain
+    except LoadingIncomplete as stop:
+        path, reached = stop.path, stop.strain
+    assert reached > 0.02
+    with h5py.File(path) as f:
+        contacts = f["curve/body_contacts"][:]
+    assert contacts.max() > 0, "the cement should have come into contact with a bead"
 
 
 # ----------------------------------------------------------------------------- small packing

@@ -2,7 +2,8 @@
 
 ``edp/verify_oedometer.edp``: a homogeneous plane-strain oedometer of bond material;
 ``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps;
-``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip.
+``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
+``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact.
 """
 
 import math
@@ -154,3 +155,23 @@ def test_ale_mesh_increment_is_lagrangian_outside_the_bonds_and_harmonic_inside(
     assert got["crush_region"] == 100001
     assert got["crush_area"] < 0
     assert 0.8 < got["crush_x"] < 1.2 and 0 < got["crush_y"] < 1
+
+
+@pytest.mark.parametrize("n, rtol", [(4, 0.03), (16, 0.01)])
+def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_path, n, rtol):
+    prog = _program(tmp_path, "verify_contact.edp")
+    run(prog, args=["-n", str(n), "-out", "contact.txt"], timeout=120)
+    lines = (tmp_path / "contact.txt").read_text().splitlines()
+    head = lines[0].split()[1:]
+    par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+    a = np.loadtxt(lines[2:], ndmin=2)
+    delta, lower, upper, pairs = a[:, 1], -a[:, 2], -a[:, 3], a[:, 4]
+    # the lower block carries what the upper one does: the master side gets the reaction
+    np.testing.assert_allclose(lower, upper, rtol=1e-6)
+    # sigma = M (delta - g0 - p) / 2H with the penalty's p = sigma / 2 kPen (both sides)
+    expected = par["M"] * (delta - par["g0"]) / (2 * par["H"] + par["M"] / par["kPen"])
+    np.testing.assert_allclose(lower, expected, rtol=rtol)
+    # every node of both contact faces (vertices and P2 midpoints) is active at the end
+    nl, nu = n, (7 * n) // 4
+    assert pairs[-1] == (2 * nl + 1) + (2 * nu + 1)
+    assert (a[:, 5] <= 12).all()                 # Newton iterations per step (tolerance 1e-10)
