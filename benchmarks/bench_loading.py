@@ -1,8 +1,10 @@
 """Benchmark of the loading stage: time per load step, total, dofs, factorisations,
 Newton iterations, remeshes and peak memory, for the three iteration matrices
-(consistent tangent reused across steps, full Newton, elastic stiffness).
+(consistent tangent reused across steps, full Newton, elastic stiffness), and for the
+consistent tangent without the body-to-body contact (mode ``no-contact``).
 
     python benchmarks/bench_loading.py [--preset small] [--steps 12] [--dir /tmp/bench]
+    python benchmarks/bench_loading.py --modes consistent,no-contact --steps 40
     python benchmarks/bench_loading.py --summarise RUN_DIR   # figures of a finished / running run
 
 Prints a table; not a pass/fail test.
@@ -39,21 +41,29 @@ def summarise(run_dir: Path) -> dict:
             "cpu_total_s": float(c["wall_time"][-1]) if len(wall) else 0.0,
             "ndof": int(c["ndof"][-1]), "nt": int(c["nt"][-1]),
             "iterations_per_step": float(np.mean(c["iterations"])),
-            "remeshes": int(c["remeshed"].sum()), "factorisations": fac}
+            "remeshes": int(c["remeshed"].sum()), "factorisations": fac,
+            "body_contacts_max": float(np.nanmax(c["body_contacts"])) if len(wall) else 0.0}
 
 
-def run_mode(cfg, root: Path, tangent: str) -> dict:
+def run_mode(cfg, root: Path, mode: str) -> dict:
+    from cemgran.loading import LoadingIncomplete
     from cemgran.meshing import mesh_stage
     from cemgran.packing import pack_stage
 
-    d = root / tangent
+    tangent, options = mode, {}
+    if mode == "no-contact":
+        tangent, options = "consistent", {"body_contact": False}
+    d = root / mode
     if not (d / "mesh" / "loading.msh").is_file():
         d.mkdir(parents=True, exist_ok=True)
         if cfg.packing.kind != "block":
             pack_stage(cfg, d)
         mesh_stage(cfg, d)
     t0 = time.perf_counter()
-    load_stage(cfg, d, tangent=tangent)
+    try:
+        load_stage(cfg, d, tangent=tangent, **options)
+    except LoadingIncomplete as stop:       # a stop is a result here: its strain is shown
+        print(f"{mode}: {stop}", file=sys.stderr)
     out = summarise(d)
     out["wall_total_s"] = time.perf_counter() - t0
     # ru_maxrss of the children (the FreeFEM process), KiB on Linux
@@ -88,8 +98,9 @@ def main(argv=None) -> int:
     rows = {}
     for mode in a.modes.split(","):
         rows[mode] = run_mode(cfg, a.dir / a.preset, mode)
-    keys = ["steps", "ndof", "nt", "iterations_per_step", "factorisations", "remeshes",
-            "cpu_per_step_median_s", "cpu_total_s", "wall_total_s", "peak_rss_GiB"]
+    keys = ["steps", "strain", "ndof", "nt", "iterations_per_step", "factorisations",
+            "remeshes", "body_contacts_max", "cpu_per_step_median_s", "cpu_total_s",
+            "wall_total_s", "peak_rss_GiB"]
     print(f"loading benchmark: preset {a.preset}, {n} steps to strain {inc * n:.4g}")
     print(f"{'':>24s}" + "".join(f"{m:>14s}" for m in rows))
     for k in keys:
