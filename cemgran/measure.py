@@ -215,6 +215,10 @@ def measure_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
                                                        "strain_first_damage")} if info else {},
         "states": velocity_table(cfg, probes, info, axis, f_lo),
         "doublet": doublet_table(cfg, probes, axis, f_hi),
+        # The time of flight of the doublet's own pulses, which the paper sets beside the
+        # doublet in Figure 14b ("from the same dynamic simulations").
+        "states_doublet_frequency": (velocity_table(cfg, probes, info, axis, f_hi)
+                                     if f_hi != f_lo else []),
     }
     if {"x", "y"} <= set(dirs):
         result["anisotropy"] = anisotropy_table(cfg, probes, info, out, f_lo)

@@ -95,6 +95,12 @@ def test_measure_recovers_velocities_d_macro_and_doublet(run_dir):
     for r, c in zip(dbl, SPEEDS):
         assert r["dv"] == pytest.approx(c / SPEEDS[0] - 1, abs=2e-3)
     assert dbl[-1]["dl"] == pytest.approx(-STRAINS[-1], rel=1e-9)
+    # the time of flight of the doublet's own 1.5 MHz pulses, for Figure 14b
+    hf = analysis["states_doublet_frequency"]
+    assert [r["name"] for r in hf] == ["initial", "e0.0040", "e0.0080"]
+    for r, c in zip(hf, SPEEDS):
+        assert r["V_mps"] == pytest.approx(1e3 * c, rel=2e-3)
+        assert r["dV_over_V"] == pytest.approx(c / SPEEDS[0] - 1, abs=2e-3)
 
 
 def test_report_writes_summary_table_and_figures(run_dir):

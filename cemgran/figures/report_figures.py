@@ -203,13 +203,14 @@ def fig12_13(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[
 
 
 def fig14(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
-    """Figure 14: doublet δl, δt and δv, with the time-of-flight dV/V beside it."""
+    """Figure 14: doublet δl, δt and δv, with the time-of-flight dV/V of the same pulses
+    (the doublet's frequency) beside it, as in the paper."""
     rows = analysis.get("doublet", [])
     if len(rows) < 2:
         return []
     from .dvv import fig14_doublet
 
-    states = analysis.get("states", [])
+    states = analysis.get("states_doublet_frequency") or analysis.get("states", [])
     dbl = [dict(r, index=i) for i, r in enumerate(rows)]
     tof = {"strain": _column(states, "strain")}
     return [fig14_doublet(dbl, rdir / "fig14_doublet.png",
