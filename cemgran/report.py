@@ -62,6 +62,8 @@ PAPER = (
     PaperValue("d_macro_over_d_ave_at_1%", "d_macro / d_ave at 1 % strain", 40.0, "§3.3, Fig. 13"),
     PaperValue("doublet_error_final", "doublet cumulative error, last state (%)", 0.005,
                "Fig. 14a", 100),
+    PaperValue("doublet_over_tof_final", "doublet δv / time-of-flight dV/V of the same pulses,"
+               " last state", 1.0, "Fig. 14b (\"very close\")"),
     PaperValue("Vx0_mps", "Vx before loading (m/s)", 2740.0, "§4"),
     PaperValue("Vy0_mps", "Vy before loading (m/s)", 2690.0, "§4"),
     PaperValue("dVx_over_Vx_final", "dVx/Vx at the last step (%)", -0.07, "§4, Fig. 16", 100),
@@ -112,6 +114,10 @@ def run_values(cfg: RunConfig, out: Path, analysis: dict) -> dict[str, float | N
     dbl = analysis.get("doublet", [])
     if dbl:
         vals["doublet_error_final"] = float(dbl[-1]["error"])
+        same = {r["name"]: r for r in analysis.get("states_doublet_frequency", [])}
+        tof = same.get(dbl[-1]["name"], {}).get("dV_over_V")
+        if tof:
+            vals["doublet_over_tof_final"] = float(dbl[-1]["dv"]) / tof
     an = analysis.get("anisotropy", [])
     if an:
         vals["Vx0_mps"], vals["Vy0_mps"] = an[0]["Vx_mps"], an[0]["Vy_mps"]

@@ -113,6 +113,9 @@ def test_report_writes_summary_table_and_figures(run_dir):
     assert set(summ["states"][0]) == {"name", "strain", "d_ave", "thickness_mm", "V_mps",
                                       "dV_over_V", "d_macro"}
     assert "| M0, initial P-wave modulus (GPa) | §2.5.1, Fig. 4 | 12.6 | 12.6 | +0.0 % |" in md
+    # synthetic coda and arrival scale alike: the doublet equals the time of flight
+    ratio = [r for r in summ["comparison"] if r["key"] == "doublet_over_tof_final"][0]["run"]
+    assert ratio == pytest.approx(1.0, abs=0.05)
     assert (run_dir / "report" / "fig12_velocity.png").is_file()
     assert (run_dir / "report" / "fig12_velocity.pdf").is_file()  # PNG and PDF
     assert (run_dir / "report" / "fig14_doublet.png").is_file()
