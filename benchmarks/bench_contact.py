@@ -1,0 +1,80 @@
+"""Benchmark of the body-to-body contact search (``edp/contact.idp``) on a stored state.
+
+    python benchmarks/bench_contact.py RUN_DIR [--state e0.0120] [--repeat 3]
+
+Loads ``RUN_DIR/loading/states/<state>/mesh.msh`` (a loading snapshot), builds the contact
+lists and times the search and one residual evaluation (zero increment: the pairs are
+those of the state as it is). Prints the CPU seconds of each (median of the repeats);
+not a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+from cemgran.config import load_config
+from cemgran.freefem import EDP_DIR, run, write_pref
+
+PROGRAM = """load "MUMPS_seq"
+mesh Th = readmesh("{mesh}");
+fespace Vh(Th, [P2, P2]);
+Vh [du1, du2] = [0., 0.];
+real kPen = {kpen}, W0 = {width}, H0 = {height}, contactDelta = 0.01;
+matrix KcV;
+int nContact = 0;
+include "contact.idp"
+real t0 = clock();
+ContactTopology
+cout << "BENCH topology " << clock() - t0 << " edges " << n6 << " nodes " << nCN << endl;
+for (int k = 0; k < {repeat}; ++k) {{
+  t0 = clock();
+  ContactSearch
+  cout << "BENCH search " << clock() - t0 << " pairs " << nPairs << endl;
+  real[int] r(Vh.ndof); r = 0.;
+  t0 = clock();
+  ContactResidual(r)
+  cout << "BENCH residual " << clock() - t0 << " active " << nContact << endl;
+}}
+"""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--state", default="e0.0120")
+    ap.add_argument("--repeat", type=int, default=3)
+    a = ap.parse_args(argv)
+    mesh = a.run_dir / "loading" / "states" / a.state / "mesh.msh"
+    if not mesh.is_file():
+        print(f"no state mesh {mesh}", file=sys.stderr)
+        return 2
+    cfg = load_config(None, path=a.run_dir / "config.toml")
+    kpen = cfg.beads.E / cfg.mesh.h_fine        # the loading stage's default penalty
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        shutil.copy(EDP_DIR / "contact.idp", work / "contact.idp")
+        write_pref(work)
+        prog = work / "bench_contact.edp"
+        prog.write_text(PROGRAM.format(mesh=mesh.resolve(), kpen=kpen, width=cfg.cell.width,
+                                       height=cfg.cell.height, repeat=a.repeat))
+        text = run(prog, timeout=600)
+    times: dict[str, list[float]] = {}
+    info: dict[str, str] = {}
+    for m in re.finditer(r"BENCH (\w+) ([0-9.eE+-]+) (.*)", text):
+        times.setdefault(m.group(1), []).append(float(m.group(2)))
+        info[m.group(1)] = m.group(3)
+    print(f"contact benchmark: {mesh}")
+    for name, ts in times.items():
+        print(f"{name:>10s}  median {statistics.median(ts):.4f} CPU-s over {len(ts)}  "
+              f"({info[name]})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
