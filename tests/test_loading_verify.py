@@ -168,8 +168,10 @@ def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_pa
     delta, lower, upper, pairs = a[:, 1], -a[:, 2], -a[:, 3], a[:, 4]
     # the lower block carries what the upper one does: the master side gets the reaction
     np.testing.assert_allclose(lower, upper, rtol=1e-6)
-    # sigma = M (delta - g0 - p) / 2H with the penalty's p = sigma / 2 kPen (both sides)
-    expected = par["M"] * (delta - par["g0"]) / (2 * par["H"] + par["M"] / par["kPen"])
+    # sigma = M (delta - g0 + c - p) / 2H with the penalty's p = sigma / 2 kPen (both
+    # sides), c the clearance the contact keeps between the surfaces
+    gap = par["g0"] - par["clearance"]
+    expected = par["M"] * (delta - gap) / (2 * par["H"] + par["M"] / par["kPen"])
     np.testing.assert_allclose(lower, expected, rtol=rtol)
     # every node of both contact faces (vertices and P2 midpoints) is active at the end
     nl, nu = n, (7 * n) // 4
