@@ -177,3 +177,29 @@ def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_pa
     nl, nu = n, (7 * n) // 4
     assert pairs[-1] == (2 * nl + 1) + (2 * nu + 1)
     assert (a[:, 5] <= 12).all()                 # Newton iterations per step (tolerance 1e-10)
+
+
+def _contact_rows(path):
+    lines = path.read_text().splitlines()
+    head = lines[0].split()[1:]
+    par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+    return par, np.loadtxt(lines[2:], ndmin=2)
+
+
+def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach(tmp_path):
+    # The gap (15 um) is wider than the search distance (10 um) when the step starts and
+    # the first guess moves only the wall: the pairs exist only if the contact searches
+    # again once the iterations have moved the upper block down (20 um in one step).
+    # Without that, the upper block passes 5 um into the lower one and carries nothing.
+    prog = _program(tmp_path, "verify_contact.edp")
+    run(prog, args=["-n", "4", "-g0", "0.015", "-delta", "0.02", "-steps", "1",
+                    "-rigid", "0", "-out", "contact.txt"], timeout=120)
+    par, a = _contact_rows(tmp_path / "contact.txt")
+    delta, lower, upper, pairs, iters = a[0, 1], -a[0, 2], -a[0, 3], a[0, 4], a[0, 5]
+    searches = a[0, 7]
+    assert searches >= 2
+    assert pairs > 0
+    gap = par["g0"] - par["clearance"]
+    expected = par["M"] * (delta - gap) / (2 * par["H"] + par["M"] / par["kPen"])
+    np.testing.assert_allclose([lower, upper], expected, rtol=0.03)
+    assert iters <= 12
