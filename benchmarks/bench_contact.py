@@ -3,8 +3,10 @@
     python benchmarks/bench_contact.py RUN_DIR [--state e0.0120] [--repeat 3]
 
 Loads ``RUN_DIR/loading/states/<state>/mesh.msh`` (a loading snapshot), builds the contact
-lists and times the search and one residual evaluation (zero increment: the pairs are
-those of the state as it is). Prints the CPU seconds of each (median of the repeats);
+lists and times the search, the check every Newton iteration makes of how far the
+contact nodes moved since (recheck; no node moved here, so no new search), and one
+residual evaluation, the recheck included (zero increment: the pairs are those of the
+state as it is). Prints the CPU seconds of each (median of the repeats);
 not a pass/fail test.
 """
 
@@ -27,7 +29,8 @@ fespace Vh(Th, [P2, P2]);
 Vh [du1, du2] = [0., 0.];
 real kPen = {kpen}, W0 = {width}, H0 = {height}, contactDelta = 0.01;
 matrix KcV;
-int nContact = 0;
+int nContact = 0, nContactSearch = 0;
+real contactSig = 0.;
 include "contact.idp"
 real t0 = clock();
 ContactTopology
@@ -36,6 +39,9 @@ for (int k = 0; k < {repeat}; ++k) {{
   t0 = clock();
   ContactSearch
   cout << "BENCH search " << clock() - t0 << " pairs " << nPairs << endl;
+  t0 = clock();
+  ContactRecheck
+  cout << "BENCH recheck " << clock() - t0 << " searches " << nContactSearch << endl;
   real[int] r(Vh.ndof); r = 0.;
   t0 = clock();
   ContactResidual(r)
