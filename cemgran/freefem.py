@@ -160,7 +160,7 @@ def render(template: str, out: str | Path, **context) -> tuple[Path, str]:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = [text]
-    for name in _included_libraries(text):
+    for name in included_libraries(text):
         src = EDP_DIR / name
         if src.is_file():
             lib = src.read_text()
@@ -171,8 +171,21 @@ def render(template: str, out: str | Path, **context) -> tuple[Path, str]:
     return out, digest("\n".join(parts))
 
 
-def _included_libraries(text: str) -> list[str]:
-    """Every ``edp/*.idp`` a program includes, transitively."""
+def included_libraries(text: str) -> list[str]:
+    """Every ``edp/*.idp`` a program (or a template) includes, transitively.
+
+    Parameters
+    ----------
+    text : str
+        FreeFEM source; its ``include "name.idp"`` lines are followed into ``edp/``
+        (FreeFEM's own libraries, such as ``getARGV.idp``, are not in ``edp/`` and are
+        left out).
+
+    Returns
+    -------
+    list of str
+        File names in ``edp/``, each once.
+    """
     seen: list[str] = []
     todo = INCLUDE_RE.findall(text)
     while todo:

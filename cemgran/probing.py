@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, Material, RunConfig, state_name
-from .freefem import EDP_DIR, TEMPLATE_DIR, render, run
+from .freefem import EDP_DIR, TEMPLATE_DIR, included_libraries, render, run
 from .store import atomic_h5, provenance, require_file
 
 BOND_TAG0 = 100001
@@ -608,7 +608,8 @@ def probe_key(arguments: dict, **more) -> str:
     """Digest of everything a probe's result depends on.
 
     Its arguments (those of :func:`run_wave`), the contents of its input files (the state's
-    mesh and damage), the wave template and the FreeFEM libraries, and ``more``. A
+    mesh and damage), the wave template and the ``edp/`` libraries it includes (not the
+    loading's), and ``more``. A
     ``probe.h5`` stamped with the same key is that probe's result: a resumed run keeps it.
     """
     h = hashlib.sha256()
@@ -617,8 +618,12 @@ def probe_key(arguments: dict, **more) -> str:
     for k in ("mesh_file", "damage_file"):
         f = arguments.get(k)
         h.update(Path(f).read_bytes() if f else b"none")
-    for f in [TEMPLATE_DIR / "wave.edp.j2", *sorted(EDP_DIR.glob("*.idp"))]:
-        h.update(f.read_bytes())
+    # the wave program's own text and libraries only: a change to the loading's
+    # libraries (mechanics.idp, contact.idp...) leaves every probe of a stored state valid
+    template = (TEMPLATE_DIR / "wave.edp.j2").read_text()
+    h.update(template.encode())
+    for name in sorted(included_libraries(template)):
+        h.update((EDP_DIR / name).read_bytes())
     return h.hexdigest()
 
 

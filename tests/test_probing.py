@@ -338,6 +338,28 @@ def test_probe_key_follows_arguments_and_input_file_contents(tmp_path):
     assert probe_key({**args, "damage_file": None}, energy_every=0) != k
 
 
+def test_probe_key_follows_the_wave_libraries_and_not_the_loading_ones(tmp_path, monkeypatch):
+    import cemgran.freefem as ff
+    import cemgran.probing as pr
+    from cemgran.freefem import included_libraries
+
+    libs = included_libraries((ff.TEMPLATE_DIR / "wave.edp.j2").read_text())
+    assert "newmark.idp" in libs and "wave_io.idp" in libs
+    assert "mechanics.idp" not in libs and "contact.idp" not in libs
+    edp = tmp_path / "edp"
+    shutil.copytree(ff.EDP_DIR, edp)
+    monkeypatch.setattr(ff, "EDP_DIR", edp)
+    monkeypatch.setattr(pr, "EDP_DIR", edp)
+    args = {"mesh_file": None, "damage_file": None, "frequency_MHz": 1.5, "direction": "y"}
+    k = pr.probe_key(args)
+    with open(edp / "mechanics.idp", "a") as f:        # a change to the loading's library
+        f.write("// changed\n")
+    assert pr.probe_key(args) == k
+    with open(edp / "newmark.idp", "a") as f:          # a change to the wave program's
+        f.write("// changed\n")
+    assert pr.probe_key(args) != k
+
+
 
 # tests/data/folded_cement_corner.msh: 128 triangles cut (trunc, the cut labelled 3) from the
 # 1.2 % state of the paper preset (g_min 0.03 mm), where a bond's free surface has folded
