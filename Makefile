@@ -7,16 +7,26 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= runs/demo
 JOBS ?= 2
 
-.PHONY: install freefem demo test test-all bench clean
+# Debian packages: FreeFEM (with its MUMPS and gmsh plugins, and the idp includes) and
+# OpenBLAS, which MUMPS's factorisations run on (1.6x Debian's reference BLAS; one thread,
+# as the project runs one FreeFEM process per core).
+APT_PACKAGES := freefem++ libfreefem++ libfreefem++-dev libopenblas0-serial
+
+.PHONY: install apt demo test test-all bench clean
 
 install: $(STAMP)
-	@command -v FreeFem++ >/dev/null 2>&1 || $(MAKE) --no-print-directory freefem
+	@$(MAKE) --no-print-directory apt
 
-freefem:
-	@echo "FreeFem++ is missing: installing Debian's freefem++ libfreefem++ libfreefem++-dev"
-	@SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-	$$SUDO apt-get update -qq && \
-	DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq freefem++ libfreefem++ libfreefem++-dev
+apt:
+	@missing=$$(for p in $(APT_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q '^install ok installed' || echo $$p; \
+	done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing the missing Debian packages:" $$missing; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)

@@ -92,6 +92,35 @@ def find_freefem() -> str:
     return exe
 
 
+MUMPS_PLUGIN = Path("/usr/lib/freefem++/MUMPS_seq.so")
+
+
+def blas_library(env: dict | None = None) -> str | None:
+    """The BLAS that FreeFEM's MUMPS plugin loads, as a resolved path.
+
+    MUMPS factorises in dense BLAS-3 kernels, so this decides most of a factorisation's
+    time: Debian's reference BLAS (``.../blas/libblas.so.3``) is about 1.6 times slower
+    than OpenBLAS (``.../openblas-serial/libblas.so.3``) on the ``paper`` loading matrix
+    (``benchmarks/bench_blas.py``).
+
+    Parameters
+    ----------
+    env : dict, optional
+        Extra environment variables (e.g. ``LD_LIBRARY_PATH``) for the lookup.
+
+    Returns
+    -------
+    str or None
+        The library file, or ``None`` when the plugin or ``ldd`` is missing.
+    """
+    if not MUMPS_PLUGIN.is_file() or shutil.which("ldd") is None:
+        return None
+    out = subprocess.run(["ldd", str(MUMPS_PLUGIN)], capture_output=True, text=True,
+                         env=dict(os.environ, **(env or {}))).stdout
+    m = re.search(r"^\s*libblas\.so\.3 => (\S+)", out, re.M)
+    return os.path.realpath(m.group(1)) if m else None
+
+
 def write_pref(directory: str | Path) -> Path:
     """Write the ``freefem++.pref`` that fixes Debian's load path into ``directory``."""
     return atomic_write_text(Path(directory) / "freefem++.pref", PREF_TEXT)

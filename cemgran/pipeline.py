@@ -127,6 +127,7 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
     out.mkdir(parents=True, exist_ok=True)
     rep = reporter or Reporter(out / "run.log")
     atomic_write_text(out / "config.toml", cfg.to_toml())
+    _report_blas(rep)
     keys = stage_keys(cfg)
     done = _read_done(out)
     status: dict[str, str] = {}
@@ -173,6 +174,21 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
     rep.info(f"run: finished in {format_duration(time.monotonic() - t_run)}; "
              f"report in {out / 'report'}")
     return status
+
+
+def _report_blas(rep: Reporter) -> None:
+    """Say which BLAS FreeFEM's factorisations use; warn about the slow reference one."""
+    from .freefem import blas_library
+
+    lib = blas_library()
+    if lib is None:
+        return
+    if Path(lib).parent.name == "blas":      # Debian's libblas3
+        rep.info(f"WARNING: FreeFEM uses the reference BLAS ({lib}); factorisations are "
+                 "about 1.6 times faster with OpenBLAS: make install (or apt-get install "
+                 "libopenblas0-serial)")
+    else:
+        rep.info(f"BLAS: {lib}")
 
 
 def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,

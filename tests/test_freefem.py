@@ -1,6 +1,7 @@
 """FreeFEM runner: the pref fix, rendering, progress, errors with their line."""
 
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -132,3 +133,32 @@ def test_killing_cemgran_kills_the_running_program(tmp_path, signame):
     while freefem_running() and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not freefem_running()
+
+
+@needs_freefem
+def test_blas_library_is_the_one_the_loader_takes_for_mumps(tmp_path):
+    # With the reference BLAS's directory first on LD_LIBRARY_PATH the loader takes it;
+    # without, the system's choice (OpenBLAS once `make install` has run).
+    system = freefem.blas_library()
+    assert system is not None and "libblas.so.3" in system
+    ref_dirs = [p for p in ("/usr/lib/x86_64-linux-gnu/blas", "/usr/lib/aarch64-linux-gnu/blas")
+                if Path(p, "libblas.so.3").exists()]
+    if not ref_dirs:
+        pytest.skip("Debian's reference BLAS is not installed")
+    forced = freefem.blas_library({"LD_LIBRARY_PATH": ref_dirs[0]})
+    assert forced.startswith(ref_dirs[0] + "/")
+    assert "openblas" in system, f"FreeFEM's MUMPS runs on {system}: run `make install`"
+
+
+def test_the_run_log_warns_about_the_reference_blas(tmp_path, monkeypatch):
+    from cemgran import pipeline
+    from cemgran.progress import Reporter
+
+    for lib, warned in (("/usr/lib/x86_64-linux-gnu/blas/libblas.so.3.11.0", True),
+                        ("/usr/lib/x86_64-linux-gnu/openblas-serial/libblas.so.3", False)):
+        monkeypatch.setattr(freefem, "blas_library", lambda lib=lib: lib)
+        log = tmp_path / f"{warned}.log"
+        pipeline._report_blas(Reporter(log, stream=None))
+        text = log.read_text()
+        assert lib in text
+        assert ("WARNING" in text and "libopenblas0-serial" in text) == warned
