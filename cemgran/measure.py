@@ -117,16 +117,27 @@ def _bond_angles(out: Path) -> np.ndarray | None:
         return f["bonds/angle"][()] if "bonds/angle" in f else None
 
 
+WAVE_MESH_LABELS = {0: "state", 1: "uniform", 2: "graded"}
+
+
+def wave_mesh_label(attrs: dict) -> str | None:
+    """The wave mesh a probe ran on: ``graded`` or ``uniform`` re-mesh, or the ``state``'s
+    own mesh (bamg refused the re-mesh); None when the probe does not say."""
+    kind = attrs.get("fem_wave_mesh_kind")
+    return None if kind is None else WAVE_MESH_LABELS.get(int(kind), str(kind))
+
+
 def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
                    frequency: float) -> list[dict]:
     """Per state: V, dV/V, d_ave, d_macro (eq. 1) from the time of flight at ``frequency``."""
     chosen = select_probes(probes, direction, frequency)
     rows = []
     for p in chosen:
-        v = probe_velocity(read_probe(p["path"]), cfg.dvv.tof_threshold,
-                           cfg.dvv.tof_half_window)
+        rec = read_probe(p["path"])
+        v = probe_velocity(rec, cfg.dvv.tof_threshold, cfg.dvv.tof_half_window)
         rows.append({"name": p["state"], "strain": p["strain"],
-                     "d_ave": d_ave_at(info, p["strain"]), **v})
+                     "d_ave": d_ave_at(info, p["strain"]),
+                     "wave_mesh": wave_mesh_label(rec["attrs"]), **v})
     if rows and rows[0]["strain"] == 0:
         v0, v0s = rows[0]["V_mps"], rows[0]["V_stats_mps"]
         along = direction == cfg.loading.axis

@@ -173,14 +173,23 @@ def states_markdown(analysis: dict) -> str:
     out = [f"## States ({analysis.get('tof_frequency_MHz')} MHz time of flight, along "
            f"{analysis.get('direction')})", "",
            "| state | strain (%) | d_ave (%) | thickness (mm) | V (m/s) | V stats (m/s) | "
-           "dV/V (%) | d_macro (%) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+           "dV/V (%) | d_macro (%) | wave mesh |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     def pct(r, k):
         return "—" if r.get(k) is None else f"{100 * r[k]:.3f}"
 
     for r in rows:
         out.append(f"| {r['name']} | {100 * r['strain']:.3f} | {pct(r, 'd_ave')} | "
                    f"{r['thickness_mm']:.4f} | {r['V_mps']:.1f} | {r['V_stats_mps']:.1f} | "
-                   f"{pct(r, 'dV_over_V')} | {pct(r, 'd_macro')} |")
+                   f"{pct(r, 'dV_over_V')} | {pct(r, 'd_macro')} | "
+                   f"{r.get('wave_mesh') or '—'} |")
+    others = sorted({r["name"] for r in rows
+                     if r.get("wave_mesh") and rows[0].get("wave_mesh")
+                     and r["wave_mesh"] != rows[0]["wave_mesh"]})
+    if others:
+        out += ["", f"bamg refused the {rows[0]['wave_mesh']} wave mesh of "
+                    f"{', '.join(others)}: probed on the mesh named in the last column "
+                    "(ringed in Figures 12 and 13)."]
     return "\n".join(out) + "\n"
 
 
@@ -208,7 +217,7 @@ def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
         "strain_first_plastic": info.get("strain_first_plastic"),
         "strain_first_damage": info.get("strain_first_damage"),
         "states": [{k: r.get(k) for k in ("name", "strain", "d_ave", "thickness_mm", "V_mps",
-                                          "dV_over_V", "d_macro")}
+                                          "dV_over_V", "d_macro", "wave_mesh")}
                    for r in analysis.get("states", [])],
         "doublet": [{k: r.get(k) for k in ("name", "strain", "dl", "dt", "dv", "error")}
                     for r in analysis.get("doublet", [])],

@@ -565,6 +565,25 @@ def test_figures_are_written(tmp_path, clean_pairs):
         figs.fig12_velocity(e, v[:2], tmp_path / "bad.png")
 
 
+def test_states_on_another_wave_mesh_are_ringed():
+    from matplotlib.figure import Figure
+
+    from cemgran.figures import dvv as figs
+
+    ax = Figure().add_subplot()
+    x, y = np.array([0.0, 1.0, 1.2, 1.4]), np.array([2700.0, 2600.0, 2500.0, 2450.0])
+    figs._mark_other_wave_meshes(ax, x, y, ["graded", "graded", "uniform", "state"], 4)
+    rings = {ln.get_label(): ln.get_xdata().tolist() for ln in ax.get_lines()}
+    assert rings == {"probed on the state's own mesh (bamg refused the graded one)": [1.4],
+                     "probed on a uniform re-mesh (bamg refused the graded one)": [1.2]}
+    ax = Figure().add_subplot()
+    figs._mark_other_wave_meshes(ax, x, y, ["graded"] * 4, 4)
+    figs._mark_other_wave_meshes(ax, x, y, None, 4)
+    assert not ax.get_lines()
+    with pytest.raises(ValueError, match="wave_mesh"):
+        figs._mark_other_wave_meshes(ax, x, y, ["graded"] * 3, 4)
+
+
 def test_windowed_parabola_picker_ignores_numerical_ringing():
     # FEM traces ring at a few samples' period; the three-sample vertex follows the ringing.
     f, t0 = 1.5, 0.4321

@@ -31,7 +31,7 @@ def coda(t, f, rng_seed):
     return out * np.exp(-t / 15.0) * (t > 3.0)   # after the direct pulse
 
 
-def write_probe(path, state, strain, f, direction, speed, n_rec=40):
+def write_probe(path, state, strain, f, direction, speed, n_rec=40, mesh_kind=2):
     dt = 1 / (40 * f)
     t = np.arange(0, 40.0, dt)
     thickness = H * (1 - strain)
@@ -53,7 +53,7 @@ def write_probe(path, state, strain, f, direction, speed, n_rec=40):
         h["receiver_bead"] = np.where(region > 0, 0, -1)
         h["receiver_region"] = region
         h.attrs.update(frequency_MHz=f, direction=direction, state=state, strain=strain,
-                       thickness_mm=thickness)
+                       thickness_mm=thickness, fem_wave_mesh_kind=mesh_kind)
 
 
 @pytest.fixture
@@ -61,8 +61,9 @@ def run_dir(tmp_path):
     for strain, speed in zip(STRAINS, SPEEDS):
         name = state_name(strain)
         for f in (0.75, 1.5):
+            # the last state as bamg treats a folded state: a uniform re-mesh, not graded
             write_probe(tmp_path / "probes" / f"{name}-{f:g}-y" / "probe.h5", name, strain, f,
-                        "y", speed)
+                        "y", speed, mesh_kind=1 if strain == STRAINS[-1] else 2)
     with h5py.File(tmp_path / "loading.h5", "w") as h:
         c = h.create_group("curve")
         c["strain"] = np.array(STRAINS)
@@ -85,6 +86,7 @@ def test_measure_recovers_velocities_d_macro_and_doublet(run_dir):
         assert r["V_mps"] == pytest.approx(1e3 * c, rel=2e-3)
         assert r["thickness_mm"] == pytest.approx(H * (1 - e))
         assert r["n_receivers"] == 36          # the 4 receivers in voids are left out
+    assert [r["wave_mesh"] for r in rows] == ["graded", "graded", "uniform"]
     v0 = rows[0]["V_mps"]
     for r, e in zip(rows, STRAINS):
         # eq. (1): d_macro = 1 - (V/V0)^2 / (1 - eps)
@@ -111,7 +113,9 @@ def test_report_writes_summary_table_and_figures(run_dir):
     for key in ("M0_GPa", "strain_first_plastic", "strain_first_damage", "states", "doublet"):
         assert key in summ
     assert set(summ["states"][0]) == {"name", "strain", "d_ave", "thickness_mm", "V_mps",
-                                      "dV_over_V", "d_macro"}
+                                      "dV_over_V", "d_macro", "wave_mesh"}
+    assert md.count("| graded |") == 2 and md.count("| uniform |") == 1
+    assert "bamg refused the graded wave mesh of e0.0080" in md
     assert "| M0, initial P-wave modulus (GPa) | §2.5.1, Fig. 4 | 12.6 | 12.6 | +0.0 % |" in md
     # synthetic coda and arrival scale alike: the doublet equals the time of flight
     ratio = [r for r in summ["comparison"] if r["key"] == "doublet_over_tof_final"][0]["run"]

@@ -33,16 +33,41 @@ def _arr(x: Any, name: str, n: int | None = None) -> np.ndarray:
     return a
 
 
+MESH_PHRASES = {"state": "the state's own mesh", "uniform": "a uniform re-mesh",
+                "graded": "a graded re-mesh"}
+
+
+def _mark_other_wave_meshes(ax, x: np.ndarray, y: np.ndarray, wave_mesh, n: int) -> None:
+    """Ring the states probed on another kind of wave mesh than the first state's (bamg
+    refused their re-mesh), so that a jump there is not read as physics alone."""
+    if wave_mesh is None:
+        return
+    kinds = list(wave_mesh)
+    if len(kinds) != n:
+        raise ValueError(f"wave_mesh: expected {n} values, got {len(kinds)}")
+    other = np.array([k is not None and kinds[0] is not None and k != kinds[0] for k in kinds])
+    for kind in sorted({k for k, o in zip(kinds, other) if o}):
+        sel = other & np.array([k == kind for k in kinds])
+        ax.plot(x[sel], y[sel], "o", ms=10, mfc="none", mec="tab:orange", mew=1.5,
+                label=f"probed on {MESH_PHRASES.get(kind, kind)} "
+                      f"(bamg refused the {kinds[0]} one)")
+
+
 def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
                    error_mps: Any = None, label: str = "time of flight, summed trace",
-                   frequency_MHz: float | None = None) -> Path:
-    """Figure 12: wave velocity V against the macroscopic strain (with dV/V on the right)."""
+                   frequency_MHz: float | None = None, wave_mesh: Any = None) -> Path:
+    """Figure 12: wave velocity V against the macroscopic strain (with dV/V on the right).
+
+    ``wave_mesh`` (one label per state, e.g. ``"graded"``, ``"uniform"``) rings the states
+    probed on another kind of wave mesh than the first state's.
+    """
     e = _arr(strain, "strain")
     v = _arr(velocity_mps, "velocity_mps", e.size)
     fig = Figure(figsize=(5.5, 3.8))
     ax = fig.add_subplot()
     yerr = None if error_mps is None else _arr(error_mps, "error_mps", e.size)
     ax.errorbar(100 * e, v, yerr=yerr, fmt="o-", color="k", ms=4, capsize=2, label=label)
+    _mark_other_wave_meshes(ax, 100 * e, v, wave_mesh, e.size)
     ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
     ax.set_ylabel("V (m/s)")
     title = "Velocity during loading"
@@ -59,8 +84,11 @@ def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
 
 
 def fig13_d_macro(strain: Any, d_macro: Any, path: str | Path, d_ave: Any = None,
-                  error: Any = None) -> Path:
-    """Figure 13: macroscopic damage d_macro (eq. 1) against strain; d_ave beside it."""
+                  error: Any = None, wave_mesh: Any = None) -> Path:
+    """Figure 13: macroscopic damage d_macro (eq. 1) against strain; d_ave beside it.
+
+    ``wave_mesh`` as in :func:`fig12_velocity`.
+    """
     e = _arr(strain, "strain")
     d = _arr(d_macro, "d_macro", e.size)
     fig = Figure(figsize=(5.5, 3.8))
@@ -68,6 +96,7 @@ def fig13_d_macro(strain: Any, d_macro: Any, path: str | Path, d_ave: Any = None
     yerr = None if error is None else 100 * _arr(error, "error", e.size)
     ax.errorbar(100 * e, 100 * d, yerr=yerr, fmt="s-", color="tab:red", ms=4, capsize=2,
                 label=r"$d_{macro}$ (wave probing)")
+    _mark_other_wave_meshes(ax, 100 * e, 100 * d, wave_mesh, e.size)
     ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
     ax.set_ylabel(r"$d_{macro}$ (%)")
     if d_ave is not None:
