@@ -157,7 +157,11 @@ def test_ale_mesh_increment_is_lagrangian_outside_the_bonds_and_harmonic_inside(
     assert 0.8 < got["crush_x"] < 1.2 and 0 < got["crush_y"] < 1
 
 
-@pytest.mark.parametrize("n, rtol", [(4, 0.03), (16, 0.01)])
+# The error is the contact's compliance on non-matching meshes (each face's pair forces
+# reach the other face's P2 nodes linearly, not as consistent nodal forces): -2.3 % and
+# -0.09 % with the linear penalty, -3.6 % and -0.84 % with the rounded-off one, which is
+# about 3 times softer at these pressures (its overlaps lie within the band).
+@pytest.mark.parametrize("n, rtol", [(4, 0.04), (16, 0.01)])
 def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_path, n, rtol):
     prog = _program(tmp_path, "verify_contact.edp")
     run(prog, args=["-n", str(n), "-out", "contact.txt"], timeout=120)
@@ -168,15 +172,31 @@ def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_pa
     delta, lower, upper, pairs = a[:, 1], -a[:, 2], -a[:, 3], a[:, 4]
     # the lower block carries what the upper one does: the master side gets the reaction
     np.testing.assert_allclose(lower, upper, rtol=1e-6)
-    # sigma = M (delta - g0 + c - p) / 2H with the penalty's p = sigma / 2 kPen (both
-    # sides), c the clearance the contact keeps between the surfaces
-    gap = par["g0"] - par["clearance"]
-    expected = par["M"] * (delta - gap) / (2 * par["H"] + par["M"] / par["kPen"])
-    np.testing.assert_allclose(lower, expected, rtol=rtol)
+    # sigma = M (delta - g0 + c - e) / 2H, c the clearance the contact keeps between the
+    # surfaces and e the penalty's overlap where the pairs carry sigma
+    np.testing.assert_allclose(lower, contact_stress(par, delta), rtol=rtol)
     # every node of both contact faces (vertices and P2 midpoints) is active at the end
     nl, nu = n, (7 * n) // 4
     assert pairs[-1] == (2 * nl + 1) + (2 * nu + 1)
-    assert (a[:, 5] <= 12).all()                 # Newton iterations per step (tolerance 1e-10)
+    assert (a[:, 5] <= 13).all()                 # Newton iterations per step (tolerance 1e-10)
+
+
+def penalty_overlap(par, sigma):
+    """The overlap e of two faces pressed with sigma under the contact's force law, F =
+    kPen l e beyond the band b, kPen l (e + b)^2 / 4b within it (edp/contact.idp): both
+    faces' nodes are slaves there, so each carries sigma / 2."""
+    b, f = par["band"], sigma / (2 * par["kPen"])
+    return np.where(f >= b, f, -b + 2 * np.sqrt(b * np.maximum(f, 0.0)))
+
+
+def contact_stress(par, delta):
+    """The oedometric stress of the two blocks: 2H sigma / M = delta - g0 + c - e(sigma)."""
+    from scipy.optimize import brentq
+
+    def balance(sigma, d):
+        return 2 * par["H"] * sigma / par["M"] - (d - par["g0"] + par["clearance"]
+                                                  - penalty_overlap(par, sigma))
+    return np.array([brentq(balance, 0.0, par["M"], args=(d,)) for d in np.atleast_1d(delta)])
 
 
 def _contact_rows(path):
@@ -199,7 +219,5 @@ def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach
     searches = a[0, 7]
     assert searches >= 2
     assert pairs > 0
-    gap = par["g0"] - par["clearance"]
-    expected = par["M"] * (delta - gap) / (2 * par["H"] + par["M"] / par["kPen"])
-    np.testing.assert_allclose([lower, upper], expected, rtol=0.03)
+    np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
     assert iters <= 12
