@@ -1,0 +1,112 @@
+"""Benchmark of the contact force's rounding (``contactBand``, ``edp/contact.idp``) on the
+load steps of a stored loading checkpoint.
+
+    python benchmarks/bench_contact_band.py RUN_DIR --step 70 [--steps 2] [--bands 0,2.5e-4]
+
+For each band (0 is the unrounded penalty k l max(c - g, 0)) it copies the run's loading
+program and libraries into a scratch directory, sets the band, and continues the loading
+from checkpoint ``--step`` for ``--steps`` steps with the Newton iterations printed. It
+reports, per step, the Newton iterations, the factorisations, how often the set of active
+pairs changed, the CPU seconds and the stress, and how far the stress and d_ave of the
+two bands differ. The runs are one after the other, each in a fresh FreeFEM process.
+Not a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+from cemgran.freefem import run
+
+NEWTON = re.compile(r"newton (\d+) residual (\S+) mode (\d+) sig (\S+) factor (\d+) t (\S+)")
+
+
+def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float) -> Path:
+    """A copy of the run's loading program that restarts from ``step`` with ``band``."""
+    src = run_dir / "loading"
+    ckpt = src / "ckpt" / f"step_{step}"
+    if not (ckpt / "state.txt").is_file():
+        sys.exit(f"no checkpoint {ckpt}: list {src / 'ckpt'}")
+    work.mkdir(parents=True)
+    for f in list(src.glob("*.idp")) + [src / "quasistatic.edp"]:
+        shutil.copy(f, work / f.name)
+    (work / "ckpt").mkdir()
+    shutil.copytree(ckpt, work / "ckpt" / ckpt.name)
+    (work / "curve.txt").write_text("")
+    prog = work / "quasistatic.edp"
+    text = prog.read_text()
+    text = re.sub(r'^string workDir = .*$', f'string workDir = "{work}";', text, flags=re.M)
+    text = re.sub(r"^int checkpointEvery = .*$", "int checkpointEvery = 100000;", text,
+                  flags=re.M)
+    # stop after the steps asked for: no states, no checkpoints, the same dl per step
+    text = text.replace("for (int step = max(restartStep, 0) + 1; step <= nSteps; ++step) {",
+                        f"for (int step = max(restartStep, 0) + 1; step <= "
+                        f"min(nSteps, {step + steps}); ++step) {{")
+    text = text.replace('include "contact.idp"', f'include "contact.idp"\ncontactBand = {band!r};')
+    prog.write_text(text)
+    mech = work / "mechanics.idp"
+    m = mech.read_text()
+    m = m.replace("int verboseNewton = 0;", "int verboseNewton = 1;")
+    m = m.replace('" mode " << mode << endl;',
+                  '" mode " << mode << " sig " << contactSig << " factor " << nFactor '
+                  '<< " t " << clock() << endl;')
+    mech.write_text(m)
+    return prog
+
+
+def parse(out: str) -> list[dict]:
+    """Per accepted step: iterations, factorisations, active-set changes, CPU, stress."""
+    steps, sigs, last_t, start_t = [], [], None, None
+    for line in out.splitlines():
+        m = NEWTON.search(line)
+        if m:
+            sigs.append(float(m.group(4)))
+            last_t = float(m.group(6))
+            start_t = last_t if start_t is None else start_t
+            continue
+        if line.startswith("PROGRESS"):
+            f = dict(kv.split("=", 1) for kv in line.split()[1:])
+            changes = sum(a != b for a, b in zip(sigs, sigs[1:]))
+            steps.append({"step": int(f["step"]), "iterations": int(f["iters"]),
+                          "factor": int(f["factor"]), "set_changes": changes,
+                          "cpu_s": (last_t or 0.0) - (start_t or 0.0),
+                          "stress": float(f["stress"]), "d_ave": float(f["d_ave"])})
+            sigs, start_t = [], last_t
+    return steps
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--step", type=int, required=True, help="the checkpoint to start from")
+    ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--bands", default="0,2.5e-4", help="mm, comma-separated")
+    a = ap.parse_args(argv)
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="cemgran-band-") as tmp:
+        for band in (float(b) for b in a.bands.split(",")):
+            prog = prepare(a.run_dir.resolve(), Path(tmp) / f"band-{band:g}", a.step,
+                           a.steps, band)
+            results[band] = parse(run(prog, ["-restart", str(a.step)]))
+            for r in results[band]:
+                print(f"band {1e3 * band:5.2f} um  step {r['step']}: {r['iterations']:3d} "
+                      f"iterations, {r['set_changes']:3d} active-set changes, factorisations "
+                      f"to {r['factor']}, {r['cpu_s']:6.1f} CPU-s, stress {r['stress']:.4f} "
+                      f"MPa, d_ave {r['d_ave']:.6g}", flush=True)
+    bands = list(results)
+    for b in bands[1:]:
+        for r0, r in zip(results[bands[0]], results[b]):
+            print(f"step {r['step']}: band {1e3 * b:g} um vs {1e3 * bands[0]:g} um: iterations "
+                  f"{r['iterations']} / {r0['iterations']}, CPU {r['cpu_s']:.0f} / "
+                  f"{r0['cpu_s']:.0f} s, stress {r['stress'] / r0['stress'] - 1:+.2e}, d_ave "
+                  f"{r['d_ave'] / r0['d_ave'] - 1:+.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
