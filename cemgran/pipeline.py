@@ -153,7 +153,8 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
             done.pop(later, None)
         _record_done(out, done)
         try:
-            _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep)
+            _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
+                        probe_ahead="probe" in wanted)
         except KeyboardInterrupt:
             rep.info(f"{stage.name}: interrupted; continue with the same command and --resume")
             raise
@@ -192,17 +193,26 @@ def _report_blas(rep: Reporter) -> None:
 
 
 def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
-                reporter: Reporter) -> None:
+                reporter: Reporter, probe_ahead: bool = False) -> None:
     func = _stage_function(name)
     if name == "load":
         from .loading import LoadingIncomplete
+        from .probe_ahead import ProbeAhead
 
         total = cfg.loading.final_strain
+        # The loading takes one core: the others probe its states as they are written.
+        ahead = (ProbeAhead(cfg, out, jobs - 1, log=reporter.info)
+                 if probe_ahead and jobs > 1 else None)
         try:
             func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
         except LoadingIncomplete as exc:
             # What was reached is probed and reported; the report says where it stopped.
             reporter.info(f"load: WARNING: {exc}. The run goes on with the states reached.")
+        finally:
+            if ahead is not None:
+                outcome = ahead.finish()
+                done = sum(v == "done" for v in outcome.values())
+                reporter.info(f"probe ahead: {done} probes made during the loading")
     elif name == "probe":
         func(cfg, out, jobs=jobs, progress=reporter.callback("probe", "step", "nt"))
     elif name in ("measure", "report"):

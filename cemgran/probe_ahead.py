@@ -1,0 +1,151 @@
+"""Probing the loading's states while the loading goes on.
+
+The loading is one single-threaded FreeFEM process: on a machine with more cores the
+others would wait for it. :class:`ProbeAhead` watches ``DIR/loading/states`` and runs the
+probes of each state as soon as the loading has written it, on ``workers`` processes.
+The probe stage that follows the loading finds their ``probe.h5`` stamped with the key
+of its own inputs (state mesh and damage, wave program, arguments) and keeps them, so the
+result is the same as probing after the loading; only the waiting is gone.
+
+A state counts as written when its ``fields.txt`` exists (the loading renames it into
+place last) and is newer than the start of this loading run: a state left by an earlier
+run, which this one may rewrite, is not probed ahead.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from pathlib import Path
+
+from .config import RunConfig
+
+Task = tuple[str, float, str]
+
+
+def _probe_task(args) -> str:
+    from .probing import probe_stage
+
+    cfg, out, state, f, d = args
+    return str(probe_stage(cfg, out, state, f, d))
+
+
+def written_states(out: str | Path, since: float) -> list[str]:
+    """States of ``DIR/loading/states`` complete and written at or after ``since`` (epoch s)."""
+    root = Path(out) / "loading" / "states"
+    if not root.is_dir():
+        return []
+    names = []
+    for p in root.iterdir():
+        done = p / "fields.txt"
+        if done.is_file() and (p / "mesh.msh").is_file() and done.stat().st_mtime >= since:
+            names.append(p.name)
+    return sorted(names, key=lambda n: (n != "initial", n))
+
+
+class ProbeAhead:
+    """Run the probes of the loading's states as the loading writes them.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The run's configuration (its ``probe`` section says which states and frequencies).
+    out : path-like
+        The run directory.
+    workers : int
+        Probes side by side (the cores the loading leaves free).
+    log : callable, optional
+        Receives one line per probe started, finished or failed.
+    poll_s : float
+        Seconds between two looks at the states directory.
+    executor : Executor, optional
+        Where the probes run (default: a pool of ``workers`` fresh processes).
+    task : callable, optional
+        What runs one probe, given ``(cfg, out, state, frequency, direction)``.
+    """
+
+    def __init__(self, cfg: RunConfig, out: str | Path, workers: int,
+                 log: Callable[[str], None] | None = None, poll_s: float = 5.0,
+                 executor: Executor | None = None, task: Callable | None = None):
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.cfg, self.out, self.log, self.poll_s = cfg, Path(out), log or (lambda s: None), poll_s
+        self.since = time.time() - 1.0        # mtime resolution: a state written now counts
+        self.task = task or _probe_task
+        # spawn: the watcher is a thread beside the loading's pipe, fork would copy both
+        self.pool = executor or ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        self.futures: dict[Task, Future] = {}
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._watch, name="probe-ahead", daemon=True)
+        self._thread.start()
+
+    def wanted(self, state: str) -> bool:
+        """Whether the configuration probes ``state`` (all stored states when it lists none)."""
+        listed = self.cfg.probe.states
+        return not listed or state in listed
+
+    def ready(self) -> list[Task]:
+        """The probe tasks whose state is written and that are not submitted yet."""
+        tasks = []
+        for s in written_states(self.out, self.since):
+            if not self.wanted(s):
+                continue
+            for f in self.cfg.probe.frequencies_MHz:
+                for d in self.cfg.probe.directions:
+                    if (s, float(f), d) not in self.futures:
+                        tasks.append((s, float(f), d))
+        return tasks
+
+    def submit_ready(self) -> int:
+        """Submit every ready task; returns how many."""
+        with self._lock:
+            if self._stop.is_set():
+                return 0
+            new = self.ready()
+            for t in new:
+                fut = self.pool.submit(self.task, (self.cfg, str(self.out), *t))
+                fut.add_done_callback(lambda fu, t=t: self._done(t, fu))
+                self.futures[t] = fut
+                self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} queued")
+        return len(new)
+
+    def _done(self, t: Task, fut: Future) -> None:
+        if fut.cancelled():
+            return
+        exc = fut.exception()
+        if exc is None:
+            self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} done")
+        else:   # the probe stage runs it again and reports the error where it belongs
+            self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} failed: {exc}")
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            try:
+                self.submit_ready()
+            except Exception as exc:  # noqa: BLE001 - a look that fails is tried again
+                self.log(f"probe ahead: {exc}")
+
+    def finish(self) -> dict[Task, str]:
+        """Stop watching, cancel the probes not yet started and wait for the running ones.
+
+        The probe stage that follows runs what is left with all the cores. Returns each
+        submitted task's outcome: ``done``, ``cancelled`` or ``failed: <why>``.
+        """
+        self._stop.set()
+        self._thread.join()
+        with self._lock:
+            for fut in self.futures.values():
+                fut.cancel()
+        self.pool.shutdown(wait=True)
+        out = {}
+        for t, fut in self.futures.items():
+            if fut.cancelled():
+                out[t] = "cancelled"
+            else:
+                out[t] = "done" if fut.exception() is None else f"failed: {fut.exception()}"
+        return out

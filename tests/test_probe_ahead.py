@@ -1,0 +1,106 @@
+"""Probing the loading's states while the loading goes on (cemgran.probe_ahead)."""
+
+import os
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from cemgran import pipeline
+from cemgran.config import load_config, with_value
+from cemgran.probe_ahead import ProbeAhead, written_states
+from cemgran.progress import Reporter
+
+
+def write_state(out, name, mtime=None):
+    d = out / "loading" / "states" / name
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "mesh.msh").write_text("mesh")
+    (d / "fields.txt").write_text("END\n")
+    if mtime is not None:
+        os.utime(d / "fields.txt", (mtime, mtime))
+
+
+def wait_for(cond, timeout=10.0):
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out")
+        time.sleep(0.02)
+
+
+def test_written_states_are_the_complete_ones_of_this_run(tmp_path):
+    now = time.time()
+    write_state(tmp_path, "e0.0040")
+    write_state(tmp_path, "e0.0020", mtime=now - 3600)         # left by an earlier run
+    half = tmp_path / "loading" / "states" / "e0.0060"
+    half.mkdir()
+    (half / "mesh.msh").write_text("mesh")                     # fields.txt not yet renamed
+    write_state(tmp_path, "initial")
+    assert written_states(tmp_path, now - 1) == ["initial", "e0.0040"]
+    assert written_states(tmp_path / "nothing", now) == []
+
+
+def test_states_are_probed_as_they_are_written_and_the_rest_cancelled(tmp_path):
+    cfg = load_config("small")
+    cfg = with_value(cfg, "probe.frequencies_MHz", (0.75, 1.5))
+    cfg = with_value(cfg, "probe.directions", ("y",))
+    ran, release = [], threading.Event()
+
+    def task(args):
+        _, out, state, f, d = args
+        ran.append((state, f, d))
+        if state == "e0.0080":
+            release.wait(10)          # a long probe still running when the loading ends
+        return f"{out}/{state}"
+
+    lines = []
+    write_state(tmp_path, "e0.0020", mtime=time.time() - 3600)  # stale: not probed ahead
+    ahead = ProbeAhead(cfg, tmp_path, 1, log=lines.append, poll_s=0.02,
+                       executor=ThreadPoolExecutor(1), task=task)
+    write_state(tmp_path, "initial")
+    wait_for(lambda: len(ran) == 2)
+    assert ran == [("initial", 0.75, "y"), ("initial", 1.5, "y")]
+    write_state(tmp_path, "e0.0080")
+    wait_for(lambda: len(ran) == 3)
+    write_state(tmp_path, "e0.0158")              # queued behind the running probe
+    wait_for(lambda: ("e0.0158", 1.5, "y") in ahead.futures)
+    threading.Timer(0.2, release.set).start()
+    outcome = ahead.finish()
+    assert outcome[("initial", 0.75, "y")] == "done"
+    assert outcome[("e0.0080", 0.75, "y")] == "done"          # it was running: waited for
+    assert outcome[("e0.0080", 1.5, "y")] == "cancelled"      # not started: the stage's
+    assert outcome[("e0.0158", 0.75, "y")] == "cancelled"
+    assert ("e0.0020", 0.75, "y") not in outcome
+    assert any("e0.0080 at 0.75 MHz along y done" in s for s in lines)
+
+
+def test_only_the_listed_states_are_probed_ahead(tmp_path):
+    cfg = with_value(load_config("small"), "probe.states", ("e0.0080",))
+    ahead = ProbeAhead(cfg, tmp_path, 1, poll_s=60, executor=ThreadPoolExecutor(1),
+                       task=lambda args: "ok")
+    write_state(tmp_path, "initial")
+    write_state(tmp_path, "e0.0080")
+    assert {t[0] for t in ahead.ready()} == {"e0.0080"}
+    ahead.finish()
+    with pytest.raises(ValueError, match="workers"):
+        ProbeAhead(cfg, tmp_path, 0)
+
+
+@pytest.mark.freefem
+def test_the_pipeline_probes_during_the_loading_and_keeps_those_probes(tmp_path):
+    # small, the demo's preset, on two cores: the probes made beside the loading are the
+    # probe stage's (same key), so none of them is run twice.
+    cfg = load_config("small")
+    rep = Reporter(tmp_path / "run.log", stream=None)
+    pipeline.run_pipeline(cfg, tmp_path, jobs=2, reporter=rep)
+    log = (tmp_path / "run.log").read_text()
+    made = int(log.split("probe ahead: ")[-1].split()[0])
+    assert made >= 2
+    loading_done = (tmp_path / "loading.h5").stat().st_mtime
+    probes = sorted((tmp_path / "probes").glob("*/probe.h5"))
+    early = [p for p in probes if p.stat().st_mtime < loading_done]
+    assert len(early) >= made
+    assert len(probes) == 12
+    assert log.count("queued") >= made
