@@ -52,10 +52,14 @@ for (int k = 0; k < {repeat}; ++k) {{
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("run_dir", type=Path, nargs="?",
+                    help="a paper-scale run directory (without one: nothing to do)")
     ap.add_argument("--state", default="e0.0120")
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args(argv)
+    if a.run_dir is None:
+        print(f"{Path(__file__).name}: needs a run directory with loading states; skipped")
+        return 0
     mesh = a.run_dir / "loading" / "states" / a.state / "mesh.msh"
     if not mesh.is_file():
         print(f"no state mesh {mesh}", file=sys.stderr)

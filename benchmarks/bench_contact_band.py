@@ -82,11 +82,15 @@ def parse(out: str) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir", type=Path)
-    ap.add_argument("--step", type=int, required=True, help="the checkpoint to start from")
+    ap.add_argument("run_dir", type=Path, nargs="?",
+                    help="a paper-scale run directory (without one: nothing to do)")
+    ap.add_argument("--step", type=int, default=70, help="the checkpoint to start from")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--bands", default="0,2.5e-4", help="mm, comma-separated")
     a = ap.parse_args(argv)
+    if a.run_dir is None:
+        print(f"{Path(__file__).name}: needs a run directory with loading states; skipped")
+        return 0
     results = {}
     with tempfile.TemporaryDirectory(prefix="cemgran-band-") as tmp:
         for band in (float(b) for b in a.bands.split(",")):
