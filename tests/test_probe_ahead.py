@@ -100,7 +100,9 @@ def test_the_pipeline_probes_during_the_loading_and_keeps_those_probes(tmp_path)
     assert made >= 2
     loading_done = (tmp_path / "loading.h5").stat().st_mtime
     probes = sorted((tmp_path / "probes").glob("*/probe.h5"))
-    early = [p for p in probes if p.stat().st_mtime < loading_done]
-    assert len(early) >= made
     assert len(probes) == 12
-    assert log.count("queued") >= made
+    # some finished while the loading ran (the others it was busy with are waited for)
+    assert sum(p.stat().st_mtime < loading_done for p in probes) >= 2
+    # every probe ran once: its directory's log holds one factorisation
+    for p in probes:
+        assert (p.parent / "freefem.log").read_text().count("stage=factorised") == 1, p
