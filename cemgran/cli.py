@@ -194,7 +194,8 @@ def cmd_report(args) -> int:
     from .pipeline import run_pipeline
 
     cfg = build_config(args)
-    run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=_reporter(args.out))
+    run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=_reporter(args.out),
+                 force=("measure", "report"))
     print(f"report: {args.out / 'report' / 'summary.md'}")
     return 0
 

@@ -100,7 +100,8 @@ def _stage_function(name: str) -> Callable:
 
 def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = False,
                  stages: tuple[str, ...] | None = None,
-                 reporter: Reporter | None = None) -> dict[str, str]:
+                 reporter: Reporter | None = None,
+                 force: tuple[str, ...] = ()) -> dict[str, str]:
     """Run every stage that is not up to date.
 
     Parameters
@@ -117,6 +118,9 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
         Run only up to these stages (default: all).
     reporter : Reporter, optional
         Where progress goes (default: the terminal and ``DIR/run.log``).
+    force : tuple of str
+        Stages to run even when their key is unchanged (``cemgran report`` re-measures:
+        probes made since by ``cemgran probe`` do not change the probe stage's key).
 
     Returns
     -------
@@ -141,7 +145,8 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
             status[stage.name] = "skipped"
             continue
         outputs_ok = all((out / o).exists() for o in stage.outputs)
-        if not upstream_ran and done.get(stage.name) == keys[stage.name] and outputs_ok:
+        if (not upstream_ran and stage.name not in force
+                and done.get(stage.name) == keys[stage.name] and outputs_ok):
             status[stage.name] = "cached"
             rep.info(f"{stage.name}: up to date (key {keys[stage.name]}), skipped")
             continue

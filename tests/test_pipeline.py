@@ -43,6 +43,24 @@ def test_second_identical_run_is_all_cached(tmp_path, fake_stages):
     assert (tmp_path / "config.toml").read_text() == cfg.to_toml()
 
 
+def test_report_command_measures_again_what_a_later_probe_added(tmp_path, fake_stages,
+                                                                 monkeypatch):
+    # `cemgran probe --state S` after a run leaves the stage keys as they were: the report
+    # command must not take the measurement as up to date.
+    from cemgran import cli
+
+    calls, _ = fake_stages
+    cfg = load_config("small")
+    pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    calls.clear()
+    status = pipeline.run_pipeline(cfg, tmp_path, stages=("measure", "report"),
+                                   reporter=quiet(tmp_path))
+    assert status == {"measure": "cached", "report": "cached"} and calls == []
+    monkeypatch.setattr(cli, "_reporter", quiet)
+    assert cli.main(["report", "--out", str(tmp_path)]) == 0
+    assert [c[0] for c in calls] == ["measure", "report"]
+
+
 def test_changed_probe_section_reruns_probe_and_later_only(tmp_path, fake_stages):
     calls, _ = fake_stages
     pipeline.run_pipeline(load_config("small"), tmp_path, reporter=quiet(tmp_path))
