@@ -8,8 +8,8 @@ DEMO_OUT ?= runs/demo
 JOBS ?= 2
 
 # Debian packages: FreeFEM (with its MUMPS and gmsh plugins, and the idp includes) and
-# OpenBLAS, which MUMPS's factorisations run on (1.6x Debian's reference BLAS; one thread,
-# as the project runs one FreeFEM process per core).
+# OpenBLAS, which MUMPS's factorisations run on (one thread, as the project runs one FreeFEM
+# process per core; faster than Debian's reference BLAS: see bench_blas.py in the README).
 APT_PACKAGES := freefem++ libfreefem++ libfreefem++-dev libopenblas0-serial
 
 .PHONY: install apt demo test test-all bench clean

@@ -98,10 +98,12 @@ MUMPS_PLUGIN = Path("/usr/lib/freefem++/MUMPS_seq.so")
 def blas_library(env: dict | None = None) -> str | None:
     """The BLAS that FreeFEM's MUMPS plugin loads, as a resolved path.
 
-    MUMPS factorises in dense BLAS-3 kernels, so this decides most of a factorisation's
-    time: Debian's reference BLAS (``.../blas/libblas.so.3``) is about 1.6 times slower
-    than OpenBLAS (``.../openblas-serial/libblas.so.3``) on the ``paper`` loading matrix
-    (``benchmarks/bench_blas.py``).
+    MUMPS factorises its fronts in dense BLAS-3 kernels. Against OpenBLAS
+    (``.../openblas-serial/libblas.so.3``), Debian's reference BLAS
+    (``.../blas/libblas.so.3``) doubles the factorisation of a P2 elasticity matrix on a
+    uniform 696k-dof rectangle (``benchmarks/bench_blas.py``); on the ``paper`` run's own
+    matrices, whose fronts are smaller, the wave factorisations take 15-20 % longer and
+    the loading 4 % more CPU.
 
     Parameters
     ----------

@@ -191,7 +191,8 @@ def _report_blas(rep: Reporter) -> None:
         return
     if Path(lib).parent.name == "blas":      # Debian's libblas3
         rep.info(f"WARNING: FreeFEM uses the reference BLAS ({lib}); factorisations are "
-                 "about 1.6 times faster with OpenBLAS: make install (or apt-get install "
+                 "faster with OpenBLAS (15-20 % on the paper wave matrices, up to twice on "
+                 "larger fronts): make install (or apt-get install "
                  "libopenblas0-serial)")
     else:
         rep.info(f"BLAS: {lib}")
