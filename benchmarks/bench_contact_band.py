@@ -47,7 +47,11 @@ def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float) -> Pa
     text = text.replace("for (int step = max(restartStep, 0) + 1; step <= nSteps; ++step) {",
                         f"for (int step = max(restartStep, 0) + 1; step <= "
                         f"min(nSteps, {step + steps}); ++step) {{")
-    text = text.replace('include "contact.idp"', f'include "contact.idp"\ncontactBand = {band!r};')
+    if re.search(r"^contactBand = .*;", text, flags=re.M):
+        text = re.sub(r"^contactBand = [^;]*;", f"contactBand = {band!r};", text, flags=re.M)
+    else:       # a program rendered before the band was an option
+        text = text.replace('include "contact.idp"',
+                            f'include "contact.idp"\ncontactBand = {band!r};')
     prog.write_text(text)
     mech = work / "mechanics.idp"
     m = mech.read_text()

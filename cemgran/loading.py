@@ -199,11 +199,15 @@ def _labels(run_dir: Path) -> dict:
     return {"bonds": [BOND_TAG0], "bond_tag0": BOND_TAG0}
 
 
+# The rounding of the contact force near the clearance (mm, edp/contact.idp's contactBand).
+CONTACT_BAND_MM = 2.5e-4
+
+
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
                      adapt_frac: float = 0.1, distort_ratio: float = 0.1,
                      max_cuts: int = 6, penalty_factor: float = 1.0,
                      reuse_rate: float = 0.2, body_contact: bool = True,
-                     contact_delta: float = 0.01) -> dict:
+                     contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -239,6 +243,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     contact_delta : float
         Search distance of the contact pairs, mm (a free-surface vertex and an edge of
         another body nearer than this at the start of an increment).
+    contact_band : float
+        Half-width, mm, of the band around the clearance where the contact force is
+        rounded off (``edp/contact.idp``); 0 is the unrounded penalty.
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -247,6 +254,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         raise ValueError(f"reuse_rate = {reuse_rate!r} is invalid; allowed: 0 < value < 1")
     if not 0 < adapt_frac <= 1:
         raise ValueError(f"adapt_frac = {adapt_frac!r} is invalid; allowed: 0 < value <= 1")
+    if not 0 <= contact_band < 1e-3:
+        raise ValueError(f"contact_band = {contact_band!r} is invalid; allowed: 0 <= value "
+                         "< 1e-3 (mm, below the clearance)")
     if not contact_delta > 0:
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
@@ -279,6 +289,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         distort_ratio=float(distort_ratio), checkpoint_every=int(ld.checkpoint_every),
         penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
+        contact_band=float(contact_band),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )
