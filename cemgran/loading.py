@@ -200,7 +200,11 @@ def _labels(run_dir: Path) -> dict:
 
 
 # The rounding of the contact force near the clearance (mm, edp/contact.idp's contactBand).
-CONTACT_BAND_MM = 2.5e-4
+# 0: with 0.25 um the paper run's step 71 took 20 Newton iterations instead of 77, but its
+# step 60 (the re-mesh at 1.2 %) no longer converged (the balancing solve stalled at a
+# residual of 0.0085, then every halving at 0.96-0.02), where the unrounded law passes
+# (benchmarks/bench_contact_band.py on the same checkpoints).
+CONTACT_BAND_MM = 0.0
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",

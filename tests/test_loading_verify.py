@@ -158,16 +158,19 @@ def test_ale_mesh_increment_is_lagrangian_outside_the_bonds_and_harmonic_inside(
 
 
 # The error is the contact's compliance on non-matching meshes (each face's pair forces
-# reach the other face's P2 nodes linearly, not as consistent nodal forces): -2.3 % and
-# -0.09 % with the linear penalty, -3.6 % and -0.84 % with the rounded-off one, which is
-# about 3 times softer at these pressures (its overlaps lie within the band).
-@pytest.mark.parametrize("n, rtol", [(4, 0.04), (16, 0.01)])
-def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_path, n, rtol):
+# reach the other face's P2 nodes linearly, not as consistent nodal forces): at the last
+# step -3.3 % and -0.84 % with the linear penalty, -3.6 % and -0.84 % with the force
+# rounded off over 0.25 um (which is about 3 times softer at these pressures).
+@pytest.mark.parametrize("n, rtol, band", [(4, 0.04, 0.0), (16, 0.01, 0.0),
+                                           (4, 0.04, 2.5e-4), (16, 0.01, 2.5e-4)])
+def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_path, n, rtol,
+                                                                          band):
     prog = _program(tmp_path, "verify_contact.edp")
-    run(prog, args=["-n", str(n), "-out", "contact.txt"], timeout=120)
+    run(prog, args=["-n", str(n), "-band", str(band), "-out", "contact.txt"], timeout=120)
     lines = (tmp_path / "contact.txt").read_text().splitlines()
     head = lines[0].split()[1:]
     par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+    assert par["band"] == band
     a = np.loadtxt(lines[2:], ndmin=2)
     delta, lower, upper, pairs = a[:, 1], -a[:, 2], -a[:, 3], a[:, 4]
     # the lower block carries what the upper one does: the master side gets the reaction
