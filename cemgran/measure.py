@@ -24,7 +24,7 @@ import numpy as np
 
 from . import damage, dvv
 from .config import RunConfig
-from .probing import read_probe, summed_trace
+from .probing import read_probe, summed_trace, wave_mesh_label
 from .store import atomic_write_text
 
 
@@ -115,16 +115,6 @@ def _bond_angles(out: Path) -> np.ndarray | None:
         return None
     with h5py.File(path, "r") as f:
         return f["bonds/angle"][()] if "bonds/angle" in f else None
-
-
-WAVE_MESH_LABELS = {0: "state", 1: "uniform", 2: "graded"}
-
-
-def wave_mesh_label(attrs: dict) -> str | None:
-    """The wave mesh a probe ran on: ``graded`` or ``uniform`` re-mesh, or the ``state``'s
-    own mesh (bamg refused the re-mesh); None when the probe does not say."""
-    kind = attrs.get("fem_wave_mesh_kind")
-    return None if kind is None else WAVE_MESH_LABELS.get(int(kind), str(kind))
 
 
 def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,

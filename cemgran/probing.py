@@ -421,6 +421,16 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
 
 
 WAVE_MESH_KINDS = {0: "the state's own mesh", 1: "a uniform re-mesh", 2: "a graded re-mesh"}
+WAVE_MESH_LABELS = {0: "state", 1: "uniform", 2: "graded"}     # their names in reports
+# what a report's label stands for
+WAVE_MESH_PHRASES = {WAVE_MESH_LABELS[k]: v for k, v in WAVE_MESH_KINDS.items()}
+
+
+def wave_mesh_label(attrs: dict) -> str | None:
+    """The wave mesh a probe ran on: ``graded`` or ``uniform`` re-mesh, or the ``state``'s
+    own mesh (bamg refused the re-mesh); None when the probe does not say."""
+    kind = attrs.get("fem_wave_mesh_kind")
+    return None if kind is None else WAVE_MESH_LABELS.get(int(kind), str(kind))
 
 
 def wave_mesh_notice(summary: dict, remesh_h: float, bond_size_factor: float) -> str | None:

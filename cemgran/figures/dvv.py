@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from ..probing import WAVE_MESH_PHRASES
 from . import save_figure
 
 __all__ = ["fig12_velocity", "fig13_d_macro", "fig14_doublet", "fig16_anisotropy",
@@ -33,10 +34,6 @@ def _arr(x: Any, name: str, n: int | None = None) -> np.ndarray:
     return a
 
 
-MESH_PHRASES = {"state": "the state's own mesh", "uniform": "a uniform re-mesh",
-                "graded": "a graded re-mesh"}
-
-
 def _mark_other_wave_meshes(ax, x: np.ndarray, y: np.ndarray, wave_mesh, n: int) -> None:
     """Ring the states probed on another kind of wave mesh than the first state's (bamg
     refused their re-mesh), so that a jump there is not read as physics alone."""
@@ -49,7 +46,7 @@ def _mark_other_wave_meshes(ax, x: np.ndarray, y: np.ndarray, wave_mesh, n: int)
     for kind in sorted({k for k, o in zip(kinds, other) if o}):
         sel = other & np.array([k == kind for k in kinds])
         ax.plot(x[sel], y[sel], "o", ms=10, mfc="none", mec="tab:orange", mew=1.5,
-                label=f"probed on {MESH_PHRASES.get(kind, kind)} "
+                label=f"probed on {WAVE_MESH_PHRASES.get(kind, kind)} "
                       f"(bamg refused the {kinds[0]} one)")
 
 
