@@ -687,6 +687,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         reason = explain_stop(reason, run_dir / "packing.h5")
         reached = float(read_curve(curve)["strain"][-1])
         path = write_loading_h5(cfg, run_dir, sha, {
+            **program_counts(exc.tail, "COUNTS"),
             "resumed_from_step": start if start else 0, "completed": 0,
             "stopped_at_strain": reached, "stop_reason": reason,
             "freefem_seconds": round(time.monotonic() - t0, 2)})
@@ -698,18 +699,37 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         line, msg = parse_error(output)
         raise FreeFemError(program, -1, line, msg, "\n".join(output.splitlines()[-40:]))
     elapsed = time.monotonic() - t0
-    done = next(ln for ln in reversed(output.splitlines()) if ln.startswith("DONE steps="))
-    counts = {f"program_{k}": int(float(v)) for k, v in
-              (kv.split("=") for kv in done.split()[1:]) if k != "seconds"}
     return write_loading_h5(cfg, run_dir, sha, {"resumed_from_step": start if start else 0,
                                                 "completed": 1,
                                                 "freefem_seconds": round(elapsed, 2),
-                                                **counts})
+                                                **program_counts(output, "DONE")})
+
+
+def program_counts(output: str, tag: str) -> dict[str, int]:
+    """The loading program's counts (re-meshes, ALE moves, factorisations, balancing solves
+    committed without their move or not converged) from its last ``tag`` line.
+
+    Parameters
+    ----------
+    output : str
+        The program's output (or its tail).
+    tag : str
+        ``"DONE"`` (the end of a completed run) or ``"COUNTS"`` (printed on a stop).
+
+    Returns
+    -------
+    dict
+        ``{"program_<name>": count}``; empty when there is no such line.
+    """
+    line = next((ln for ln in reversed(output.splitlines()) if ln.startswith(tag + " ")), "")
+    return {f"program_{k}": int(float(v)) for k, v in
+            (kv.split("=", 1) for kv in line.split()[1:]) if k != "seconds"}
 
 
 __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_law",
            "yield_radius_factor", "render_program",
            "template_context", "load_stage", "read_curve", "read_state_fields",
-           "write_loading_h5", "latest_checkpoint", "state_steps", "initial_modulus",
+           "write_loading_h5", "program_counts", "latest_checkpoint", "state_steps",
+           "initial_modulus",
            "von_mises", "write_vtu"]
 

@@ -215,7 +215,7 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
 
 def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
     """With the contact of the extruded cement on the beads (the default), the same bond
-    is loaded past 2 % (measured: stops at 2.3 % of 3 %, against 0.8-0.9 % without)."""
+    is loaded past 2 % (measured: to the final 3 %, against 0.8-0.9 % without)."""
     from cemgran.loading import LoadingIncomplete
 
     cfg = squeezed_bond_case(tmp_path)
@@ -228,6 +228,31 @@ def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
     with h5py.File(path) as f:
         contacts = f["curve/body_contacts"][:]
     assert contacts.max() > 0, "the cement should have come into contact with a bead"
+
+
+def test_a_balancing_move_that_would_crush_the_new_mesh_is_committed_without_it(tmp_path):
+    """Re-meshed at every step, the squeezed bond's balancing solves release the transfer's
+    defect by moves that would crush the new mesh (measured: 15 of 27 re-meshes, 12 of
+    them taken by the ALE mesh motion, 3 committed on the mesh as it is). Their balanced
+    stress is committed all the same, counted, and the loading still goes on to 2.7 %."""
+    from cemgran.loading import LoadingIncomplete
+
+    cfg = with_value(squeezed_bond_case(tmp_path), "loading.adapt_every", 1)
+    try:
+        path = load_stage(cfg, tmp_path)
+        reached = cfg.loading.final_strain
+    except LoadingIncomplete as stop:
+        path, reached = stop.path, stop.strain
+    log = (tmp_path / "loading" / "freefem.log").read_text()
+    with_ale = log.count("its stress is committed with the ALE mesh motion")
+    as_is = log.count("its stress is committed on the mesh as it is")
+    with h5py.File(path) as f:
+        unmoved = int(f.attrs["program_balances_unmoved"])
+        stress = f["curve/stress"][:]
+    assert with_ale > 0 and as_is > 0
+    assert unmoved == with_ale + as_is
+    assert reached > 0.025
+    assert np.all(np.isfinite(stress)) and stress[-1] > 150.0
 
 
 # ----------------------------------------------------------------------------- small packing
