@@ -202,8 +202,9 @@ def _labels(run_dir: Path) -> dict:
 # The rounding of the contact force near the clearance (mm, edp/contact.idp's contactBand).
 # 0: with 0.25 um the paper run's step 71 took 20 Newton iterations instead of 77, but its
 # step 60 (the re-mesh at 1.2 %) no longer converged (the balancing solve stalled at a
-# residual of 0.0085, then every halving at 0.96-0.02), where the unrounded law passes
-# (benchmarks/bench_contact_band.py on the same checkpoints).
+# residual of 0.0085, then every halving at 0.96-0.02), where the unrounded law passed
+# (benchmarks/bench_contact_band.py on the same checkpoints, session 6; a session-7 restart
+# of the current program from that checkpoint did not pass it either: see the README).
 CONTACT_BAND_MM = 0.0
 
 
