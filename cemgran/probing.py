@@ -216,8 +216,26 @@ def bead_gathers(receiver_bead: np.ndarray) -> dict[int, np.ndarray]:
     return dict(sorted(out.items(), key=lambda kv: kv[1][0]))
 
 
+def mesh_file_format(path: str | Path) -> str:
+    """``"gmsh"`` for an MSH 2.2 file, ``"freefem"`` for a ``savemesh`` file.
+
+    The loading and wave programs write a mesh that bamg refuses to save (bodies whose free
+    surfaces touch) in MSH 2.2 under the same name (``edp/mesh_file.idp``).
+    """
+    with Path(path).open() as fh:
+        return "gmsh" if fh.readline().startswith("$MeshFormat") else "freefem"
+
+
 def read_freefem_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A FreeFEM ``savemesh`` file: vertices (nv, 2), triangles (nt, 3; 0-based), regions."""
+    """A FreeFEM mesh file: vertices (nv, 2), triangles (nt, 3; 0-based), regions.
+
+    Written by ``savemesh`` or, where bamg refused it, in MSH 2.2 (:func:`mesh_file_format`).
+    """
+    if mesh_file_format(path) == "gmsh":
+        from .meshing import read_msh
+
+        m = read_msh(path)
+        return m.nodes[:, :2], m.triangles, m.triangle_tags
     lines = Path(path).read_text().splitlines()
     nv, nt, _nbe = (int(v) for v in lines[0].split())
     xy = np.array([ln.split()[:2] for ln in lines[1:1 + nv]], dtype=float)
@@ -289,8 +307,7 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         raise ConfigError("nsteps", nsteps, ">= 1")
     mesh_file = Path(require_file(mesh_file, "cemgran mesh / cemgran load"))
     if mesh_format is None:
-        with mesh_file.open() as fh:
-            mesh_format = "gmsh" if fh.readline().startswith("$MeshFormat") else "freefem"
+        mesh_format = mesh_file_format(mesh_file)
     if mesh_format not in ("gmsh", "freefem"):
         raise ConfigError("mesh_format", mesh_format, '"gmsh" or "freefem"')
     snapshot_steps = tuple(sorted({int(s) for s in snapshot_steps if 0 < int(s) <= nsteps}))
@@ -552,13 +569,15 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
         if mesh_source == "loading":
             sdir = out / "loading" / "states" / "initial"
             if (sdir / "mesh.msh").is_file() and (sdir / "damage.txt").is_file():
-                return StateInput(sdir / "mesh.msh", "freefem", sdir / "damage.txt", h)
+                return StateInput(sdir / "mesh.msh", mesh_file_format(sdir / "mesh.msh"),
+                                  sdir / "damage.txt", h)
             return StateInput(require_file(out / "mesh" / "loading.msh", "cemgran mesh"),
                               "gmsh", None, h)
         return StateInput(require_file(out / "mesh" / "wave.msh", "cemgran mesh"), "gmsh",
                           None, 0.0)
     sdir = out / "loading" / "states" / state
-    return StateInput(require_file(sdir / "mesh.msh", "cemgran load"), "freefem",
+    mesh_file = require_file(sdir / "mesh.msh", "cemgran load")
+    return StateInput(mesh_file, mesh_file_format(mesh_file),
                       require_file(sdir / "damage.txt", "cemgran load"), h)
 
 

@@ -3,7 +3,8 @@
 ``edp/verify_oedometer.edp``: a homogeneous plane-strain oedometer of bond material;
 ``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps;
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
-``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact.
+``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
+``edp/verify_mesh_file.edp``: a mesh bamg refuses, written and read back by mesh_file.idp.
 """
 
 import math
@@ -224,3 +225,32 @@ def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach
     assert pairs > 0
     np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
     assert iters <= 12
+
+
+def test_a_mesh_bamg_refuses_is_written_in_msh22_and_read_back_exactly(tmp_path):
+    # Two bodies whose free surfaces overlap: savemesh (bamg) refuses the mesh, as it
+    # refused paper-x's last state. SaveMeshOrGmsh writes it in MSH 2.2 instead, and
+    # ReadMeshAnyFormat gives back the same vertices, triangles, regions and edges.
+    from cemgran.probing import mesh_file_format, read_freefem_mesh
+
+    prog = _program(tmp_path, "verify_mesh_file.edp")
+    out = run(prog, args=["-out", "mesh_file.txt"], timeout=60)
+    got = {k: float(v) for k, v in
+           (ln.split() for ln in (tmp_path / "mesh_file.txt").read_text().splitlines())}
+    assert got["ok_saved"] == 1 and got["lap_saved"] == 2
+    assert "bamg refused" in out
+    assert got["lap_xy_err"] == 0.0          # 17 digits: the coordinates exactly
+    assert got["lap_tri_diff"] == 0 and got["lap_edge_diff"] == 0 and got["lap_p1_err"] == 0
+    assert got["lap_nt"] == got["lap_nt0"] == 144 and got["lap_nbe"] == got["lap_nbe0"] == 48
+    assert got["lap_area"] == pytest.approx(2.3, rel=1e-12)   # 1 + 1.3 (the overlap counts twice)
+    # the savemesh file of the valid mesh: same triangles, 12 digits
+    assert got["ok_tri_diff"] == 0 and 0 < got["ok_xy_err"] < 1e-10
+    # Python reads both formats alike
+    assert mesh_file_format(tmp_path / "lap.msh") == "gmsh"
+    assert mesh_file_format(tmp_path / "ok.msh") == "freefem"
+    # (side by side the bodies share the 7 vertices of x = 1; overlapping, none)
+    for name, nv in (("ok", 91), ("lap", 98)):
+        xy, tri, reg = read_freefem_mesh(tmp_path / f"{name}.msh")
+        assert xy.shape == (nv, 2) and tri.shape == (144, 3)
+        np.testing.assert_array_equal(np.unique(reg), [1, 2])
+        assert tri.min() == 0 and tri.max() == nv - 1
