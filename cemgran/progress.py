@@ -68,8 +68,11 @@ class Reporter:
         """Seconds since :meth:`start` of ``stage``."""
         return time.monotonic() - self._start.get(stage, time.monotonic())
 
-    def progress(self, stage: str, fields: dict, fraction: float | None = None) -> None:
-        """A rate-limited progress line: ``stage key=value ... left=ETA``."""
+    def progress(self, stage: str, fields: dict, fraction: float | None = None,
+                 left: float | None = None) -> None:
+        """A rate-limited progress line: ``stage key=value ... left=ETA``.
+
+        ``left`` (seconds) overrides the extrapolation from the stage's start."""
         now = time.monotonic()
         if fraction is not None and fraction < 1 and \
                 now - self._last.get(stage, 0.0) < self.min_interval:
@@ -77,8 +80,9 @@ class Reporter:
         self._last[stage] = now
         parts = " ".join(f"{k}={v}" for k, v in fields.items() if k != "elapsed_s")
         if fraction is not None:
-            left = format_duration(eta(self.elapsed(stage), fraction))
-            parts += f" ({100 * fraction:.0f}%, left {left})"
+            if left is None:
+                left = eta(self.elapsed(stage), fraction)
+            parts += f" ({100 * fraction:.0f}%, left {format_duration(left)})"
         self.info(f"{stage}: {parts}")
 
     def callback(self, stage: str, total_key: str | None = None,
@@ -86,9 +90,13 @@ class Reporter:
         """A function for :func:`cemgran.freefem.run`'s ``progress`` argument.
 
         With ``total_key`` and ``total``, the fraction done is ``fields[total_key] / total``;
-        ``total`` may name another field (e.g. ``"nt"``, the number of time steps).
+        ``total`` may name another field (e.g. ``"nt"``, the number of time steps). From the
+        second line on, the time left is extrapolated from the first line's time and
+        fraction, not from the stage's start: a resumed stage starts part way (a loading
+        resumed at step 100 of 109 said "93 %, left 12 s" of a step that took 2.5 min).
         """
         self.start(stage)
+        origin: list[tuple[float, float]] = []
 
         def _cb(fields: dict) -> None:
             fraction = None
@@ -98,6 +106,14 @@ class Reporter:
                     fraction = abs(float(fields[total_key])) / denom
                 except (KeyError, ValueError, ZeroDivisionError):
                     fraction = None
-            self.progress(stage, fields, fraction)
+            left = None
+            if fraction is not None:
+                now = time.monotonic()
+                if not origin:
+                    origin.append((now, fraction))
+                elif fraction > origin[0][1]:
+                    t1, f1 = origin[0]
+                    left = eta(now - t1, (fraction - f1) / (1 - f1)) if f1 < 1 else 0.0
+            self.progress(stage, fields, fraction, left=left)
 
         return _cb

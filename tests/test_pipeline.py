@@ -132,6 +132,27 @@ def test_durations_and_eta():
     assert format_duration(eta(1.0, 0.0)) == "?"
 
 
+def test_time_left_of_a_resumed_stage_is_from_its_own_pace(monkeypatch):
+    # A loading resumed at 90 %: its first step ends 150 s after the start at 91 %, the
+    # next 150 s later at 92 %. The time left is 8 steps of 150 s, not the 26 s an
+    # extrapolation from the stage's start over 92 % would say.
+    import io
+
+    from cemgran import progress
+
+    clock = [1000.0]
+    monkeypatch.setattr(progress.time, "monotonic", lambda: clock[0])
+    out = io.StringIO()
+    rep = Reporter(stream=out, min_interval=0.0)
+    cb = rep.callback("load", "strain", 1.0)
+    for t, f in ((1150.0, 0.91), (1300.0, 0.92), (1450.0, 0.93)):
+        clock[0] = t
+        cb({"strain": f})
+    lines = out.getvalue().splitlines()
+    assert "left 20m00s" in lines[1] and "left 17m30s" in lines[2]
+    assert rep.elapsed("load") == pytest.approx(450.0)   # the stage's own time is untouched
+
+
 def test_incomplete_loading_goes_on_with_the_states_reached(tmp_path, fake_stages):
     from cemgran.loading import LoadingIncomplete
 
