@@ -13,6 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from meshfiles import savemesh_to_msh22
 
 from cemgran.config import preset, validate, with_value
 from cemgran.loading import load_stage, oedometer_analytic
@@ -101,25 +102,6 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
                                    rtol=1e-10, atol=1e-14)
 
 
-def _savemesh_to_msh22(src, dst):
-    """A FreeFEM savemesh file rewritten in MSH 2.2, as edp/mesh_file.idp writes a mesh
-    bamg refuses (same vertex, edge and triangle order; labels and regions as tags)."""
-    lines = Path(src).read_text().split("\n")
-    nv, nt, nbe = (int(v) for v in lines[0].split())
-    verts, tris = lines[1:1 + nv], lines[1 + nv:1 + nv + nt]
-    edges = lines[1 + nv + nt:1 + nv + nt + nbe]
-    out = ["$MeshFormat", "2.2 0 8", "$EndMeshFormat", "$Nodes", str(nv)]
-    out += [f"{i + 1} {v.split()[0]} {v.split()[1]} 0" for i, v in enumerate(verts)]
-    out += ["$EndNodes", "$Elements", str(nbe + nt)]
-    for i, e in enumerate(edges):
-        a, b, lab = e.split()
-        out.append(f"{i + 1} 1 2 {lab} {lab} {a} {b}")
-    for k, t in enumerate(tris):
-        a, b, c, reg = t.split()
-        out.append(f"{nbe + k + 1} 2 2 {reg} {reg} {a} {b} {c}")
-    Path(dst).write_text("\n".join(out + ["$EndElements", ""]))
-
-
 def test_resume_from_a_checkpoint_written_in_msh22_gives_the_same_curve(block_run, tmp_path):
     # Where bamg refuses a state's mesh the program writes the checkpoint's mesh in MSH 2.2
     # (edp/mesh_file.idp); a resume must read it so and end where the uninterrupted run did.
@@ -132,7 +114,7 @@ def test_resume_from_a_checkpoint_written_in_msh22_gives_the_same_curve(block_ru
         if ck.name != "step_30":
             shutil.rmtree(ck)
     msh = d / "loading" / "ckpt" / "step_30" / "mesh.msh"
-    _savemesh_to_msh22(msh, msh)
+    savemesh_to_msh22(msh, msh)
     assert msh.read_text().startswith("$MeshFormat")
     path = load_stage(cfg, d, resume=True)
     with h5py.File(path) as f, h5py.File(path0) as g:

@@ -395,6 +395,33 @@ def test_a_state_bamg_cannot_remesh_is_probed_on_its_own_mesh(tmp_path, capsys):
     assert "WARNING" not in capsys.readouterr().err
 
 
+@needs_freefem
+def test_a_state_written_in_msh22_is_probed_like_its_savemesh_file(tmp_path):
+    # A state bamg refuses is saved in MSH 2.2 by the loading (edp/mesh_file.idp): the
+    # wave stage reads it with gmshload and gets the same probe as from the savemesh file.
+    from meshfiles import savemesh_to_msh22
+
+    from cemgran.probing import mesh_file_format, read_freefem_mesh
+
+    m = WaveMaterials.from_config(preset("block"))
+    msh22 = tmp_path / "folded22.msh"
+    savemesh_to_msh22(FOLDED, msh22)
+    assert mesh_file_format(msh22) == "gmsh" and mesh_file_format(FOLDED) == "freefem"
+    kw = dict(materials=m, frequency_MHz=1.5, nsteps=3, remesh_h=0.05, bond_size_factor=0.3,
+              n_receivers=4, snapshot_steps=(2,))
+    a = run_wave(tmp_path / "a", FOLDED, **kw)
+    b = run_wave(tmp_path / "b", msh22, **kw)
+    assert a.summary["wave_mesh_kind"] == b.summary["wave_mesh_kind"] == 0
+    np.testing.assert_array_equal(b.traces, a.traces)
+    # the field itself (the pulse has not reached the receivers in 3 steps)
+    snap_a, snap_b = (np.loadtxt(d / "snap_0.txt", skiprows=1) for d in (tmp_path / "a",
+                                                                          tmp_path / "b"))
+    assert abs(snap_a).max() > 0
+    np.testing.assert_allclose(snap_b, snap_a, rtol=1e-9, atol=1e-12 * abs(snap_a).max())
+    xy, tri, reg = read_freefem_mesh(tmp_path / "b" / "wave_mesh.msh")
+    assert tri.shape == (128, 3) and len(np.unique(reg)) == 3
+
+
 def test_wave_mesh_notice_names_the_fallback():
     assert wave_mesh_notice({"wave_mesh_kind": 2}, 0.08, 0.3) is None
     assert wave_mesh_notice({"wave_mesh_kind": 1}, 0.08, 1.0) is None
