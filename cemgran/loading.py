@@ -212,7 +212,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      adapt_frac: float = 0.1, distort_ratio: float = 0.1,
                      max_cuts: int = 6, penalty_factor: float = 1.0,
                      reuse_rate: float = 0.2, body_contact: bool = True,
-                     contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM) -> dict:
+                     contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
+                     transfer: str = "l2") -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -251,6 +252,11 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     contact_band : float
         Half-width, mm, of the band around the clearance where the contact force is
         rounded off (``edp/contact.idp``); 0 is the unrounded penalty.
+    transfer : str
+        How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
+        projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
+        points. On the small preset re-meshed every 10 steps the interpolation raised
+        d_ave at 1.58 % from 1.091 % (no re-mesh) to 1.378 %, the projection to 1.157 %.
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -259,6 +265,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         raise ValueError(f"reuse_rate = {reuse_rate!r} is invalid; allowed: 0 < value < 1")
     if not 0 < adapt_frac <= 1:
         raise ValueError(f"adapt_frac = {adapt_frac!r} is invalid; allowed: 0 < value <= 1")
+    if transfer not in ("l2", "interpolate"):
+        raise ValueError(f"transfer = {transfer!r} is invalid; allowed: 'l2' or 'interpolate'")
     if not 0 <= contact_band < 1e-3:
         raise ValueError(f"contact_band = {contact_band!r} is invalid; allowed: 0 <= value "
                          "< 1e-3 (mm, below the clearance)")
@@ -294,7 +302,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         distort_ratio=float(distort_ratio), checkpoint_every=int(ld.checkpoint_every),
         penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
-        contact_band=float(contact_band),
+        contact_band=float(contact_band), transfer_l2=int(transfer == "l2"),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )

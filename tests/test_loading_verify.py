@@ -4,7 +4,8 @@
 ``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps;
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
-``edp/verify_mesh_file.edp``: a mesh bamg refuses, written and read back by mesh_file.idp.
+``edp/verify_mesh_file.edp``: a mesh bamg refuses, written and read back by mesh_file.idp;
+``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation.
 """
 
 import math
@@ -254,3 +255,19 @@ def test_a_mesh_bamg_refuses_is_written_in_msh22_and_read_back_exactly(tmp_path)
         assert xy.shape == (nv, 2) and tri.shape == (144, 3)
         np.testing.assert_array_equal(np.unique(reg), [1, 2])
         assert tri.min() == 0 and tri.max() == nv - 1
+
+
+def test_the_l2_transfer_keeps_a_rough_fields_moments_where_interpolation_does_not(tmp_path):
+    # A random P1dc field carried to a finer and to a coarser unrelated mesh. Both
+    # transfers keep a linear field; the projection keeps the integral and the first
+    # moment (what equilibrium sees of a stress) to the quadrature's accuracy, 6-30 times
+    # better than pointwise interpolation (measured 1.3e-4 vs 3.9e-3 for the integral).
+    prog = _program(tmp_path, "verify_transfer.edp")
+    run(prog, args=["-out", "transfer.txt"], timeout=60)
+    got = {k: float(v) for k, v in
+           (ln.split() for ln in (tmp_path / "transfer.txt").read_text().splitlines())}
+    for tag, tol in (("", 1e-3), ("coarse_", 1e-2)):
+        assert got[tag + "lin_l2"] < 1e-12 and got[tag + "lin_ip"] < 1e-12
+        for q in ("rough_int", "rough_mx"):
+            assert got[tag + q + "_l2"] < tol
+            assert got[tag + q + "_l2"] < got[tag + q + "_ip"] / 3
