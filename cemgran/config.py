@@ -237,6 +237,11 @@ class LoadingConfig:
         and 56 CPU-s per step by 0.8 %, past the time target).
     adapt_ratio : float
         Fine / coarse size ratio of the adapted mesh (the paper's 1/4).
+    erosion_max_fraction : float
+        Cap on the area of crushed cement the loading may remove, as a fraction of the
+        initial bond area (``edp/erosion.idp``): where every halving of a step still
+        inverts bond triangles, those are removed instead of stopping the run. 0 turns
+        erosion off (the run then stops there, naming the bond).
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -256,6 +261,7 @@ class LoadingConfig:
     viscosity_MPa: float = 0.1
     adapt_every: int = 0
     adapt_ratio: float = 0.25
+    erosion_max_fraction: float = 1e-3
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -652,6 +658,8 @@ def validate(cfg: RunConfig) -> RunConfig:
            ">= 0 MPa (0: rate-independent)")
     _check(ld.adapt_every >= 0, "loading.adapt_every", ld.adapt_every, ">= 0")
     _check(0 < ld.adapt_ratio <= 1, "loading.adapt_ratio", ld.adapt_ratio, "0 < value <= 1")
+    _check(0 <= ld.erosion_max_fraction < 0.1, "loading.erosion_max_fraction",
+           ld.erosion_max_fraction, "0 <= value < 0.1")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

@@ -43,7 +43,9 @@ PROGRAM = "quasistatic.edp"
 CURVE_COLUMNS = ("step", "strain", "stress", "d_ave", "packing_fraction", "n_plastic_bonds",
                  "n_damaged_bonds", "area", "nt", "nv", "ndof", "iterations", "residual",
                  "remeshed", "contact_length", "d_int_remesh_change", "bead_area",
-                 "d_int", "ep_max", "substeps", "wall_time", "body_contacts")
+                 "d_int", "ep_max", "substeps", "wall_time", "body_contacts", "eroded_area")
+# Rows of older programs: without the body contacts and the eroded area, without the latter.
+_OLD_CURVE_WIDTHS = (len(CURVE_COLUMNS) - 2, len(CURVE_COLUMNS) - 1)
 
 
 # ----------------------------------------------------------------------------- analytic
@@ -213,7 +215,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      max_cuts: int = 6, penalty_factor: float = 1.0,
                      reuse_rate: float = 0.2, body_contact: bool = True,
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
-                     transfer: str = "l2") -> dict:
+                     transfer: str = "l2", erosion_max_events: int = 10) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -257,6 +259,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
         points. On the small preset re-meshed every 10 steps the interpolation raised
         d_ave at 1.58 % from 1.091 % (no re-mesh) to 1.378 %, the projection to 1.157 %.
+    erosion_max_events : int
+        Erosions of crushed cement (``edp/erosion.idp``) allowed in one load step before
+        the step stops as a distorted mesh; their total area is capped by
+        ``loading.erosion_max_fraction``.
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -274,6 +280,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
         raise ValueError(f"distort_ratio = {distort_ratio!r} is invalid; allowed: 0 < value < 1")
+    if not erosion_max_events >= 0:
+        raise ValueError(f"erosion_max_events = {erosion_max_events!r} is invalid; allowed: "
+                         ">= 0")
     run_dir = Path(run_dir).resolve()
     ld, b, g = cfg.loading, cfg.bonds, cfg.beads
     steps = state_steps(cfg)
@@ -303,6 +312,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
         contact_band=float(contact_band), transfer_l2=int(transfer == "l2"),
+        erosion_max_fraction=float(ld.erosion_max_fraction),
+        erosion_max_events=int(erosion_max_events),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )
@@ -332,8 +343,8 @@ def read_curve(path: str | Path) -> dict[str, np.ndarray]:
         if not line.strip() or line.startswith("#"):
             continue
         vals = [float(v) for v in line.split()]
-        if len(vals) == len(CURVE_COLUMNS) - 1:
-            vals.append(float("nan"))  # written before body contacts were counted
+        if len(vals) in _OLD_CURVE_WIDTHS:  # written before those columns existed
+            vals += [float("nan")] * (len(CURVE_COLUMNS) - len(vals))
         if len(vals) != len(CURVE_COLUMNS):
             continue  # a row cut by a kill
         rows[int(vals[0])] = vals
@@ -521,7 +532,7 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         g["area"] = col("area", area0)
         for extra in ("nt", "ndof", "iterations", "residual", "remeshed", "contact_length",
                       "d_int_remesh_change", "ep_max", "substeps", "wall_time",
-                      "body_contacts"):
+                      "body_contacts", "eroded_area"):
             g[extra] = curve[extra]
         sg = f.create_group("states")
         for step, name, s in state_steps(cfg):

@@ -101,15 +101,20 @@ def test_curve_parsing_dedupes_and_truncates(tmp_path):
     np.testing.assert_array_equal(read_curve(p)["step"], [1, 2])
 
 
-def test_curve_rows_written_before_body_contacts_still_read(tmp_path):
+def test_curve_rows_of_older_programs_still_read(tmp_path):
+    """Rows written before the body contacts were counted (two columns fewer) and before
+    the eroded area was (one fewer) read with NaN for what they lack."""
     p = tmp_path / "curve.txt"
     n = len(CURVE_COLUMNS)
-    old = " ".join(["1", "0.001", "5.0"] + ["0"] * (n - 4))          # one column fewer
-    new = " ".join(["2", "0.002", "9.0"] + ["0"] * (n - 4) + ["3"])
-    p.write_text("# header\n" + old + "\n" + new + "\n")
+    assert CURVE_COLUMNS[-2:] == ("body_contacts", "eroded_area")
+    oldest = " ".join(["1", "0.001", "5.0"] + ["0"] * (n - 5))
+    older = " ".join(["2", "0.002", "9.0"] + ["0"] * (n - 5) + ["3"])
+    new = " ".join(["3", "0.003", "9.5"] + ["0"] * (n - 5) + ["4", "2.5e-06"])
+    p.write_text("# header\n" + "\n".join([oldest, older, new]) + "\n")
     c = read_curve(p)
-    np.testing.assert_array_equal(c["step"], [1, 2])
-    assert np.isnan(c["body_contacts"][0]) and c["body_contacts"][1] == 3
+    np.testing.assert_array_equal(c["step"], [1, 2, 3])
+    assert np.isnan(c["body_contacts"][0]) and list(c["body_contacts"][1:]) == [3, 4]
+    assert np.isnan(c["eroded_area"][:2]).all() and c["eroded_area"][2] == 2.5e-06
 
 
 def test_latest_checkpoint_ignores_incomplete(tmp_path):

@@ -3,6 +3,7 @@ after kill -9, and the reaction of one bond between two beads under mesh refinem
 
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -213,13 +214,14 @@ def squeezed_bond_case(root):
 
 
 def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_path):
-    """Without the body-to-body contact, at 0.8-0.9 % the bond's corner is squeezed flat
+    """Without the body-to-body contact and the erosion, at 0.8-0.9 % the bond's corner is
+    squeezed flat
     and neither the ALE motion, a re-mesh (bamg fails on it) nor halving helps. The stage
     must keep what it reached and say where, not crash (the single try block around the
     mesh round trip and adaptmesh made FreeFEM segfault here)."""
     from cemgran.loading import LoadingIncomplete
 
-    cfg = squeezed_bond_case(tmp_path)
+    cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.0)
     with pytest.raises(LoadingIncomplete) as info:
         load_stage(cfg, tmp_path, body_contact=False)
     stop = info.value
@@ -234,6 +236,30 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
         assert f["curve/strain"][-1] == pytest.approx(stop.strain)
         assert np.isfinite(f["curve/body_contacts"][:]).all()
         assert (f["curve/body_contacts"][:] == 0).all()
+
+
+def test_erosion_carries_the_squeezed_bond_to_the_final_strain(tmp_path):
+    """The same case with the erosion of crushed cement (capped at 5 % of the bond here:
+    the cell has a single thin bond): where every halving inverted the corner, those few
+    triangles are removed, the state balanced, and the loading goes on (measured: to the
+    final 3 % after four erosions of one or two triangles, 8.1e-6 mm2 in all, 0.24 % of
+    the bond). What was removed is counted, in the curve and the program counts."""
+    cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.05)
+    path = load_stage(cfg, tmp_path, body_contact=False)
+    log = (tmp_path / "loading" / "freefem.log").read_text()
+    with h5py.File(path) as f:
+        assert f.attrs["completed"] == 1
+        eroded = f["curve/eroded_area"][:]
+        strain = f["curve/strain"][:]
+        n_eroded = int(f.attrs["program_eroded"])
+    assert strain[-1] == pytest.approx(cfg.loading.final_strain)
+    assert np.all(np.diff(eroded) >= 0) and eroded[0] == 0
+    # nothing is eroded before the stop strain of the run without it (0.8 %)
+    assert eroded[strain[1:] < 0.0075].max() == 0 and eroded[-1] > 0   # rows of steps 1-30
+    assert n_eroded == sum(int(m) for m in re.findall(r"erosion: removed (\d+) bond", log)) > 0
+    assert "ERROR" not in log
+    cap = float(re.search(r"erosion: at most (\S+) mm2", log).group(1))
+    assert 0 < eroded[-1] < 0.2 * cap
 
 
 def test_body_contact_carries_the_squeezed_bond_further(tmp_path):

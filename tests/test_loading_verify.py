@@ -271,3 +271,34 @@ def test_the_l2_transfer_keeps_a_rough_fields_moments_where_interpolation_does_n
         for q in ("rough_int", "rough_mx"):
             assert got[tag + q + "_l2"] < tol
             assert got[tag + q + "_l2"] < got[tag + q + "_ip"] / 3
+
+
+def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_else(tmp_path):
+    """edp/verify_erosion.edp on a bead | bond | bead strip (checks listed there)."""
+    prog = _program(tmp_path, "verify_erosion.edp")
+    run(prog, args=["-out", "erosion.txt"], timeout=60)
+    got = {k: float(v) for k, v in
+           (ln.split() for ln in (tmp_path / "erosion.txt").read_text().splitlines())}
+    # a ring of 56 marked bond triangles: the 71 bond triangles inside it go with them
+    # (measured: 127 removed, every bond triangle below y = 0.32), and no bead triangle
+    assert got["cut_ok"] == 1
+    assert got["cut_removed"] == got["cut_nt_change"] == got["cut_bond_low"] > got["cut_marked"]
+    assert got["cut_low_kept"] == 0 and got["cut_bead_area_change"] == 0
+    assert got["cut_removed_area"] == pytest.approx(got["cut_bond_area_change"], rel=1e-12)
+    assert got["cut_area_error"] < 1e-12
+    # triangle by triangle, the same triangles (centroids, regions) and the same state
+    assert got["cut_centroid_error"] == 0 and got["cut_field_error"] == 0
+    # the exposed interfaces are free surface now; no interface edge left on the boundary
+    assert got["before_label5_outer"] == 0 and got["cut_label5_outer"] == 0
+    assert got["cut_label5"] > 0
+    assert got["cut_label6"] == got["cut_label6_outer"] > 0
+    assert got["cut_label6_length_error"] < 1e-12
+    # both interfaces below the ring (2 x 0.32 mm at least) plus the ring's top
+    assert got["cut_label6_length"] > 0.64 + 0.2
+    # the cap, a bead crushed, a bead set free: refused, the mesh kept
+    assert got["cap_ok"] == 0 and got["cap_eroded_total"] == 0
+    assert got["bead_crushed"] == 1 and got["bead_ok"] == 0 and got["bead_nt_change"] == 0
+    assert got["free_marked"] > 0 and got["free_ok"] == 0
+    # a bond vertex moved across its neighbours: only its bond triangles are marked
+    assert got["crush_marked"] == got["crush_bond_marked"] > 0 and got["crush_bead"] == 0
+    assert got["crush_ok"] == 1 and got["crush_removed"] == got["crush_marked"]
