@@ -202,8 +202,24 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
         done = bool(int(f.attrs.get("completed", 1)))
         reached = float(f["curve/strain"][-1])
         reason = str(f.attrs.get("stop_reason", ""))
+        eroded = erosion_record(f)
     return {"completed": done, "strain_reached": reached,
-            "final_strain": cfg.loading.final_strain, "reason": reason}
+            "final_strain": cfg.loading.final_strain, "reason": reason, **eroded}
+
+
+def erosion_record(f: h5py.File) -> dict:
+    """What the loading eroded of crushed cement (``edp/erosion.idp``), from ``loading.h5``.
+
+    ``{eroded_area_mm2, eroded_triangles, strain_first_erosion}``; the area is 0 and the
+    strain None where nothing was eroded (or the program predates the erosion).
+    """
+    area = f["curve/eroded_area"][:] if "eroded_area" in f["curve"] else np.zeros(0)
+    strain = f["curve/strain"][-len(area):] if len(area) else np.zeros(0)
+    area = np.nan_to_num(area)
+    hit = np.flatnonzero(area > 0)
+    return {"eroded_area_mm2": float(area[-1]) if len(area) else 0.0,
+            "eroded_triangles": int(f.attrs.get("program_eroded", 0)),
+            "strain_first_erosion": float(strain[hit[0]]) if len(hit) else None}
 
 
 def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
@@ -270,6 +286,12 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
                 f"{100 * cfg.loading.final_strain:.3f} %** ({ls['reason']}); the states "
                 "beyond were not computed.")
         md = md.replace("\n\n", f"\n\n{stop}\n\n", 1)
+    if ls.get("eroded_area_mm2", 0) > 0:
+        md = md.replace("\n\n", "\n\n" + (
+            f"The loading eroded {ls['eroded_triangles']} triangles of crushed cement, "
+            f"{ls['eroded_area_mm2']:.3g} mm² in all, from ε = "
+            f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
+            "`loading.h5`).\n\n"), 1)
     md += "\n" + states_markdown(analysis)
     if made:
         md += "\n## Figures\n\n" + "\n".join(f"- [{p.name}]({p.relative_to(rdir)})"

@@ -139,3 +139,25 @@ def test_comparison_rows_relative_difference():
 def test_measure_without_probes_says_what_to_run(tmp_path):
     with pytest.raises(FileNotFoundError, match="cemgran probe"):
         measure_stage(load_config("small"), tmp_path)
+
+
+def test_report_says_what_the_loading_eroded(run_dir):
+    cfg = load_config("small")
+    with h5py.File(run_dir / "loading.h5", "a") as h:
+        h["curve/eroded_area"] = np.array([0.0, 3.5e-6])    # the rows of steps 1 and 2
+        h.attrs["program_eroded"] = 2
+    measure_stage(cfg, run_dir)
+    md = report_stage(cfg, run_dir).read_text()
+    ls = json.loads((run_dir / "report" / "summary.json").read_text())["loading_status"]
+    assert ls["eroded_area_mm2"] == 3.5e-6 and ls["eroded_triangles"] == 2
+    assert ls["strain_first_erosion"] == STRAINS[2]
+    assert "eroded 2 triangles of crushed cement, 3.5e-06 mm² in all, from ε = 0.800 %" in md
+
+
+def test_report_of_a_loading_without_erosion_says_nothing_of_it(run_dir):
+    cfg = load_config("small")
+    measure_stage(cfg, run_dir)
+    md = report_stage(cfg, run_dir).read_text()
+    ls = json.loads((run_dir / "report" / "summary.json").read_text())["loading_status"]
+    assert ls["eroded_area_mm2"] == 0 and ls["strain_first_erosion"] is None
+    assert "eroded" not in md
