@@ -20,6 +20,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from stored_state import state_mesh
+
 from cemgran.config import load_config
 from cemgran.freefem import EDP_DIR, run, write_pref
 
@@ -57,13 +59,9 @@ def main(argv=None) -> int:
     ap.add_argument("--state", default="e0.0120")
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args(argv)
-    if a.run_dir is None:
-        print(f"{Path(__file__).name}: needs a run directory with loading states; skipped")
-        return 0
-    mesh = a.run_dir / "loading" / "states" / a.state / "mesh.msh"
-    if not mesh.is_file():
-        print(f"no state mesh {mesh}", file=sys.stderr)
-        return 2
+    mesh = state_mesh(__file__, a.run_dir, a.state)
+    if mesh is None:
+        return 0 if a.run_dir is None else 2
     cfg = load_config(None, path=a.run_dir / "config.toml")
     kpen = cfg.beads.E / cfg.mesh.h_fine        # the loading stage's default penalty
     with tempfile.TemporaryDirectory() as tmp:
