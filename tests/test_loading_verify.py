@@ -228,6 +228,29 @@ def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach
     assert iters <= 12
 
 
+def test_the_increments_search_again_only_when_the_nodes_moved_far(tmp_path):
+    # The loading program searches at an increment's start only when a contact node moved
+    # more than half the search distance since the last search (ContactSearchIfMoved).
+    # Eight steps of 0.25 um: one search in all, against one per step, and the same
+    # stresses (to the Newton tolerance: the iterations take other paths).
+    prog = _program(tmp_path, "verify_contact.edp")
+    rows = {}
+    for lazy in (0, 1):
+        run(prog, args=["-n", "4", "-lazy", str(lazy), "-out", f"contact{lazy}.txt"],
+            timeout=120)
+        rows[lazy] = _contact_rows(tmp_path / f"contact{lazy}.txt")[1]
+    eager, lazy = rows[0], rows[1]
+    np.testing.assert_array_equal(eager[:, 7], np.arange(1, 9))
+    np.testing.assert_array_equal(lazy[:, 7], np.ones(8))
+    np.testing.assert_array_equal(lazy[:, 4], eager[:, 4])        # the same active pairs
+    np.testing.assert_allclose(lazy[:, 2:4], eager[:, 2:4], rtol=1e-5)
+    # and when the nodes do move far within the step, it still searches again
+    run(prog, args=["-n", "4", "-g0", "0.015", "-delta", "0.02", "-steps", "1", "-rigid", "0",
+                    "-lazy", "1", "-out", "far.txt"], timeout=120)
+    far = _contact_rows(tmp_path / "far.txt")[1]
+    assert far[0, 7] >= 2 and far[0, 4] > 0
+
+
 def test_a_mesh_bamg_refuses_is_written_in_msh22_and_read_back_exactly(tmp_path):
     # Two bodies whose free surfaces overlap: savemesh (bamg) refuses the mesh, as it
     # refused paper-x's last state. SaveMeshOrGmsh writes it in MSH 2.2 instead, and
