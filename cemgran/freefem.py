@@ -94,6 +94,14 @@ def find_freefem() -> str:
 
 MUMPS_PLUGIN = Path("/usr/lib/freefem++/MUMPS_seq.so")
 
+# glibc's allocator for FreeFEM: no mmap, no trimming. MUMPS allocates and frees its
+# factors (about a gigabyte on the paper mesh) at every factorisation; by default glibc
+# gives such blocks back to the kernel and the next factorisation page-faults them in
+# again, zero-filled. Kept in the process instead: a factorisation and solve 4.4-4.8
+# against 5.1-5.2 CPU-s, the process's system time 0.9 against 3.8 s, the same peak
+# memory (benchmarks/bench_malloc.py). CEMGRAN_MALLOC=system keeps glibc's defaults.
+MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 40)}
+
 
 def blas_library(env: dict | None = None) -> str | None:
     """The BLAS that FreeFEM's MUMPS plugin loads, as a resolved path.
@@ -316,7 +324,9 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     echo : callable, optional
         Called with every non-progress output line (e.g. ``print``).
     env : dict, optional
-        Extra environment variables.
+        Extra environment variables. Unless they say otherwise, FreeFEM runs with
+        ``OMP_NUM_THREADS=1`` and glibc's allocator set by :data:`MALLOC_ENV`
+        (``CEMGRAN_MALLOC=system``: glibc's defaults).
 
     Returns
     -------
@@ -330,6 +340,9 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     full_env = dict(os.environ, **(env or {}))
     # One thread per process: probes run side by side at the Python level instead.
     full_env.setdefault("OMP_NUM_THREADS", "1")
+    if full_env.get("CEMGRAN_MALLOC") != "system":
+        for key, value in MALLOC_ENV.items():
+            full_env.setdefault(key, value)
     proc = subprocess.Popen(cmd, cwd=program.parent, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, bufsize=1, env=full_env,
                             start_new_session=True, preexec_fn=_die_with_parent)

@@ -48,6 +48,29 @@ def test_run_uses_the_pref_fix_and_streams_progress(tmp_path):
 
 @needs_freefem
 @pytest.mark.freefem
+def test_freefem_runs_with_one_thread_and_the_projects_allocator_settings(tmp_path):
+    prog = tmp_path / "p.edp"
+    prog.write_text('exec("env > env.txt");\n')
+
+    def environment_seen(**kw):
+        freefem.run(prog, **kw)
+        return dict(line.split("=", 1) for line in
+                    (tmp_path / "env.txt").read_text().splitlines() if "=" in line)
+
+    seen = environment_seen()
+    assert seen["OMP_NUM_THREADS"] == "1"
+    for key, value in freefem.MALLOC_ENV.items():
+        assert seen[key] == value
+    assert freefem.MALLOC_ENV["MALLOC_MMAP_MAX_"] == "0"
+    # glibc's own behaviour on request, and a caller's value wins
+    seen = environment_seen(env={"CEMGRAN_MALLOC": "system"})
+    assert not set(freefem.MALLOC_ENV) & set(seen)
+    seen = environment_seen(env={"MALLOC_MMAP_MAX_": "7"})
+    assert seen["MALLOC_MMAP_MAX_"] == "7"
+
+
+@needs_freefem
+@pytest.mark.freefem
 def test_compile_error_names_program_and_line(tmp_path):
     prog = tmp_path / "bad.edp"
     prog.write_text("real a = 1;\nreal b = 2\nreal c = 3;\n")
