@@ -4,6 +4,7 @@
 ``edp/verify_objectivity.edp``: a pre-stressed block rotated rigidly in many steps;
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
+``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
 ``edp/verify_mesh_file.edp``: a mesh bamg refuses, written and read back by mesh_file.idp;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation.
 """
@@ -249,6 +250,60 @@ def test_the_increments_search_again_only_when_the_nodes_moved_far(tmp_path):
                     "-lazy", "1", "-out", "far.txt"], timeout=120)
     far = _contact_rows(tmp_path / "far.txt")[1]
     assert far[0, 7] >= 2 and far[0, 4] > 0
+
+
+def brute_force_pairs(nodes, segments, delta):
+    """The pairs the contact search should find: for every contact node, of each of the two
+    nearest other bodies within ``delta``, its nearest segment (the first of equals, in the
+    segments' order), with whether the node projects onto the segment (edp/contact.idp)."""
+    xy = {int(r[0]): (r[1], r[2]) for r in nodes}
+    pa, pb, body = (segments[:, i].astype(int) for i in range(3))
+    ax, ay = np.array([xy[a] for a in pa]).T
+    bx, by = np.array([xy[b] for b in pb]).T
+    tx, ty = bx - ax, by - ay
+    pairs = set()
+    for s, x, y, b1, b2 in nodes:
+        s = int(s)
+        xi0 = ((x - ax) * tx + (y - ay) * ty) / (tx * tx + ty * ty)
+        xi = np.clip(xi0, 0.0, 1.0)
+        gap = np.hypot(x - ax - xi * tx, y - ay - xi * ty)
+        ok = (pa != s) & (pb != s) & (body != b1) & (body != b2) & (gap < delta)
+        nearest = {}
+        for g in np.flatnonzero(ok):
+            if body[g] not in nearest or gap[g] < gap[nearest[body[g]]]:
+                nearest[body[g]] = g
+        for g in sorted(nearest.values(), key=lambda g: gap[g])[:2]:
+            pairs.add((s, int(g), int(-1e-3 <= xi0[g] <= 1 + 1e-3)))
+    return pairs
+
+
+def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path):
+    # The search (a grid of cells, loops written for FreeFEM's cost of a braced block) on
+    # the small preset's packing mesh displaced by a field of 30 um (wavelengths of
+    # 0.15-0.2 mm), against every node of a free surface tried with every segment of the
+    # other bodies, in numpy.
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    cfg = preset("small")
+    pack_stage(cfg, tmp_path)
+    mesh_stage(cfg, tmp_path)
+    prog = _program(tmp_path, "verify_contact_search.edp")
+    run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
+                    "-width", str(cfg.cell.width), "-height", str(cfg.cell.height),
+                    "-out", "search.txt"], timeout=120)
+    lines = (tmp_path / "search.txt").read_text().splitlines()
+    head = lines[0].split()
+    par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+    n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
+    assert len(lines) == 1 + n_nodes + n_seg + n_pairs
+    nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
+    segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
+    found = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
+    assert n_pairs > 100                        # the displacement brings many surfaces close
+    assert len({tuple(r) for r in found}) == n_pairs
+    assert {tuple(int(v) for v in r) for r in found} == brute_force_pairs(nodes, segments,
+                                                                          par["delta"])
 
 
 def test_a_mesh_bamg_refuses_is_written_in_msh22_and_read_back_exactly(tmp_path):
