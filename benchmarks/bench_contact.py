@@ -1,13 +1,16 @@
 """Benchmark of the body-to-body contact search (``edp/contact.idp``) on a stored state.
 
-    python benchmarks/bench_contact.py RUN_DIR [--state e0.0120] [--repeat 3]
+    python benchmarks/bench_contact.py RUN_DIR [--state e0.0120] [--repeat 3] [--displace MM]
 
 Loads ``RUN_DIR/loading/states/<state>/mesh.msh`` (a loading snapshot), builds the contact
 lists and times the search, the check every Newton iteration makes of how far the
 contact nodes moved since (recheck; no node moved here, so no new search), and one
-residual evaluation, the recheck included (zero increment: the pairs are those of the
-state as it is). Prints the CPU seconds of each (median of the repeats);
-not a pass/fail test.
+residual evaluation, the recheck included (by default a zero increment: the pairs are
+those of the state as it is). With ``--displace A`` the increment is the field
+A (sin 40x cos 30y, cos 35x sin 45y) mm, which brings many free surfaces within the search
+distance (on the paper mesh, 332 / 1332 / 3393 pairs for A = 0.005 / 0.02 / 0.05).
+Prints the CPU seconds of each (median of the repeats) and the number of pairs; not a
+pass/fail test.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from cemgran.freefem import EDP_DIR, run, write_pref
 PROGRAM = """load "MUMPS_seq"
 mesh Th = readmesh("{mesh}");
 fespace Vh(Th, [P2, P2]);
-Vh [du1, du2] = [0., 0.];
+Vh [du1, du2] = [{amp} * sin(40. * x) * cos(30. * y), {amp} * cos(35. * x) * sin(45. * y)];
 real kPen = {kpen}, W0 = {width}, H0 = {height}, contactDelta = 0.01;
 matrix KcV;
 int nContact = 0, nContactSearch = 0;
@@ -58,6 +61,8 @@ def main(argv=None) -> int:
                     help="a paper-scale run directory (without one: nothing to do)")
     ap.add_argument("--state", default="e0.0120")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--displace", type=float, default=0.0,
+                    help="amplitude (mm) of a displacement applied to the state first")
     a = ap.parse_args(argv)
     mesh = state_mesh(__file__, a.run_dir, a.state)
     if mesh is None:
@@ -70,7 +75,8 @@ def main(argv=None) -> int:
         write_pref(work)
         prog = work / "bench_contact.edp"
         prog.write_text(PROGRAM.format(mesh=mesh.resolve(), kpen=kpen, width=cfg.cell.width,
-                                       height=cfg.cell.height, repeat=a.repeat))
+                                       height=cfg.cell.height, repeat=a.repeat,
+                                       amp=a.displace))
         text = run(prog, timeout=600)
     times: dict[str, list[float]] = {}
     info: dict[str, str] = {}

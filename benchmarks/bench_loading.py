@@ -31,18 +31,27 @@ def summarise(run_dir: Path) -> dict:
     wall = np.diff(np.concatenate([[0.0], c["wall_time"]]))
     log = (run_dir / "loading" / "freefem.log")
     fac = None
+    extra: dict = {}
     if log.is_file():
-        for line in log.read_text().splitlines()[::-1]:
+        lines = log.read_text().splitlines()
+        for line in lines[::-1]:
             if line.startswith("PROGRESS") and "factor=" in line:
                 fac = int(line.split("factor=")[1].split()[0])
                 break
+        # the program's last lines: CPU seconds by part, and its counts (a finished run)
+        for tag in ("TIMING", "DONE"):
+            last = next((ln for ln in lines[::-1] if ln.startswith(tag + " ")), None)
+            if last:
+                extra.update({f"{tag.lower()}_{k}": float(v) for k, v in
+                              (kv.split("=", 1) for kv in last.split()[1:])})
     return {"steps": len(c["step"]), "strain": float(c["strain"][-1]),
             "cpu_per_step_median_s": float(statistics.median(wall)) if len(wall) else float("nan"),
             "cpu_total_s": float(c["wall_time"][-1]) if len(wall) else 0.0,
             "ndof": int(c["ndof"][-1]), "nt": int(c["nt"][-1]),
             "iterations_per_step": float(np.mean(c["iterations"])),
             "remeshes": int(c["remeshed"].sum()), "factorisations": fac,
-            "body_contacts_max": float(np.nanmax(c["body_contacts"])) if len(wall) else 0.0}
+            "body_contacts_max": float(np.nanmax(c["body_contacts"])) if len(wall) else 0.0,
+            **extra}
 
 
 def run_mode(cfg, root: Path, mode: str) -> dict:

@@ -4,9 +4,10 @@ The loading program assembles and factorises a new tangent several times a load 
 and MUMPS allocates and frees the factors (about a gigabyte on the ``paper`` mesh) each
 time. With glibc's defaults a freed block that large goes back to the kernel (munmap, or
 a trim of the heap) and the next factorisation page-faults it in again, zero-filled.
-``cemgran.freefem.run`` therefore starts FreeFEM with ``MALLOC_MMAP_THRESHOLD_`` and
-``MALLOC_TRIM_THRESHOLD_`` set (``cemgran.freefem.MALLOC_ENV``), so that freed memory stays
-in the process for the next factorisation; ``CEMGRAN_MALLOC=system`` keeps glibc's own.
+``cemgran.freefem.run`` therefore starts FreeFEM with ``MALLOC_MMAP_MAX_=0`` (no block
+from mmap) and a trim threshold of a terabyte (``cemgran.freefem.MALLOC_ENV``), so that freed
+memory stays in the process for the next factorisation; ``CEMGRAN_MALLOC=system`` keeps
+glibc's own.
 
 This runs the same job in fresh FreeFEM processes under both, interleaved (system,
 project, system, ...): a P2 elasticity matrix of the ``paper`` loading mesh's size (a 30

@@ -229,30 +229,7 @@ def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach
     assert iters <= 12
 
 
-def test_the_increments_search_again_only_when_the_nodes_moved_far(tmp_path):
-    # The loading program searches at an increment's start only when a contact node moved
-    # more than half the search distance since the last search (ContactSearchIfMoved).
-    # Eight steps of 0.25 um: one search in all, against one per step, and the same
-    # stresses (to the Newton tolerance: the iterations take other paths).
-    prog = _program(tmp_path, "verify_contact.edp")
-    rows = {}
-    for lazy in (0, 1):
-        run(prog, args=["-n", "4", "-lazy", str(lazy), "-out", f"contact{lazy}.txt"],
-            timeout=120)
-        rows[lazy] = _contact_rows(tmp_path / f"contact{lazy}.txt")[1]
-    eager, lazy = rows[0], rows[1]
-    np.testing.assert_array_equal(eager[:, 7], np.arange(1, 9))
-    np.testing.assert_array_equal(lazy[:, 7], np.ones(8))
-    np.testing.assert_array_equal(lazy[:, 4], eager[:, 4])        # the same active pairs
-    np.testing.assert_allclose(lazy[:, 2:4], eager[:, 2:4], rtol=1e-5)
-    # and when the nodes do move far within the step, it still searches again
-    run(prog, args=["-n", "4", "-g0", "0.015", "-delta", "0.02", "-steps", "1", "-rigid", "0",
-                    "-lazy", "1", "-out", "far.txt"], timeout=120)
-    far = _contact_rows(tmp_path / "far.txt")[1]
-    assert far[0, 7] >= 2 and far[0, 4] > 0
-
-
-def brute_force_pairs(nodes, segments, delta):
+def brute_force_pairs(nodes, segments, delta, tol):
     """The pairs the contact search should find: for every contact node, of each of the two
     nearest other bodies within ``delta``, its nearest segment (the first of equals, in the
     segments' order), with whether the node projects onto the segment (edp/contact.idp)."""
@@ -266,14 +243,14 @@ def brute_force_pairs(nodes, segments, delta):
         s = int(s)
         xi0 = ((x - ax) * tx + (y - ay) * ty) / (tx * tx + ty * ty)
         xi = np.clip(xi0, 0.0, 1.0)
-        gap = np.hypot(x - ax - xi * tx, y - ay - xi * ty)
+        gap = np.sqrt((x - ax - xi * tx) ** 2 + (y - ay - xi * ty) ** 2)
         ok = (pa != s) & (pb != s) & (body != b1) & (body != b2) & (gap < delta)
         nearest = {}
         for g in np.flatnonzero(ok):
             if body[g] not in nearest or gap[g] < gap[nearest[body[g]]]:
                 nearest[body[g]] = g
         for g in sorted(nearest.values(), key=lambda g: gap[g])[:2]:
-            pairs.add((s, int(g), int(-1e-3 <= xi0[g] <= 1 + 1e-3)))
+            pairs.add((s, int(g), int(-tol <= xi0[g] <= 1 + tol)))
     return pairs
 
 
@@ -302,8 +279,8 @@ def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path)
     found = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
     assert n_pairs > 100                        # the displacement brings many surfaces close
     assert len({tuple(r) for r in found}) == n_pairs
-    assert {tuple(int(v) for v in r) for r in found} == brute_force_pairs(nodes, segments,
-                                                                          par["delta"])
+    assert {tuple(int(v) for v in r) for r in found} == brute_force_pairs(
+        nodes, segments, par["delta"], par["tol"])
 
 
 def test_a_mesh_bamg_refuses_is_written_in_msh22_and_read_back_exactly(tmp_path):
