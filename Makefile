@@ -9,13 +9,16 @@ JOBS ?= 2
 
 # Debian packages: FreeFEM (with its MUMPS and gmsh plugins, and the idp includes) and
 # OpenBLAS, which MUMPS's factorisations run on (one thread, as the project runs one FreeFEM
-# process per core; faster than Debian's reference BLAS: see bench_blas.py in the README).
-APT_PACKAGES := freefem++ libfreefem++ libfreefem++-dev libopenblas0-serial
+# process per core; faster than Debian's reference BLAS: see bench_blas.py in the README);
+# the MUMPS headers and g++ to build the project's FreeFEM plugin (edp/plugin/).
+APT_PACKAGES := freefem++ libfreefem++ libfreefem++-dev libopenblas0-serial libmumps-seq-dev g++
 
 .PHONY: install apt demo test test-all bench clean
 
 install: $(STAMP)
 	@$(MAKE) --no-print-directory apt
+	@$(PY) -c "from cemgran.freefem import build_plugin, PLUGIN_SOURCE_DIR; \
+	  [build_plugin(p.stem) for p in sorted(PLUGIN_SOURCE_DIR.glob('*.cpp'))]"
 
 apt:
 	@missing=$$(for p in $(APT_PACKAGES); do \

@@ -14,6 +14,7 @@ Programs report progress on stdout as lines ``PROGRESS key=value key=value ...``
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import re
 import shutil
@@ -33,6 +34,10 @@ from .store import atomic_write_text, digest
 ROOT = Path(__file__).resolve().parent.parent
 TEMPLATE_DIR = ROOT / "templates"
 EDP_DIR = ROOT / "edp"
+# The project's own FreeFEM plugins: C++ sources in edp/plugin/, built on first use into
+# build/freefem/ and copied beside every program that loads them.
+PLUGIN_SOURCE_DIR = EDP_DIR / "plugin"
+PLUGIN_BUILD_DIR = ROOT / "build" / "freefem"
 
 # freefem++.pref accepts no comments: Debian's /etc/freefem++.pref points to a
 # directory that does not exist (/usr/lib/ff++/4.9), these two lines fix it.
@@ -205,6 +210,9 @@ def render(template: str, out: str | Path, **context) -> tuple[Path, str]:
             lib = src.read_text()
             atomic_write_text(out.parent / name, lib)
             parts.append(lib)
+    for name in project_plugins("\n".join(parts)):
+        parts.append((PLUGIN_SOURCE_DIR / f"{name}.cpp").read_text())
+        install_plugin(name, out.parent)
     write_pref(out.parent)
     atomic_write_text(out, text)
     return out, digest("\n".join(parts))
@@ -234,6 +242,98 @@ def included_libraries(text: str) -> list[str]:
         seen.append(name)
         todo.extend(INCLUDE_RE.findall((EDP_DIR / name).read_text()))
     return seen
+
+
+LOAD_RE = re.compile(r'^\s*load\s+"([^"]+)"', re.MULTILINE)
+BUILD_FLAGS_RE = re.compile(r"^//\s*cemgran-build:(.*)$", re.MULTILINE)
+
+
+class PluginBuildError(RuntimeError):
+    """A plugin of edp/plugin/ could not be compiled."""
+
+
+def project_plugins(text: str) -> list[str]:
+    """The project's plugins (``edp/plugin/<name>.cpp``) that FreeFEM source loads."""
+    names = []
+    for name in LOAD_RE.findall(text):
+        if (PLUGIN_SOURCE_DIR / f"{name}.cpp").is_file() and name not in names:
+            names.append(name)
+    return names
+
+
+def build_plugin(name: str) -> Path:
+    """Compile ``edp/plugin/<name>.cpp`` with ``ff-c++`` unless its build is up to date.
+
+    The compiler flags are the source's ``// cemgran-build:`` line. The build happens in
+    a private directory and is moved into place, under a lock, so that programs started
+    side by side never load a half-written library.
+
+    Parameters
+    ----------
+    name : str
+        The plugin's name (what FreeFEM's ``load`` names).
+
+    Returns
+    -------
+    Path
+        ``build/freefem/<name>.so``.
+
+    Raises
+    ------
+    PluginBuildError
+        When ``ff-c++`` is missing (Debian's ``libfreefem++-dev``; ``make install``
+        installs it) or the compilation fails; the message holds the compiler's output.
+    """
+    src = PLUGIN_SOURCE_DIR / f"{name}.cpp"
+    lib = PLUGIN_BUILD_DIR / f"{name}.so"
+    if lib.is_file() and lib.stat().st_mtime >= src.stat().st_mtime:
+        return lib
+    compiler = shutil.which("ff-c++")
+    if compiler is None:
+        raise PluginBuildError(
+            f"cannot build the FreeFEM plugin {name!r}: ff-c++ is not on the PATH "
+            "(Debian packages libfreefem++-dev, libmumps-seq-dev and g++; `make install` "
+            "installs them)")
+    PLUGIN_BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    with open(PLUGIN_BUILD_DIR / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if lib.is_file() and lib.stat().st_mtime >= src.stat().st_mtime:
+            return lib
+        work = PLUGIN_BUILD_DIR / f".{name}.{os.getpid()}"
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir()
+        shutil.copy(src, work / src.name)
+        flags = " ".join(BUILD_FLAGS_RE.findall(src.read_text())).split()
+        proc = subprocess.run([compiler, src.name, *flags], cwd=work, capture_output=True,
+                              text=True)
+        built = work / f"{name}.so"
+        if proc.returncode != 0 or not built.is_file():
+            output = (proc.stdout + proc.stderr).strip().splitlines()
+            errors = [line for line in output if "error" in line.lower()] or output[-20:]
+            raise PluginBuildError(f"ff-c++ failed on {src}:\n" + "\n".join(errors[-20:]))
+        os.replace(built, lib)
+        shutil.rmtree(work, ignore_errors=True)
+    return lib
+
+
+def install_plugin(name: str, directory: str | Path) -> Path:
+    """Put the up-to-date build of plugin ``name`` in ``directory`` (FreeFEM loads ``./``)."""
+    lib = build_plugin(name)
+    dest = Path(directory) / lib.name
+    if not dest.is_file() or dest.stat().st_mtime < lib.stat().st_mtime:
+        tmp = dest.with_name(f".{dest.name}.{os.getpid()}")
+        shutil.copy2(lib, tmp)
+        os.replace(tmp, dest)
+    return dest
+
+
+def install_program_plugins(program: Path) -> None:
+    """Install the project plugins that a program or the libraries beside it load."""
+    texts = [program.read_text()]
+    texts += [(program.parent / n).read_text() for n in included_libraries(texts[0])
+              if (program.parent / n).is_file()]
+    for name in project_plugins("\n".join(texts)):
+        install_plugin(name, program.parent)
 
 
 PROGRESS_RE = re.compile(r"^PROGRESS\s+(.*)$")
@@ -336,6 +436,7 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     exe = find_freefem()
     program = Path(program).resolve()
     write_pref(program.parent)
+    install_program_plugins(program)
     cmd = [exe, "-nw", "-ne", "-v", "0", program.name, *args]
     full_env = dict(os.environ, **(env or {}))
     # One thread per process: probes run side by side at the Python level instead.
