@@ -86,7 +86,7 @@ void InitShared(int sym, long verb) {
   shared.id.sym = sym;
   shared.id.comm_fortran = USE_COMM_WORLD;
   Call(JOB_INIT, verb);
-  if (INFO(1) != 0) ErrorExec("MUMPSREUSE: MUMPS initialisation failed", INFO(1));
+  if (INFO(1) != 0) throw ErrorExec("MUMPSREUSE: MUMPS initialisation failed", INFO(1));
   shared.initialised = true;
   shared.sym = sym;
   ICNTL(5) = 0;    // assembled matrix, entries in any order, duplicates summed
@@ -151,7 +151,7 @@ class SolveMUMPSReuse : public VirtualSolver<int, double> {
     Call(JOB_ANALYSE, verb);
     if (INFO(1) != 0) {
       shared.analysed = false;
-      ErrorExec("MUMPSREUSE: MUMPS analysis failed", INFO(1));
+      throw ErrorExec("MUMPSREUSE: MUMPS analysis failed", INFO(1));
     }
     shared.analysed = true;
     shared.n = A.n;
@@ -179,7 +179,8 @@ class SolveMUMPSReuse : public VirtualSolver<int, double> {
       bool memory = err == -8 || err == -9 || err == -14 || err == -15 || err == -17 || err == -20;
       if (memory && attempt < 3) { relax *= 2; continue; }
       if (!fresh) { Analyse(); fresh = true; relax = 20; attempt = -1; continue; }
-      ErrorExec("MUMPSREUSE: MUMPS factorisation failed", err);
+      throw ErrorExec(err == -10 ? "MUMPSREUSE: the matrix is numerically singular (MUMPS INFO(1))"
+                                 : "MUMPSREUSE: MUMPS factorisation failed (INFO(1))", err);
     }
     shared.owner = this;
     ++shared.factorisations;
@@ -193,7 +194,7 @@ class SolveMUMPSReuse : public VirtualSolver<int, double> {
     std::copy(b, b + (size_t)N * A.n, x);
     shared.id.rhs = x;
     Call(JOB_SOLVE, verb);
-    if (INFO(1) != 0) ErrorExec("MUMPSREUSE: MUMPS solve failed", INFO(1));
+    if (INFO(1) != 0) throw ErrorExec("MUMPSREUSE: MUMPS solve failed", INFO(1));
   }
 
   void UpdateState() {
