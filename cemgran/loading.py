@@ -208,6 +208,9 @@ def _labels(run_dir: Path) -> dict:
 # (benchmarks/bench_contact_band.py on the same checkpoints, session 6; a session-7 restart
 # of the current program from that checkpoint did not pass it either: see the README).
 CONTACT_BAND_MM = 0.0
+# How deep, mm, a Newton correction may drive a contact node into another body before it is
+# scaled down (edp/contact.idp's contactMaxDepth; 0: no limit).
+CONTACT_MAX_DEPTH_MM = 0.0
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
@@ -215,7 +218,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      max_cuts: int = 6, penalty_factor: float = 1.0,
                      reuse_rate: float = 0.2, body_contact: bool = True,
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
-                     transfer: str = "l2", erosion_max_events: int = 10) -> dict:
+                     contact_max_depth: float = CONTACT_MAX_DEPTH_MM, transfer: str = "l2",
+                     erosion_max_events: int = 10) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -254,6 +258,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     contact_band : float
         Half-width, mm, of the band around the clearance where the contact force is
         rounded off (``edp/contact.idp``); 0 is the unrounded penalty.
+    contact_max_depth : float
+        How deep, mm, a Newton correction may drive a contact node past the clearance
+        into another body; a correction that would go deeper is scaled down
+        (``edp/contact.idp``, ``ContactLimitStep``). 0: no limit.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -276,6 +284,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     if not 0 <= contact_band < 1e-3:
         raise ValueError(f"contact_band = {contact_band!r} is invalid; allowed: 0 <= value "
                          "< 1e-3 (mm, below the clearance)")
+    if not 0 <= contact_max_depth < 0.01:
+        raise ValueError(f"contact_max_depth = {contact_max_depth!r} is invalid; allowed: "
+                         "0 <= value < 0.01 (mm)")
     if not contact_delta > 0:
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
@@ -311,7 +322,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         distort_ratio=float(distort_ratio), checkpoint_every=int(ld.checkpoint_every),
         penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
-        contact_band=float(contact_band), transfer_l2=int(transfer == "l2"),
+        contact_band=float(contact_band), contact_max_depth=float(contact_max_depth),
+        transfer_l2=int(transfer == "l2"),
         erosion_max_fraction=float(ld.erosion_max_fraction),
         erosion_max_events=int(erosion_max_events),
         state_steps=[s for s, _, _ in steps] or [-1],

@@ -14,6 +14,7 @@ from cemgran.loading import (
     oedometer_analytic,
     read_curve,
     state_steps,
+    template_context,
     truncate_curve,
     yield_radius_factor,
 )
@@ -155,3 +156,13 @@ def test_explain_stop_names_the_crushed_bond_and_its_beads(tmp_path):
     unknown = line.replace("100002", "100009")
     assert explain_stop(unknown, pk) == unknown
     assert explain_stop(line, tmp_path / "missing.h5") == line
+
+
+def test_program_options_are_checked_and_reach_the_program(tmp_path):
+    cfg = preset("small")
+    ctx = template_context(cfg, tmp_path, contact_max_depth=5e-4)
+    assert ctx["contact_max_depth"] == 5e-4
+    assert template_context(cfg, tmp_path)["contact_max_depth"] == 0.0
+    for bad in (-1e-4, 0.02):
+        with pytest.raises(ValueError, match="contact_max_depth"):
+            template_context(cfg, tmp_path, contact_max_depth=bad)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from cemgran.config import preset
-from cemgran.freefem import EDP_DIR, run, write_pref
+from cemgran.freefem import EDP_DIR, FreeFemError, run, write_pref
 from cemgran.loading import oedometer_analytic
 
 pytestmark = pytest.mark.freefem
@@ -357,3 +357,22 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     # a bond vertex moved across its neighbours: only its bond triangles are marked
     assert got["crush_marked"] == got["crush_bond_marked"] > 0 and got["crush_bead"] == 0
     assert got["crush_ok"] == 1 and got["crush_removed"] == got["crush_marked"]
+
+
+def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
+    # A 5 um gap within the search distance closed by 20 um in one step, the first guess
+    # moving only the wall: the pairs are found but not active, so the first correction,
+    # made without their stiffness, drives the upper block 15 um into the lower one. Plain
+    # Newton never recovers (the residual stays at 0.67); with corrections capped at 0.5 um
+    # of penetration (contact.idp, ContactLimitStep) the step converges.
+    prog = _program(tmp_path, "verify_contact.edp")
+    args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0"]
+    with pytest.raises(FreeFemError, match="exit 3"):
+        run(prog, args=args + ["-out", "plain.txt"], timeout=120)
+    run(prog, args=args + ["-max-depth", "5e-4", "-out", "limited.txt"], timeout=120)
+    par, a = _contact_rows(tmp_path / "limited.txt")
+    delta, lower, upper = a[0, 1], -a[0, 2], -a[0, 3]
+    pairs, iters, limits = a[0, 4], a[0, 5], a[0, 8]
+    assert limits >= 1
+    assert pairs > 0 and iters <= 12
+    np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
