@@ -43,6 +43,7 @@ varf vK([a1, a2], [w1, w2]) = int2d(Th, qft = qf2pT)(lambda * (dx(a1) + dy(a2)) 
     + 2. * mu * (dx(a1) * dx(w1) + dy(a2) * dy(w2) + 0.5 * (dy(a1) + dx(a2)) * (dy(w1) + dx(w2)))
     + skew * (dy(a1) * dx(w2) - dx(a2) * dy(w1))) + on(1, 3, a1 = 0., a2 = 0.);
 matrix K;
+cout.precision(16);
 for (int k = 0; k < 2 * nf; ++k) {
   int moved = k >= nf;
   if (moved) Th = movemesh(Th, [x + 1e-5 * y, y]);
