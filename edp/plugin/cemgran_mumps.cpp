@@ -110,6 +110,8 @@ class SolveMUMPSReuse : public VirtualSolver<int, double> {
   vector<int> irn, jcn;
   vector<double> a;
 
+  // A symmetric matrix (FreeFEM keeps half of it) is taken as positive definite (MUMPS
+  // sym = 1), as FreeFEM's MUMPS_seq takes it.
   SolveMUMPSReuse(HMat &AA, const Data_Sparse_Solver &ds, Stack stack)
     : A(AA), verb(ds.verb), cn(0), cs(0), sym(AA.half ? 1 : 0) {}
 
