@@ -17,8 +17,7 @@ APT_PACKAGES := freefem++ libfreefem++ libfreefem++-dev libopenblas0-serial libm
 
 install: $(STAMP)
 	@$(MAKE) --no-print-directory apt
-	@$(PY) -c "from cemgran.freefem import build_plugin, PLUGIN_SOURCE_DIR; \
-	  [build_plugin(p.stem) for p in sorted(PLUGIN_SOURCE_DIR.glob('*.cpp'))]"
+	@$(PY) -c "from cemgran.freefem import build_all_plugins; build_all_plugins()"
 
 apt:
 	@missing=$$(for p in $(APT_PACKAGES); do \

@@ -316,6 +316,11 @@ def build_plugin(name: str) -> Path:
     return lib
 
 
+def build_all_plugins() -> list[Path]:
+    """Build every plugin of ``edp/plugin/`` (what ``make install`` runs)."""
+    return [build_plugin(src.stem) for src in sorted(PLUGIN_SOURCE_DIR.glob("*.cpp"))]
+
+
 def install_plugin(name: str, directory: str | Path) -> Path:
     """Put the up-to-date build of plugin ``name`` in ``directory`` (FreeFEM loads ``./``)."""
     lib = build_plugin(name)
