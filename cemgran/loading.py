@@ -211,6 +211,10 @@ CONTACT_BAND_MM = 0.0
 # How deep, mm, a Newton correction may drive a contact node into another body before it is
 # scaled down (edp/contact.idp's contactMaxDepth; 0: no limit).
 CONTACT_MAX_DEPTH_MM = 0.0
+# How many times a Newton correction is solved again with the contact pairs it would close
+# (edp/contact.idp's contactPredictPasses; 0: never). On paper-x from px16's checkpoint 40,
+# steps 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
+CONTACT_PREDICT_PASSES = 4
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
@@ -218,7 +222,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      max_cuts: int = 6, penalty_factor: float = 1.0,
                      reuse_rate: float = 0.2, body_contact: bool = True,
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
-                     contact_max_depth: float = CONTACT_MAX_DEPTH_MM, transfer: str = "l2",
+                     contact_max_depth: float = CONTACT_MAX_DEPTH_MM,
+                     contact_predict_passes: int = CONTACT_PREDICT_PASSES, transfer: str = "l2",
                      erosion_max_events: int = 10) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
@@ -262,6 +267,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         How deep, mm, a Newton correction may drive a contact node past the clearance
         into another body; a correction that would go deeper is scaled down
         (``edp/contact.idp``, ``ContactLimitStep``). 0: no limit.
+    contact_predict_passes : int
+        How many times a Newton correction that would close open contact pairs is solved
+        again with those pairs in the tangent and their force extended linearly
+        (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -287,6 +296,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     if not 0 <= contact_max_depth < 0.01:
         raise ValueError(f"contact_max_depth = {contact_max_depth!r} is invalid; allowed: "
                          "0 <= value < 0.01 (mm)")
+    if not (isinstance(contact_predict_passes, int) and 0 <= contact_predict_passes <= 10):
+        raise ValueError(f"contact_predict_passes = {contact_predict_passes!r} is invalid; "
+                         "allowed: an integer from 0 to 10")
     if not contact_delta > 0:
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
@@ -323,6 +335,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
         contact_band=float(contact_band), contact_max_depth=float(contact_max_depth),
+        contact_predict_passes=int(contact_predict_passes),
         transfer_l2=int(transfer == "l2"),
         erosion_max_fraction=float(ld.erosion_max_fraction),
         erosion_max_events=int(erosion_max_events),

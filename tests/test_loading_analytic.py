@@ -13,6 +13,7 @@ from cemgran.loading import (
     latest_checkpoint,
     oedometer_analytic,
     read_curve,
+    render_program,
     state_steps,
     template_context,
     truncate_curve,
@@ -166,3 +167,11 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     for bad in (-1e-4, 0.02):
         with pytest.raises(ValueError, match="contact_max_depth"):
             template_context(cfg, tmp_path, contact_max_depth=bad)
+    ctx = template_context(cfg, tmp_path, contact_predict_passes=2)
+    assert ctx["contact_predict_passes"] == 2
+    assert template_context(cfg, tmp_path)["contact_predict_passes"] == 4
+    for bad in (-1, 11, 1.5):
+        with pytest.raises(ValueError, match="contact_predict_passes"):
+            template_context(cfg, tmp_path, contact_predict_passes=bad)
+    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3)
+    assert 'contactPredictPasses = getARGV("-contact-predict", 3);' in prog.read_text()

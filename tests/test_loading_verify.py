@@ -185,6 +185,10 @@ def test_contact_carries_the_oedometric_stress_across_non_matching_meshes(tmp_pa
     nl, nu = n, (7 * n) // 4
     assert pairs[-1] == (2 * nl + 1) + (2 * nu + 1)
     assert (a[:, 5] <= 13).all()                 # Newton iterations per step (tolerance 1e-10)
+    # the candidate pairs' entries stay in the tangent, zeros while a pair is open, so its
+    # pattern and the MUMPS analysis outlast the changes of the active set: with n = 4,
+    # measured 2 analyses in 9 factorisations (8 when only the active pairs had entries)
+    assert a[-1, 10] <= 2
 
 
 def penalty_overlap(par, sigma):
@@ -375,4 +379,19 @@ def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
     pairs, iters, limits = a[0, 4], a[0, 5], a[0, 8]
     assert limits >= 1
     assert pairs > 0 and iters <= 12
+    np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
+
+
+def test_contact_prediction_passes_a_step_plain_newton_does_not(tmp_path):
+    # The step of the test above. Solved again with the pairs it closes in the tangent
+    # (contact.idp, ContactPredictedSolve), the first correction stops the upper block at
+    # the clearance instead of 15 um inside the lower one: measured 7 iterations.
+    prog = _program(tmp_path, "verify_contact.edp")
+    args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0"]
+    run(prog, args=args + ["-predict", "4", "-out", "predicted.txt"], timeout=120)
+    par, a = _contact_rows(tmp_path / "predicted.txt")
+    delta, lower, upper = a[0, 1], -a[0, 2], -a[0, 3]
+    pairs, iters, limits, predicted = a[0, 4], a[0, 5], a[0, 8], a[0, 9]
+    assert limits == 0 and predicted >= pairs > 0
+    assert iters <= 10
     np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
