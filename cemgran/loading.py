@@ -215,6 +215,9 @@ CONTACT_MAX_DEPTH_MM = 0.0
 # (edp/contact.idp's contactPredictPasses; 0: never). On paper-x from px16's checkpoint 40,
 # steps 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
 CONTACT_PREDICT_PASSES = 4
+# The contact pairs' tangent (edp/contact.idp's contactGeometric): 1 the full one, by
+# central differences of a pair's force; 0 the frozen one, kPen l_s c c^T.
+CONTACT_GEOMETRIC = 0
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
@@ -223,7 +226,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      reuse_rate: float = 0.2, body_contact: bool = True,
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
                      contact_max_depth: float = CONTACT_MAX_DEPTH_MM,
-                     contact_predict_passes: int = CONTACT_PREDICT_PASSES, transfer: str = "l2",
+                     contact_predict_passes: int = CONTACT_PREDICT_PASSES,
+                     contact_geometric: bool = bool(CONTACT_GEOMETRIC), transfer: str = "l2",
                      erosion_max_events: int = 10) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
@@ -271,6 +275,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         How many times a Newton correction that would close open contact pairs is solved
         again with those pairs in the tangent and their force extended linearly
         (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never.
+    contact_geometric : bool
+        The contact pairs' full tangent, their normal and projection turning with the
+        segment (central differences of the pair's force, ``edp/contact.idp``), instead of
+        the frozen ``kPen l_s c cᵀ``.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -336,6 +344,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
         contact_band=float(contact_band), contact_max_depth=float(contact_max_depth),
         contact_predict_passes=int(contact_predict_passes),
+        contact_geometric=int(bool(contact_geometric)),
         transfer_l2=int(transfer == "l2"),
         erosion_max_fraction=float(ld.erosion_max_fraction),
         erosion_max_events=int(erosion_max_events),

@@ -395,3 +395,9 @@ def test_contact_prediction_passes_a_step_plain_newton_does_not(tmp_path):
     assert limits == 0 and predicted >= pairs > 0
     assert iters <= 10
     np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
+    # with the pairs' full tangent (contact.idp, PairTangentFD): the same equilibrium, in
+    # fewer iterations (measured 5 against 7; the residual is the same function of du)
+    run(prog, args=args + ["-predict", "4", "-geometric", "1", "-out", "full.txt"], timeout=120)
+    _, b = _contact_rows(tmp_path / "full.txt")
+    np.testing.assert_allclose(b[0, 2:4], a[0, 2:4], rtol=1e-8)
+    assert b[0, 5] < iters
