@@ -35,6 +35,7 @@ Vh [du1, du2] = [{amp} * sin(40. * x) * cos(30. * y), {amp} * cos(35. * x) * sin
 real kPen = {kpen}, W0 = {width}, H0 = {height}, contactDelta = 0.01;
 matrix KcV;
 int nContact = 0, nContactSearch = 0, nKcPairs = 0;
+real stepRes = 1e30;
 real contactSig = 0.;
 include "contact.idp"
 real t0 = clock();

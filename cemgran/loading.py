@@ -215,8 +215,11 @@ CONTACT_MAX_DEPTH_MM = 0.0
 # (edp/contact.idp's contactPredictPasses; 0: never). On paper-x from px16's checkpoint 40,
 # steps 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
 CONTACT_PREDICT_PASSES = 4
-# The contact pairs' tangent (edp/contact.idp's contactGeometric): 1 the full one, by
-# central differences of a pair's force; 0 the frozen one, kPen l_s c c^T.
+# The contact pairs' tangent (edp/contact.idp's contactGeometric): 0 the frozen one, kPen
+# l_s c c^T; 1 the full one, by central differences of a pair's force; 2 the frozen one
+# until the residual is below 1e-2, then the full one. On paper-x step 36 (px19's
+# checkpoint 35) an attempt with 3 active pairs took 31 iterations frozen, 15 with 2 (the
+# residual falling by 0.14 an iteration below 1e-2 instead of 0.7); 1 made step 35 worse.
 CONTACT_GEOMETRIC = 0
 
 
@@ -227,7 +230,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
                      contact_max_depth: float = CONTACT_MAX_DEPTH_MM,
                      contact_predict_passes: int = CONTACT_PREDICT_PASSES,
-                     contact_geometric: bool = bool(CONTACT_GEOMETRIC), transfer: str = "l2",
+                     contact_geometric: int = CONTACT_GEOMETRIC, transfer: str = "l2",
                      erosion_max_events: int = 10) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
@@ -275,10 +278,11 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         How many times a Newton correction that would close open contact pairs is solved
         again with those pairs in the tangent and their force extended linearly
         (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never.
-    contact_geometric : bool
-        The contact pairs' full tangent, their normal and projection turning with the
-        segment (central differences of the pair's force, ``edp/contact.idp``), instead of
-        the frozen ``kPen l_s c cᵀ``.
+    contact_geometric : int
+        The contact pairs' tangent: 0 the frozen ``kPen l_s c cᵀ``; 1 the full one, their
+        normal and projection turning with the segment (central differences of the pair's
+        force, ``edp/contact.idp``); 2 the frozen one until the relative residual is below
+        1e-2, then the full one.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -307,6 +311,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     if not (isinstance(contact_predict_passes, int) and 0 <= contact_predict_passes <= 10):
         raise ValueError(f"contact_predict_passes = {contact_predict_passes!r} is invalid; "
                          "allowed: an integer from 0 to 10")
+    if contact_geometric not in (0, 1, 2):
+        raise ValueError(f"contact_geometric = {contact_geometric!r} is invalid; allowed: "
+                         "0, 1 or 2")
     if not contact_delta > 0:
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
@@ -344,7 +351,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
         contact_band=float(contact_band), contact_max_depth=float(contact_max_depth),
         contact_predict_passes=int(contact_predict_passes),
-        contact_geometric=int(bool(contact_geometric)),
+        contact_geometric=int(contact_geometric),
         transfer_l2=int(transfer == "l2"),
         erosion_max_fraction=float(ld.erosion_max_fraction),
         erosion_max_events=int(erosion_max_events),

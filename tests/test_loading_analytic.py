@@ -173,5 +173,10 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     for bad in (-1, 11, 1.5):
         with pytest.raises(ValueError, match="contact_predict_passes"):
             template_context(cfg, tmp_path, contact_predict_passes=bad)
-    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3)
-    assert 'contactPredictPasses = getARGV("-contact-predict", 3);' in prog.read_text()
+    for bad in (3, -1, "full"):
+        with pytest.raises(ValueError, match="contact_geometric"):
+            template_context(cfg, tmp_path, contact_geometric=bad)
+    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3, contact_geometric=2)
+    text = prog.read_text()
+    assert 'contactPredictPasses = getARGV("-contact-predict", 3);' in text
+    assert 'contactGeometric = getARGV("-contact-geometric", 2);' in text

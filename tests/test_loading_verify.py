@@ -401,3 +401,23 @@ def test_contact_prediction_passes_a_step_plain_newton_does_not(tmp_path):
     _, b = _contact_rows(tmp_path / "full.txt")
     np.testing.assert_allclose(b[0, 2:4], a[0, 2:4], rtol=1e-8)
     assert b[0, 5] < iters
+
+
+def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(tmp_path):
+    # The step of the tests above, predicted, converges in 7 iterations (0.66, 0.095,
+    # 2.8e-4, 1.5e-5, 4.4e-7, ...). With a budget of 5 it is still converging when the
+    # budget runs out: mechanics.idp grants 10 more (the residual below 1e-3 and halved
+    # over the last 4 iterations), where plain cutting would lose the whole attempt (on
+    # paper-x, px19, step 36 was cut at residuals of 9e-6 and 1.4e-6, 8 times in all, and
+    # the run stopped). With a budget of 1 (residual 0.095) there is no grace.
+    prog = _program(tmp_path, "verify_contact.edp")
+    args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0",
+            "-predict", "4"]
+    with pytest.raises(FreeFemError, match="exit 3"):
+        run(prog, args=args + ["-maxit", "5", "-graces", "0", "-out", "cut.txt"], timeout=120)
+    with pytest.raises(FreeFemError, match="exit 3"):
+        run(prog, args=args + ["-maxit", "1", "-out", "far.txt"], timeout=120)
+    run(prog, args=args + ["-maxit", "5", "-out", "grace.txt"], timeout=120)
+    par, a = _contact_rows(tmp_path / "grace.txt")
+    assert 5 < a[0, 5] <= 15
+    np.testing.assert_allclose(-a[0, 2:4], contact_stress(par, a[0, 1])[0], rtol=0.03)
