@@ -1,7 +1,7 @@
 """The whole run: pack → mesh → load → probe → measure → report, with a stage cache.
 
-Each stage is keyed by a hash of the configuration sections it reads and of the
-key of the stage before it (as devito names its compiled operators): a stage whose
+Each stage is keyed by a hash of the configuration sections it reads, of its source
+files and of the key of the stage before it (as devito names its compiled operators): a stage whose
 key is unchanged and whose outputs exist is skipped, so a second identical run
 takes seconds and a changed ``[probe]`` section re-runs probing and measurement
 only. Keys are recorded in ``DIR/stages.json`` only after a stage has finished, so
@@ -59,12 +59,40 @@ class StageError(RuntimeError):
     """A stage failed: names the stage, the cause and how to resume."""
 
 
+# The source files whose text makes each stage's result, relative to the project root:
+# a change to any of them (a fix of the loading's Newton iteration, of the wave program,
+# of a figure) makes the stage and the ones after it run again. Before session 13 the
+# keys held the configuration only, and a run made with older code was taken as up to
+# date, a loading that had stopped short included.
+STAGE_SOURCES = {
+    "pack": ("cemgran/packing.py",),
+    "mesh": ("cemgran/meshing.py",),
+    "load": ("cemgran/loading.py", "templates/quasistatic.edp.j2", "edp/*.idp",
+             "edp/plugin/*.cpp"),
+    "probe": ("cemgran/probing.py", "cemgran/probe_ahead.py", "templates/wave.edp.j2",
+              "edp/*.idp"),
+    "measure": ("cemgran/measure.py", "cemgran/dvv.py", "cemgran/traces.py",
+                "cemgran/damage.py"),
+    "report": ("cemgran/report.py", "cemgran/figures/*.py"),
+}
+
+
+def source_digest(stage: str) -> str:
+    """A digest of the text of the source files stage ``stage`` depends on."""
+    from .freefem import ROOT
+
+    files = sorted({f for pattern in STAGE_SOURCES[stage] for f in ROOT.glob(pattern)})
+    return digest({str(f.relative_to(ROOT)): f.read_text() for f in files})
+
+
 def stage_keys(cfg: RunConfig) -> dict[str, str]:
-    """The cache key of every stage (each includes the key of the stage before it)."""
+    """The cache key of every stage: the configuration sections it reads, its source
+    files (:data:`STAGE_SOURCES`) and the key of the stage before it."""
     keys: dict[str, str] = {}
     previous = digest({"cemgran": __version__})
     for stage in STAGES:
-        payload = {"previous": previous, **{s: cfg.section(s) for s in stage.sections}}
+        payload = {"previous": previous, "sources": source_digest(stage.name),
+                   **{s: cfg.section(s) for s in stage.sections}}
         if stage.name == "probe":
             payload["h_wave"] = cfg.mesh.h_wave
         previous = keys[stage.name] = digest(payload)[:16]

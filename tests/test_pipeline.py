@@ -170,3 +170,28 @@ def test_incomplete_loading_goes_on_with_the_states_reached(tmp_path, fake_stage
     assert status["load"] == "ran" and status["report"] == "ran"
     log = (tmp_path / "run.log").read_text()
     assert "loading stopped at strain 0.470 % of 1.580 %" in log and "step=12" in log
+
+
+def test_a_change_of_a_stage_source_runs_it_and_the_later_stages_again(tmp_path, fake_stages,
+                                                                       monkeypatch):
+    # A fix of the loading program (a template, an .idp, loading.py) must not leave a run
+    # made with the old program up to date; the packing and the mesh stay cached.
+    calls, _ = fake_stages
+    cfg = load_config("small")
+    before = pipeline.stage_keys(cfg)
+    assert before == pipeline.stage_keys(cfg)
+    assert set(pipeline.STAGE_SOURCES) == set(pipeline.STAGE_NAMES)
+    for name in pipeline.STAGE_NAMES:    # every pattern names files that exist
+        assert pipeline.source_digest(name) != pipeline.digest({})
+    pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    real = pipeline.source_digest
+    monkeypatch.setattr(pipeline, "source_digest",
+                        lambda name: real(name) + ("changed" if name == "load" else ""))
+    after = pipeline.stage_keys(cfg)
+    assert [after[s] == before[s] for s in pipeline.STAGE_NAMES] == \
+        [True, True, False, False, False, False]
+    calls.clear()
+    status = pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    assert status == {"pack": "cached", "mesh": "cached", "load": "ran", "probe": "ran",
+                      "measure": "ran", "report": "ran"}
+    assert [c[0] for c in calls] == ["load", "probe", "measure", "report"]
