@@ -431,9 +431,10 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         old.unlink(missing_ok=True)
     run(program, timeout=timeout, progress=progress, log=work / "freefem.log")
     res = read_wave_outputs(work, program_sha256=sha)
-    notice = wave_mesh_notice(res.summary, remesh_h, bond_size_factor)
-    if notice:
-        print(f"WARNING {work.name}: {notice}", file=sys.stderr, flush=True)
+    for notice in (state_mesh_notice(res.summary),
+                   wave_mesh_notice(res.summary, remesh_h, bond_size_factor)):
+        if notice:
+            print(f"WARNING {work.name}: {notice}", file=sys.stderr, flush=True)
     return res
 
 
@@ -465,6 +466,20 @@ def wave_mesh_notice(summary: dict, remesh_h: float, bond_size_factor: float) ->
         return None
     return (f"the state could not be re-meshed at h = {remesh_h:g} mm (bamg refused it: "
             f"crossing boundaries?); it was probed on {WAVE_MESH_KINDS[got]}")
+
+
+def state_mesh_notice(summary: dict) -> str | None:
+    """What to tell the user when the state mesh was used without its boundary rebuilt.
+
+    The wave program rebuilds the state's boundary with FreeFEM's ``trunc``, which FreeFEM
+    4.9 refuses on a triangle too thin for its vertex search (a cement triangle crushed flat
+    by the loading); the state is then probed as read (``summary["state_truncated"]`` 0).
+    """
+    if int(summary.get("state_truncated", 1)):
+        return None
+    r = float(summary.get("state_min_inradius_mm", float("nan")))
+    return (f"the state mesh holds a triangle {r * 1e6:.3g} nm across (inradius), too thin "
+            "for FreeFEM's trunc: its boundary was taken as read")
 
 
 def _mesh_bbox(path: Path, fmt: str) -> tuple[float, float, float, float]:

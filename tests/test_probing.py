@@ -26,8 +26,10 @@ from cemgran.probing import (
     probe_dir,
     probe_tasks,
     pulse,
+    read_freefem_mesh,
     receiver_bead,
     run_wave,
+    state_mesh_notice,
     state_strain,
     wave_mesh_notice,
 )
@@ -420,6 +422,62 @@ def test_a_state_written_in_msh22_is_probed_like_its_savemesh_file(tmp_path):
     np.testing.assert_allclose(snap_b, snap_a, rtol=1e-9, atol=1e-12 * abs(snap_a).max())
     xy, tri, reg = read_freefem_mesh(tmp_path / "b" / "wave_mesh.msh")
     assert tri.shape == (128, 3) and len(np.unique(reg)) == 3
+
+
+def crush_one_triangle(src: Path, dst: Path, gap: float) -> float:
+    """Move an interior vertex of a savemesh file to ``gap`` of the mid-point of the opposite
+    edge of one of its interior triangles (the star stays valid: its link is convex);
+    returns the crushed triangle's inradius, mm."""
+    xy, tri, _ = read_freefem_mesh(src)
+    lines = src.read_text().splitlines()
+    nv = len(xy)
+    boundary = {int(v) - 1 for ln in lines[1 + nv + len(tri):] if ln.split()
+                for v in ln.split()[:2]}
+    # an edge along no axis: bamg's integer coordinates must still see the triangle turn
+    c, a, b = next((t[j], t[(j + 1) % 3], t[(j + 2) % 3]) for t in tri for j in range(3)
+                   if not boundary.intersection(t)
+                   and np.all(xy[t[(j + 1) % 3]] != xy[t[(j + 2) % 3]]))
+    mid = 0.5 * (xy[a] + xy[b])
+    normal = np.array([-(xy[b] - xy[a])[1], (xy[b] - xy[a])[0]])
+    normal *= np.sign(normal @ (xy[c] - mid)) / np.linalg.norm(normal)
+    new = mid + gap * normal
+    lab = lines[1 + c].split()[2]
+    lines[1 + c] = f"{new[0]:.17g} {new[1]:.17g} {lab}"
+    dst.write_text("\n".join(lines) + "\n")
+    pa, pb = xy[a], xy[b]
+    perimeter = np.linalg.norm(pb - pa) + np.linalg.norm(new - pa) + np.linalg.norm(new - pb)
+    area = 0.5 * abs((pb - pa)[0] * (new - pa)[1] - (pb - pa)[1] * (new - pa)[0])
+    return 2 * area / perimeter
+
+
+@needs_freefem
+def test_a_state_with_a_crushed_triangle_is_probed_as_read(tmp_path, capsys):
+    # FreeFEM 4.9's trunc asserts on a triangle of inradius below ~4e-9 of the mesh extent
+    # (paper-x's 1.2 % state: a cement triangle 2 nm across). The probe takes the mesh as
+    # read, says so, and runs; an intact mesh still goes through trunc.
+    m = WaveMaterials.from_config(preset("block"))
+    src = freefem_mesh(tmp_path, "strip", "mesh Th = square(4, 10, [0.4*x, y]);\n"
+                                          "Th = change(Th, fregion = 100001);")
+    kw = dict(materials=m, frequency_MHz=1.5, nsteps=4, n_receivers=4)
+    r = crush_one_triangle(src, tmp_path / "crushed.msh", gap=4e-9)
+    assert 1e-9 < r < 3e-9
+    res = run_wave(tmp_path / "c", tmp_path / "crushed.msh", **kw)
+    s = res.summary
+    assert s["state_truncated"] == 0
+    assert s["state_min_inradius_mm"] == pytest.approx(r, rel=1e-3)
+    assert s["n_triangles"] == s["n_triangles_state"] == 80
+    assert np.isfinite(res.traces).all() and abs(res.traces).max() > 0
+    assert "nm across" in capsys.readouterr().err
+    ok = run_wave(tmp_path / "o", src, **kw)
+    assert ok.summary["state_truncated"] == 1
+    assert ok.summary["state_min_inradius_mm"] > 1e-3
+    assert "WARNING" not in capsys.readouterr().err
+
+
+def test_state_mesh_notice_only_when_trunc_was_skipped():
+    assert state_mesh_notice({"state_truncated": 1, "state_min_inradius_mm": 0.01}) is None
+    assert state_mesh_notice({}) is None                          # older probes
+    assert "2 nm" in state_mesh_notice({"state_truncated": 0, "state_min_inradius_mm": 2e-6})
 
 
 def test_wave_mesh_notice_names_the_fallback():
