@@ -176,7 +176,13 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     for bad in (3, -1, "full"):
         with pytest.raises(ValueError, match="contact_geometric"):
             template_context(cfg, tmp_path, contact_geometric=bad)
-    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3, contact_geometric=2)
+    for bad in (-1e-3, 0.05):
+        with pytest.raises(ValueError, match="sliver_quality"):
+            template_context(cfg, tmp_path, sliver_quality=bad)
+    assert template_context(cfg, tmp_path)["sliver_quality"] == 1e-3
+    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3, contact_geometric=2,
+                             sliver_quality=2e-3)
     text = prog.read_text()
     assert 'contactPredictPasses = getARGV("-contact-predict", 3);' in text
     assert 'contactGeometric = getARGV("-contact-geometric", 2);' in text
+    assert 'sliverQuality = getARGV("-sliver-quality", 0.002);' in text
