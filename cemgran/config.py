@@ -242,6 +242,15 @@ class LoadingConfig:
         initial bond area (``edp/erosion.idp``): where every halving of a step still
         inverts bond triangles, those are removed instead of stopping the run. 0 turns
         erosion off (the run then stops there, naming the bond).
+    sliver_quality : float
+        A bond triangle whose quality ``2 A / P²`` (equilateral 0.096) is below this and
+        that the ALE motion of an increment would turn over is eroded at once, within the
+        same cap, instead of the increment being halved step after step. 0 (the default):
+        erosion only as the last resort. ``paper-x`` sets 1e-3: from px20's checkpoints
+        its step 36 then passes without a re-mesh (511k dofs kept instead of 693k) and
+        steps 58-61 take 14, 13, 6, 6 Newton iterations instead of 18, 22, 28, 38. On the
+        two-bead squeezed bond of the tests it stops the loading at 2.4-2.6 % instead of
+        reaching 3 %.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -262,6 +271,7 @@ class LoadingConfig:
     adapt_every: int = 0
     adapt_ratio: float = 0.25
     erosion_max_fraction: float = 1e-3
+    sliver_quality: float = 0.0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -387,6 +397,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.final_strain": 0.0217,
         "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
+        "loading.sliver_quality": 1e-3,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },
@@ -660,6 +671,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(0 < ld.adapt_ratio <= 1, "loading.adapt_ratio", ld.adapt_ratio, "0 < value <= 1")
     _check(0 <= ld.erosion_max_fraction < 0.1, "loading.erosion_max_fraction",
            ld.erosion_max_fraction, "0 <= value < 0.1")
+    _check(0 <= ld.sliver_quality < 0.05, "loading.sliver_quality", ld.sliver_quality,
+           "0 <= value < 0.05 (an equilateral triangle is 0.096)")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

@@ -221,13 +221,6 @@ CONTACT_PREDICT_PASSES = 4
 # checkpoint 35) an attempt with 3 active pairs took 31 iterations frozen, 15 with 2 (the
 # residual falling by 0.14 an iteration below 1e-2 instead of 0.7); 1 made step 35 worse.
 CONTACT_GEOMETRIC = 0
-# A bond triangle of quality 2 A / P^2 below this (equilateral 0.096; the paper-x mesh starts
-# at 0.049 or better) that the ALE motion would crush is eroded at once, not after every
-# halving (0: erosion only as the last resort). On paper-x (px20's checkpoints, session 14):
-# step 36 passes without its re-mesh (511k dofs kept instead of 693k; 153 iterations, 609
-# CPU-s against 146 and 799), steps 58-61 take 14, 13, 6, 6 iterations instead of 18, 22,
-# 28, 38; each erosion removed one triangle (3.1e-6 and 4.7e-7 mm2).
-SLIVER_QUALITY = 1e-3
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
@@ -239,7 +232,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      contact_predict_passes: int = CONTACT_PREDICT_PASSES,
                      contact_geometric: int = CONTACT_GEOMETRIC, transfer: str = "l2",
                      erosion_max_events: int = 10,
-                     sliver_quality: float = SLIVER_QUALITY) -> dict:
+                     sliver_quality: float | None = None) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -300,10 +293,9 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         Erosions of crushed cement (``edp/erosion.idp``) allowed in one load step before
         the step stops as a distorted mesh; their total area is capped by
         ``loading.erosion_max_fraction``.
-    sliver_quality : float
-        A bond triangle whose quality ``2 A / P²`` is below this, and which the ALE mesh
-        motion of an increment would crush, is eroded at once (within the same caps)
-        instead of the increment being halved. 0: erosion only as the last resort.
+    sliver_quality : float, optional
+        Overrides ``loading.sliver_quality`` (the erosion of a sliver in the way of the ALE
+        mesh motion; 0: erosion only as the last resort).
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -330,6 +322,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
         raise ValueError(f"distort_ratio = {distort_ratio!r} is invalid; allowed: 0 < value < 1")
+    if sliver_quality is None:
+        sliver_quality = cfg.loading.sliver_quality
     if not 0 <= sliver_quality < 0.05:
         raise ValueError(f"sliver_quality = {sliver_quality!r} is invalid; allowed: 0 <= "
                          "value < 0.05 (an equilateral triangle is 0.096)")

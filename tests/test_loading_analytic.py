@@ -179,7 +179,8 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     for bad in (-1e-3, 0.05):
         with pytest.raises(ValueError, match="sliver_quality"):
             template_context(cfg, tmp_path, sliver_quality=bad)
-    assert template_context(cfg, tmp_path)["sliver_quality"] == 1e-3
+    assert template_context(cfg, tmp_path)["sliver_quality"] == 0.0
+    assert template_context(preset("paper-x"), tmp_path)["sliver_quality"] == 1e-3
     prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3, contact_geometric=2,
                              sliver_quality=2e-3)
     text = prog.read_text()
