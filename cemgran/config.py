@@ -251,6 +251,11 @@ class LoadingConfig:
         steps 58-61 take 14, 13, 6, 6 Newton iterations instead of 18, 22, 28, 38. On the
         two-bead squeezed bond of the tests it stops the loading at 2.4-2.6 % instead of
         reaching 3 %.
+    stall_iterations : int
+        An increment is cut when this many Newton iterations have not brought its
+        residual 10 % below its best while it is above 1e-3, whatever the iteration
+        matrix (0, the default: only the elastic fallback's own rule, 20 iterations).
+        ``paper-x`` sets 8 (see the README, session 15).
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -272,6 +277,7 @@ class LoadingConfig:
     adapt_ratio: float = 0.25
     erosion_max_fraction: float = 1e-3
     sliver_quality: float = 0.0
+    stall_iterations: int = 0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -398,6 +404,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
         "loading.sliver_quality": 1e-3,
+        "loading.stall_iterations": 8,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },
@@ -673,6 +680,8 @@ def validate(cfg: RunConfig) -> RunConfig:
            ld.erosion_max_fraction, "0 <= value < 0.1")
     _check(0 <= ld.sliver_quality < 0.05, "loading.sliver_quality", ld.sliver_quality,
            "0 <= value < 0.05 (an equilateral triangle is 0.096)")
+    _check(ld.stall_iterations >= 0, "loading.stall_iterations", ld.stall_iterations,
+           ">= 0 (0: off)")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

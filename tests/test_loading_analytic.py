@@ -187,3 +187,5 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     assert 'contactPredictPasses = getARGV("-contact-predict", 3);' in text
     assert 'contactGeometric = getARGV("-contact-geometric", 2);' in text
     assert 'sliverQuality = getARGV("-sliver-quality", 0.002);' in text
+    assert 'stallAnyIters = getARGV("-stall-iterations", 0);' in text
+    assert template_context(preset("paper-x"), tmp_path)["stall_iterations"] == 8

@@ -421,3 +421,30 @@ def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(t
     par, a = _contact_rows(tmp_path / "grace.txt")
     assert 5 < a[0, 5] <= 15
     np.testing.assert_allclose(-a[0, 2:4], contact_stress(par, a[0, 1])[0], rtol=0.03)
+
+
+def test_an_increment_stuck_above_1e_3_is_cut_after_stall_iterations(tmp_path):
+    # Plain Newton on the step of the tests above never gets below 0.66; the elastic
+    # fallback's own rule gives up after 20 iterations. mechanics.idp's stall rule for any
+    # iteration matrix (stallAnyIters, paper-x's loading.stall_iterations) gives up after
+    # 6: on paper-x step 35 (px23) attempts sat at 0.05-0.9 for 28 and 39 iterations, the
+    # halved increment then converging in 5. A converging step (the predicted one: 0.66,
+    # 0.095, 2.8e-4, ...) is not touched, even with a rule of 3.
+    prog = _program(tmp_path, "verify_contact.edp")
+    args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0"]
+
+    def stuck_iterations(stall):
+        with pytest.raises(FreeFemError, match="exit 3") as err:
+            run(prog, args=args + ["-stall", str(stall), "-out", f"stuck{stall}.txt"],
+                timeout=120)
+        text = err.value.tail + err.value.message
+        return int(text.split("iterations=")[1].split()[0])
+
+    assert stuck_iterations(0) >= 20
+    assert stuck_iterations(6) <= 7
+    runs = {}
+    for stall in (0, 3):
+        run(prog, args=args + ["-predict", "4", "-stall", str(stall),
+                               "-out", f"predicted{stall}.txt"], timeout=120)
+        runs[stall] = _contact_rows(tmp_path / f"predicted{stall}.txt")[1][0]
+    np.testing.assert_array_equal(runs[3], runs[0])
