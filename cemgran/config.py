@@ -243,14 +243,16 @@ class LoadingConfig:
         inverts bond triangles, those are removed instead of stopping the run. 0 turns
         erosion off (the run then stops there, naming the bond).
     sliver_quality : float
-        A bond triangle whose quality ``2 A / P²`` (equilateral 0.096) is below this and
-        that the ALE motion of an increment would turn over is eroded at once, within the
-        same cap, instead of the increment being halved step after step. 0 (the default):
-        erosion only as the last resort. ``paper-x`` sets 1e-3: from px20's checkpoints
-        its step 36 then passes without a re-mesh (511k dofs kept instead of 693k) and
-        steps 58-61 take 14, 13, 6, 6 Newton iterations instead of 18, 22, 28, 38. On the
-        two-bead squeezed bond of the tests it stops the loading at 2.4-2.6 % instead of
-        reaching 3 %.
+        A bond triangle whose quality ``2 A / P²`` (equilateral 0.096) is below this is
+        eroded, within the same cap: at the start of every load step, and when the ALE
+        motion of an increment would turn it over (instead of the increment being halved
+        step after step). 0 (the default): erosion only as the last resort. ``paper-x``
+        sets 1e-3: from px20's checkpoints its step 36 then passes without a re-mesh
+        (511k dofs kept instead of 693k) and steps 58-61 take 14, 13, 6, 6 Newton
+        iterations instead of 18, 22, 28, 38; eroded at the start of step 36 as well
+        (session 15), the wedge of bond 100791 no longer holds that step up (7 Newton
+        iterations instead of 153, from px23's checkpoint 30). On the two-bead squeezed
+        bond of the tests it stops the loading at 2.4-2.6 % instead of reaching 3 %.
     stall_iterations : int
         An increment is cut when this many Newton iterations have not brought its
         residual 10 % below its best while it is above 1e-3, whatever the iteration

@@ -361,6 +361,12 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     # a bond vertex moved across its neighbours: only its bond triangles are marked
     assert got["crush_marked"] == got["crush_bond_marked"] > 0 and got["crush_bead"] == 0
     assert got["crush_ok"] == 1 and got["crush_removed"] == got["crush_marked"]
+    # a sliver in the bond and one in a bead (quality about 2.5e-4): the bond's is marked
+    # and removed, the bead's is left (MarkSlivers, the erosion of paper-x's slivers)
+    assert got["sliver_worst_q"] < 1e-3
+    assert got["sliver_bond"] >= 1 and got["sliver_bead"] >= 1
+    assert got["sliver_marked"] == got["sliver_marked_bond"] == got["sliver_bond"]
+    assert got["sliver_ok"] == 1 and got["sliver_removed"] == got["sliver_marked"]
 
 
 def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
