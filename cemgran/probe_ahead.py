@@ -15,6 +15,8 @@ run, which this one may rewrite, is not probed ahead.
 from __future__ import annotations
 
 import multiprocessing
+import os
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -24,6 +26,35 @@ from pathlib import Path
 from .config import RunConfig
 
 Task = tuple[str, float, str]
+
+
+def _worker_init(parent_pid: int, poll_s: float = 1.0) -> None:
+    """In each probe worker: end with the process that made the pool.
+
+    A worker whose ``cemgran run`` is killed (kill, kill -9, a scheduler's time limit)
+    would otherwise go on with the probes already queued to it, each a FreeFEM process
+    of minutes (seen: a killed paper run's worker started two more probes). A thread
+    watches the parent's pid; when the worker is orphaned it sends itself SIGTERM, turned
+    into SystemExit so that the running FreeFEM program is killed on the way out
+    (:func:`cemgran.freefem.run`), then ends the process. PR_SET_PDEATHSIG is no use
+    here: it fires when the *thread* that spawned the worker ends, and the pool spawns
+    from the watcher thread.
+    """
+    def _exit(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _exit)
+
+    def _watch_parent():
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+        # the pool's worker loop catches the SystemExit as a task's result and would wait
+        # for the next task: once the running one has cleaned up, end the process
+        time.sleep(5 * poll_s)
+        os._exit(128 + signal.SIGTERM)
+
+    threading.Thread(target=_watch_parent, name="parent-watch", daemon=True).start()
 
 
 def _probe_task(args) -> str:
@@ -77,7 +108,8 @@ class ProbeAhead:
         self.task = task or _probe_task
         # spawn: the watcher is a thread beside the loading's pipe, fork would copy both
         self.pool = executor or ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init, initargs=(os.getpid(),))
         self.futures: dict[Task, Future] = {}
         self._stop = threading.Event()
         self._lock = threading.Lock()

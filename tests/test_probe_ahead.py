@@ -106,3 +106,67 @@ def test_the_pipeline_probes_during_the_loading_and_keeps_those_probes(tmp_path)
     # every probe ran once: its directory's log holds one factorisation
     for p in probes:
         assert (p.parent / "freefem.log").read_text().count("stage=factorised") == 1, p
+
+
+ORPHAN_SCRIPT = '''
+import os, sys, time
+from pathlib import Path
+from cemgran.config import load_config
+from cemgran.probe_ahead import ProbeAhead
+
+
+def slow_probe(args):
+    # a child of its own, like the FreeFEM program a probe runs
+    import subprocess
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    (Path(args[1]) / "worker.pids").write_text(f"{os.getpid()} {child.pid}")
+    try:
+        child.wait()
+    finally:
+        child.kill()
+    return "never"
+
+
+if __name__ == "__main__":
+    out = Path(sys.argv[1])
+    ahead = ProbeAhead(load_config("small"), out, workers=1, poll_s=0.05, task=slow_probe)
+    d = out / "loading" / "states" / "initial"
+    d.mkdir(parents=True)
+    (d / "mesh.msh").write_text("mesh")
+    (d / "fields.txt").write_text("END")
+    time.sleep(600)
+'''
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_probe_worker_ends_with_its_killed_run(tmp_path):
+    # kill -9 of `cemgran run` during a probe ahead: its worker process, and the program
+    # the probe was running, end too instead of going on with the queued probes.
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(ORPHAN_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    pids = tmp_path / "worker.pids"
+    try:
+        wait_for(pids.is_file, timeout=60)
+        worker, child = map(int, pids.read_text().split())
+        assert _alive(worker) and _alive(child)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        wait_for(lambda: not _alive(worker) and not _alive(child), timeout=15)
+    finally:
+        parent.kill()
+        if pids.is_file():
+            for pid in map(int, pids.read_text().split()):
+                if _alive(pid):
+                    os.kill(pid, signal.SIGKILL)
