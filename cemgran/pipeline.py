@@ -188,7 +188,7 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
         try:
             _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
                         probe_ahead="probe" in wanted)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, SystemExit):   # Ctrl-C, or a kill (the CLI's SIGTERM)
             rep.info(f"{stage.name}: interrupted; continue with the same command and --resume")
             raise
         except Exception as exc:  # noqa: BLE001 - reported with the stage and the resume hint

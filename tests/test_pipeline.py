@@ -195,3 +195,20 @@ def test_a_change_of_a_stage_source_runs_it_and_the_later_stages_again(tmp_path,
     assert status == {"pack": "cached", "mesh": "cached", "load": "ran", "probe": "ran",
                       "measure": "ran", "report": "ran"}
     assert [c[0] for c in calls] == ["load", "probe", "measure", "report"]
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt(), SystemExit(143)])
+def test_an_interrupted_or_killed_stage_says_how_to_resume(tmp_path, fake_stages, stop):
+    # Ctrl-C, or a kill: the CLI turns SIGTERM into SystemExit(143) (px23, killed during
+    # its loading, had left no word of it in run.log)
+    calls, table = fake_stages
+
+    def interrupted(cfg, out, **kw):
+        raise stop
+
+    table["load"] = interrupted
+    with pytest.raises(type(stop)):
+        pipeline.run_pipeline(load_config("small"), tmp_path, reporter=quiet(tmp_path))
+    log = (tmp_path / "run.log").read_text()
+    assert "load: interrupted" in log and "--resume" in log
+    assert set(json.loads((tmp_path / "stages.json").read_text())) == {"pack", "mesh"}
