@@ -5,7 +5,8 @@
 Reads ``RUN_DIR/run.log`` (the pipeline's log: stage starts and ends, one line per load
 step with its clock time), ``RUN_DIR/loading/curve.txt`` (CPU seconds and Newton
 iterations per step) and ``RUN_DIR/loading/freefem.log`` (the loading program's cuts,
-halvings, sliver erosions and re-meshes, each said before the PROGRESS line of its step).
+halvings, erosions (slivers before a step included) and re-meshes, each said before
+the PROGRESS line of its step).
 Works on a run still going. Prints tables; not a pass/fail test.
 
 A step is "regular" when it had no cut, no halving, no erosion and no re-mesh. The wall
@@ -122,8 +123,8 @@ def step_events(freefem_log: str) -> dict[int, StepEvents]:
             pending.cuts += 1
         elif line.startswith("WARNING step ") and "distort the mesh" in line:
             pending.halvings += 1
-        elif line.startswith("erosion: the ") and ("crushes" in line):
-            pending.erosions += 1
+        elif line.startswith("erosion: ") and ("crushes" in line or "slivers of" in line):
+            pending.erosions += 1       # in an increment, or the slivers before the step
         elif line.startswith("remesh: distorted move"):
             pending.remeshes += 1
     return events

@@ -39,6 +39,8 @@ erosion: the ALE motion crushes a sliver of bond 100313 at (1, 2), quality 1e-5,
 remesh: distorted move (min area -1 vs 1, region 100 at (1, 2))
 PROGRESS step=2 strain=0.0004 iters=40
 PROGRESS step=3 strain=0.0006 iters=2
+erosion: 2 bond slivers of quality below 0.001
+PROGRESS step=4 strain=0.0008 iters=7
 """
 
 
@@ -64,6 +66,7 @@ def test_step_events_belong_to_the_next_progress_line(tb):
     assert (ev[2].cuts, ev[2].halvings, ev[2].erosions, ev[2].remeshes) == (1, 1, 1, 1)
     assert ev[2].kind() == "re-meshed"          # the costliest thing a step did names it
     assert ev[3].regular
+    assert ev[4].erosions == 1 and ev[4].kind() == "eroded"   # slivers before the step
 
 
 def test_budget_groups_cpu_by_kind(tb, tmp_path):
