@@ -11,7 +11,9 @@ Works on a run still going. Prints tables; not a pass/fail test.
 
 A step is "regular" when it had no cut, no halving, no erosion and no re-mesh. The wall
 time of a step is the difference of the clock times of its line and the previous one in
-``run.log`` (the probes beside the loading share the machine, so CPU and wall differ).
+``run.log`` (the probes beside the loading share the machine, so CPU and wall differ);
+the log drops progress lines less than a second apart, and such a step's time goes to
+the next one logged.
 """
 
 from __future__ import annotations
@@ -123,8 +125,10 @@ def step_events(freefem_log: str) -> dict[int, StepEvents]:
             pending.cuts += 1
         elif line.startswith("WARNING step ") and "distort the mesh" in line:
             pending.halvings += 1
-        elif line.startswith("erosion: ") and ("crushes" in line or "slivers of" in line):
+        elif line.startswith("WARNING erosion: removed "):
             pending.erosions += 1       # in an increment, or the slivers before the step
+        elif line.startswith("loading: nt="):
+            pending = StepEvents()      # a resumed run: what its killed step said is gone
         elif line.startswith("remesh: distorted move"):
             pending.remeshes += 1
     return events
@@ -140,6 +144,8 @@ def budget(run_dir: Path) -> dict:
     walls = step_walls(lines)
     steps = curve["step"].astype(int)
     cpu = np.diff(np.concatenate([[0.0], curve["wall_time"]]))
+    # the program's clock starts again from 0 when a run is resumed
+    cpu = np.where(cpu < 0, curve["wall_time"], cpu)
     rows = []
     for k, s in enumerate(steps):
         ev = events.get(int(s), StepEvents())
@@ -180,6 +186,9 @@ def main(argv=None) -> int:
               "not started)", file=sys.stderr)
         return 2
     b = budget(a.run_dir)
+    if not b["rows"]:
+        print(f"{a.run_dir}: the loading has not finished a step yet")
+        return 0
     print(f"run {a.run_dir}: {_hms(b['elapsed_s'])} from the first line of run.log to the last")
     print(f"{'stage':>10s} {'start':>9s} {'end':>9s} {'wall':>9s}")
     for name, (t0, t1) in b["stages"].items():

@@ -242,6 +242,11 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
         except LoadingIncomplete as exc:
             # What was reached is probed and reported; the report says where it stopped.
             reporter.info(f"load: WARNING: {exc}. The run goes on with the states reached.")
+        except (KeyboardInterrupt, SystemExit):
+            if ahead is not None:       # interrupted: the running probes are not waited for
+                ahead.abort()
+                ahead = None
+            raise
         finally:
             if ahead is not None:
                 outcome = ahead.finish()

@@ -41,6 +41,10 @@ def _worker_init(parent_pid: int, poll_s: float = 1.0) -> None:
     from the watcher thread.
     """
     def _exit(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # a second one would cut the clean-up
+        # the pool's worker loop takes the SystemExit for a task's result and would wait
+        # for the next task: once the running one has cleaned up, end the process
+        threading.Timer(2.0, os._exit, args=(128 + signum,)).start()
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, _exit)
@@ -49,10 +53,6 @@ def _worker_init(parent_pid: int, poll_s: float = 1.0) -> None:
         while os.getppid() == parent_pid:
             time.sleep(poll_s)
         os.kill(os.getpid(), signal.SIGTERM)
-        # the pool's worker loop catches the SystemExit as a task's result and would wait
-        # for the next task: once the running one has cleaned up, end the process
-        time.sleep(5 * poll_s)
-        os._exit(128 + signal.SIGTERM)
 
     threading.Thread(target=_watch_parent, name="parent-watch", daemon=True).start()
 
@@ -161,6 +161,23 @@ class ProbeAhead:
                 self.submit_ready()
             except Exception as exc:  # noqa: BLE001 - a look that fails is tried again
                 self.log(f"probe ahead: {exc}")
+
+    def abort(self) -> None:
+        """Stop at once (the run is interrupted): cancel what has not started and end the
+        workers, whose SIGTERM kills the FreeFEM program each is running
+        (:func:`_worker_init`). A ``kill`` of ``cemgran run`` otherwise waited in
+        :meth:`finish` for the running probes, minutes each."""
+        self._stop.set()
+        with self._lock:
+            for fut in self.futures.values():
+                fut.cancel()
+        # the pool's own processes (a private attribute of ProcessPoolExecutor, read before
+        # shutdown clears it; another executor has none)
+        procs = list((getattr(self.pool, "_processes", None) or {}).values())
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
 
     def finish(self) -> dict[Task, str]:
         """Stop watching, cancel the probes not yet started and wait for the running ones.

@@ -116,9 +116,12 @@ from cemgran.probe_ahead import ProbeAhead
 
 
 def slow_probe(args):
-    # a child of its own, like the FreeFEM program a probe runs
+    # a child of its own, started as cemgran.freefem.run starts a FreeFEM program (it dies
+    # with its parent)
     import subprocess
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    from cemgran.freefem import _die_with_parent
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"],
+                             preexec_fn=_die_with_parent)
     (Path(args[1]) / "worker.pids").write_text(f"{os.getpid()} {child.pid}")
     try:
         child.wait()
@@ -134,6 +137,11 @@ if __name__ == "__main__":
     d.mkdir(parents=True)
     (d / "mesh.msh").write_text("mesh")
     (d / "fields.txt").write_text("END")
+    if sys.argv[2:] == ["abort"]:          # as the pipeline does on an interrupt
+        while not (out / "worker.pids").is_file():
+            time.sleep(0.05)
+        ahead.abort()
+        sys.exit(0)
     time.sleep(600)
 '''
 
@@ -163,6 +171,29 @@ def test_a_probe_worker_ends_with_its_killed_run(tmp_path):
         assert _alive(worker) and _alive(child)
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
+        wait_for(lambda: not _alive(worker) and not _alive(child), timeout=15)
+    finally:
+        parent.kill()
+        if pids.is_file():
+            for pid in map(int, pids.read_text().split()):
+                if _alive(pid):
+                    os.kill(pid, signal.SIGKILL)
+
+
+def test_an_interrupted_run_ends_its_running_probes_at_once(tmp_path):
+    # Ctrl-C or a kill of `cemgran run` during the loading: ProbeAhead.abort ends the
+    # workers and their programs instead of waiting for the probes (minutes each).
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(ORPHAN_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path), "abort"])
+    pids = tmp_path / "worker.pids"
+    try:
+        assert parent.wait(timeout=90) == 0      # the probe itself would sleep 600 s
+        worker, child = map(int, pids.read_text().split())
         wait_for(lambda: not _alive(worker) and not _alive(child), timeout=15)
     finally:
         parent.kill()

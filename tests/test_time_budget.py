@@ -36,11 +36,19 @@ PROGRESS step=1 strain=0.0002 iters=3
 WARNING step 2: no convergence in 25 iterations (residual 0.06), cutting the increment
 WARNING step 2: the move would distort the mesh (min area -1e-9 vs 1e-6; ...), halving the increment
 erosion: the ALE motion crushes a sliver of bond 100313 at (1, 2), quality 1e-5, area 1e-9
+WARNING erosion: removed 1 bond triangles (1 crushed), area 1e-9 mm2
 remesh: distorted move (min area -1 vs 1, region 100 at (1, 2))
 PROGRESS step=2 strain=0.0004 iters=40
 PROGRESS step=3 strain=0.0006 iters=2
 erosion: 2 bond slivers of quality below 0.001
+WARNING erosion: removed 2 bond triangles (2 crushed), area 1e-9 mm2
 PROGRESS step=4 strain=0.0008 iters=7
+erosion: 1 bond slivers of quality below 0.001
+WARNING erosion refused: 1 crushed triangles, eroded area 0.02 mm2 against at most 0.01
+PROGRESS step=5 strain=0.001 iters=3
+WARNING step 6: no convergence in 25 iterations (residual 0.06), cutting the increment
+loading: nt=10 nv=8 ndof=40
+PROGRESS step=6 strain=0.0012 iters=4
 """
 
 
@@ -67,6 +75,8 @@ def test_step_events_belong_to_the_next_progress_line(tb):
     assert ev[2].kind() == "re-meshed"          # the costliest thing a step did names it
     assert ev[3].regular
     assert ev[4].erosions == 1 and ev[4].kind() == "eroded"   # slivers before the step
+    assert ev[5].regular                        # an erosion refused is not one
+    assert ev[6].regular                        # the killed attempt before a resume
 
 
 def test_budget_groups_cpu_by_kind(tb, tmp_path):
@@ -77,10 +87,12 @@ def test_budget_groups_cpu_by_kind(tb, tmp_path):
             " nt nv ndof iterations residual remeshed contact_length d_int_remesh_change"
             " bead_area d_int ep_max substeps wall_time body_contacts eroded_area")
     rows = ["1 0.0002 3 0 0.77 0 0 300 10 8 40 3 1e-7 0 0 0 200 0 0 1 50 0 0",
-            "2 0.0004 6 0 0.77 0 0 300 10 8 40 40 1e-7 1 0 0 200 0 0 3 250 0 0"]
+            "2 0.0004 6 0 0.77 0 0 300 10 8 40 40 1e-7 1 0 0 200 0 0 3 250 0 0",
+            # resumed: the program's clock starts again
+            "3 0.0006 6 0 0.77 0 0 300 10 8 40 2 1e-7 0 0 0 200 0 0 1 30 0 0"]
     (tmp_path / "loading" / "curve.txt").write_text("\n".join([cols, *rows]) + "\n")
     b = tb.budget(tmp_path)
-    assert b["kinds"]["regular"]["cpu_s"] == pytest.approx(50.0)
+    assert b["kinds"]["regular"]["cpu_s"] == pytest.approx(50.0 + 30.0)
     assert b["kinds"]["re-meshed"]["cpu_s"] == pytest.approx(200.0)
     assert b["kinds"]["re-meshed"]["iterations"] == 40
     assert b["probes_ahead_done"] == 1
