@@ -154,6 +154,16 @@ def _alive(pid):
         return False
 
 
+def _kill_all(parent, pids):
+    import signal
+
+    parent.kill()
+    if pids.is_file():
+        for pid in map(int, pids.read_text().split()):
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
 def test_a_probe_worker_ends_with_its_killed_run(tmp_path):
     # kill -9 of `cemgran run` during a probe ahead: its worker process, and the program
     # the probe was running, end too instead of going on with the queued probes.
@@ -173,17 +183,12 @@ def test_a_probe_worker_ends_with_its_killed_run(tmp_path):
         parent.wait()
         wait_for(lambda: not _alive(worker) and not _alive(child), timeout=15)
     finally:
-        parent.kill()
-        if pids.is_file():
-            for pid in map(int, pids.read_text().split()):
-                if _alive(pid):
-                    os.kill(pid, signal.SIGKILL)
+        _kill_all(parent, pids)
 
 
 def test_an_interrupted_run_ends_its_running_probes_at_once(tmp_path):
     # Ctrl-C or a kill of `cemgran run` during the loading: ProbeAhead.abort ends the
     # workers and their programs instead of waiting for the probes (minutes each).
-    import signal
     import subprocess
     import sys
 
@@ -196,8 +201,4 @@ def test_an_interrupted_run_ends_its_running_probes_at_once(tmp_path):
         worker, child = map(int, pids.read_text().split())
         wait_for(lambda: not _alive(worker) and not _alive(child), timeout=15)
     finally:
-        parent.kill()
-        if pids.is_file():
-            for pid in map(int, pids.read_text().split()):
-                if _alive(pid):
-                    os.kill(pid, signal.SIGKILL)
+        _kill_all(parent, pids)
