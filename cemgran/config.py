@@ -249,15 +249,22 @@ class LoadingConfig:
         step after step). 0 (the default): erosion only as the last resort. ``paper-x``
         sets 1e-3: from px20's checkpoints its step 36 then passes without a re-mesh
         (511k dofs kept instead of 693k) and steps 58-61 take 14, 13, 6, 6 Newton
-        iterations instead of 18, 22, 28, 38; eroded at the start of step 36 as well
-        (session 15), the wedge of bond 100791 no longer holds that step up (7 Newton
-        iterations instead of 153, from px23's checkpoint 30). On the two-bead squeezed
+        iterations instead of 18, 22, 28, 38 (see also ``slivers_before``). On the two-bead
+        squeezed
         bond of the tests it stops the loading at 2.4-2.6 % instead of reaching 3 %.
     stall_iterations : int
         An increment is cut when this many Newton iterations have not brought its
         residual 10 % below its best while it is above 1e-3, whatever the iteration
         matrix (0, the default: only the elastic fallback's own rule, 20 iterations).
-        ``paper-x`` sets 8 (see the README, session 15).
+        Off in every preset: 8 made ``paper-x``'s steps 35-36 from px23's checkpoint 30
+        take 68 and 117 iterations instead of 119 and 153 (the same states), but no
+        full run has shown it alone (see the README, session 15).
+    slivers_before : bool
+        Also erode the bond slivers below ``sliver_quality`` at the start of every load
+        step (False, the default: only those an ALE motion would turn over). On
+        ``paper-x`` it made step 36 take 7 iterations instead of 153 (px23's checkpoint
+        30), but the full run px24 stopped at 1.37 % after a balance that failed
+        following such an erosion, and its 0.8 % state's probes crashed (session 15).
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -280,6 +287,7 @@ class LoadingConfig:
     erosion_max_fraction: float = 1e-3
     sliver_quality: float = 0.0
     stall_iterations: int = 0
+    slivers_before: bool = False
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -406,7 +414,6 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
         "loading.sliver_quality": 1e-3,
-        "loading.stall_iterations": 8,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },
