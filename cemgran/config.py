@@ -249,9 +249,9 @@ class LoadingConfig:
         step after step). 0 (the default): erosion only as the last resort. ``paper-x``
         sets 1e-3: from px20's checkpoints its step 36 then passes without a re-mesh
         (511k dofs kept instead of 693k) and steps 58-61 take 14, 13, 6, 6 Newton
-        iterations instead of 18, 22, 28, 38 (see also ``slivers_before``). On the two-bead
-        squeezed
-        bond of the tests it stops the loading at 2.4-2.6 % instead of reaching 3 %.
+        iterations instead of 18, 22, 28, 38 (see also ``slivers_before``). On the
+        two-bead squeezed bond of the tests it stops the loading at 2.4-2.6 % instead of
+        reaching 3 %.
     stall_iterations : int
         An increment is cut when this many Newton iterations have not brought its
         residual 10 % below its best while it is above 1e-3, whatever the iteration
