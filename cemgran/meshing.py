@@ -148,10 +148,13 @@ def read_msh(path: str | Path) -> Msh:
     """Read an ASCII MSH 2.2 file (the format written by :func:`mesh_stage`).
 
     Only 2-node lines (type 1) and 3-node triangles (type 2) are kept; the first
-    element tag (the physical group) is returned as the element's tag.
+    element tag (the physical group) is returned as the element's tag. A
+    ``$CemgranScale`` section (the FreeFEM programs' meshes, ``edp/mesh_file.idp``) gives
+    the factor the coordinates were written times; they are divided by it.
     """
     path = Path(path)
     lines = path.read_text().split("\n")
+    scale = 1.0
     nodes = None
     tris = ttags = edges = etags = None
     fmt_ok = False
@@ -165,6 +168,9 @@ def read_msh(path: str | Path) -> Msh:
             if binary != "0":
                 raise ValueError(f"{path}: binary MSH is not supported")
             fmt_ok = True
+            i += 2
+        elif head == "$CemgranScale":
+            scale = float(lines[i + 1])
             i += 2
         elif head == "$Nodes":
             n = int(lines[i + 1])
@@ -196,6 +202,8 @@ def read_msh(path: str | Path) -> Msh:
             i += 1
     if not fmt_ok or nodes is None or tris is None:
         raise ValueError(f"{path}: not an MSH 2.2 mesh")
+    if scale != 1.0:
+        nodes /= scale
     return Msh(nodes=nodes, triangles=tris.reshape(-1, 3), triangle_tags=ttags,
                edges=edges.reshape(-1, 2), edge_tags=etags)
 

@@ -219,8 +219,9 @@ def bead_gathers(receiver_bead: np.ndarray) -> dict[int, np.ndarray]:
 def mesh_file_format(path: str | Path) -> str:
     """``"gmsh"`` for an MSH 2.2 file, ``"freefem"`` for a ``savemesh`` file.
 
-    The loading and wave programs write a mesh that bamg refuses to save (bodies whose free
-    surfaces touch) in MSH 2.2 under the same name (``edp/mesh_file.idp``).
+    The loading and wave programs write every mesh in MSH 2.2 (``edp/mesh_file.idp``:
+    ``savemesh`` goes through bamg, which refuses some loaded meshes and drops triangles
+    of others); runs made before that hold ``savemesh`` files.
     """
     with Path(path).open() as fh:
         return "gmsh" if fh.readline().startswith("$MeshFormat") else "freefem"
@@ -229,7 +230,8 @@ def mesh_file_format(path: str | Path) -> str:
 def read_freefem_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A FreeFEM mesh file: vertices (nv, 2), triangles (nt, 3; 0-based), regions.
 
-    Written by ``savemesh`` or, where bamg refused it, in MSH 2.2 (:func:`mesh_file_format`).
+    MSH 2.2 (the loading and wave programs) or ``savemesh`` (older runs); see
+    :func:`mesh_file_format`.
     """
     if mesh_file_format(path) == "gmsh":
         from .meshing import read_msh
@@ -330,7 +332,7 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
     if remesh_h > 0:
         # Vertices of a uniform mesh of size h: area / (h² √3/2), the area bounded by the
         # bounding box; a generous margin, since adaptmesh truncates silently at nbvx.
-        x0, x1, y0, y1 = _mesh_bbox(local_mesh, mesh_format)
+        x0, x1, y0, y1 = _mesh_bbox(local_mesh)
         nbvx = int(4 * (x1 - x0) * (y1 - y0) / (remesh_h ** 2 * math.sqrt(3) / 2)) + 20000
         if bond_size_factor < 1:
             nbvx *= 3       # the refined bonds: a few per cent of the area at (1/0.3)² density
@@ -373,8 +375,8 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         Directory of the run (created; receives the program, a copy of the inputs and the
         raw outputs).
     mesh_file : path-like
-        The state's mesh: gmsh MSH 2.2 (from cemgran.meshing) or a FreeFEM ``savemesh``
-        file (a loading state).
+        The state's mesh: gmsh MSH 2.2 (cemgran.meshing or a loading state) or a FreeFEM
+        ``savemesh`` file (a loading state of an older run).
     materials : WaveMaterials
         Undamaged phase properties.
     frequency_MHz : float
@@ -482,16 +484,9 @@ def state_mesh_notice(summary: dict) -> str | None:
             "for FreeFEM's trunc: its boundary was taken as read")
 
 
-def _mesh_bbox(path: Path, fmt: str) -> tuple[float, float, float, float]:
+def _mesh_bbox(path: Path) -> tuple[float, float, float, float]:
     """x/y bounds of the vertices of a gmsh MSH 2.2 or FreeFEM mesh file."""
-    lines = path.read_text().split("\n")
-    if fmt == "gmsh":
-        i = lines.index("$Nodes")
-        n = int(lines[i + 1])
-        xy = np.loadtxt(lines[i + 2:i + 2 + n], usecols=(1, 2), ndmin=2)
-    else:
-        nv = int(lines[0].split()[0])
-        xy = np.loadtxt(lines[1:1 + nv], usecols=(0, 1), ndmin=2)
+    xy = read_freefem_mesh(path)[0]
     x, y = xy[:, 0], xy[:, 1]
     return float(x.min()), float(x.max()), float(y.min()), float(y.max())
 
@@ -791,7 +786,7 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
             h["energy"].attrs["columns"] = "t_us, energy_MPa_mm2"
         if res.snapshots:
             g = h.create_group("snapshots")
-            g.attrs["mesh"] = "wave_mesh.msh (FreeFEM savemesh, beside this file)"
+            g.attrs["mesh"] = "wave_mesh.msh (MSH 2.2, beside this file)"
             for k, (t, vals) in enumerate(res.snapshots):
                 ds = g.create_dataset(f"{k}", data=vals, compression="gzip")
                 ds.attrs["t_us"] = t

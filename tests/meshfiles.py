@@ -20,3 +20,24 @@ def savemesh_to_msh22(src, dst):
         a, b, c, reg = t.split()
         out.append(f"{nbe + k + 1} 2 2 {reg} {reg} {a} {b} {c}")
     Path(dst).write_text("\n".join(out + ["$EndElements", ""]))
+
+
+def msh22_to_savemesh(src, dst):
+    """An MSH 2.2 file of edp/mesh_file.idp rewritten as FreeFEM's savemesh writes a mesh
+    (the format of checkpoints and states in older runs): same vertex, triangle and edge
+    order, 17 digits, vertex labels from the boundary edges (0 inside)."""
+    lines = Path(src).read_text().split("\n")
+    i = lines.index("$Nodes")
+    nv = int(lines[i + 1])
+    xy = [ln.split()[1:3] for ln in lines[i + 2:i + 2 + nv]]
+    j = lines.index("$Elements")
+    rows = [ln.split() for ln in lines[j + 2:j + 2 + int(lines[j + 1])]]
+    edges = [(r[5], r[6], r[3]) for r in rows if r[1] == "1"]
+    tris = [(r[5], r[6], r[7], r[3]) for r in rows if r[1] == "2"]
+    vlab = ["0"] * nv
+    for a, b, lab in edges:
+        vlab[int(a) - 1] = vlab[int(b) - 1] = lab
+    out = [f"{nv} {len(tris)} {len(edges)}"]
+    out += [f"{x} {y} {lab}" for (x, y), lab in zip(xy, vlab)]
+    out += [" ".join(t) for t in tris] + [" ".join(e) for e in edges]
+    Path(dst).write_text("\n".join(out + [""]))

@@ -14,10 +14,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from meshfiles import savemesh_to_msh22
+from meshfiles import msh22_to_savemesh
 
 from cemgran.config import preset, validate, with_value
 from cemgran.loading import load_stage, oedometer_analytic
+from cemgran.probing import mesh_file_format, read_freefem_mesh
 
 pytestmark = pytest.mark.freefem
 if shutil.which("FreeFem++") is None:
@@ -72,7 +73,9 @@ def test_block_follows_the_analytic_oedometer(block_run):
         sd = d / "loading" / "states" / name
         assert (sd / "mesh.msh").is_file()
         text = (sd / "damage.txt").read_text().split()
-        assert int(text[0]) == 3 * int((sd / "mesh.msh").read_text().split()[1])
+        _, tri, _ = read_freefem_mesh(sd / "mesh.msh")
+        assert mesh_file_format(sd / "mesh.msh") == "gmsh"
+        assert int(text[0]) == 3 * len(tri)
         assert (sd / "state.vtu").is_file()
 
 
@@ -103,9 +106,10 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
                                    rtol=1e-10, atol=1e-14)
 
 
-def test_resume_from_a_checkpoint_written_in_msh22_gives_the_same_curve(block_run, tmp_path):
-    # Where bamg refuses a state's mesh the program writes the checkpoint's mesh in MSH 2.2
-    # (edp/mesh_file.idp); a resume must read it so and end where the uninterrupted run did.
+def test_resume_from_an_older_runs_savemesh_checkpoint_gives_the_same_curve(block_run, tmp_path):
+    # The program writes every mesh in MSH 2.2 (edp/mesh_file.idp); an older run's
+    # checkpoints hold savemesh files. A resume must read those too and end where the
+    # uninterrupted run did.
     cfg, d0, path0, _ = block_run
     d = tmp_path / "run"
     mesh_block(cfg, d)
@@ -115,8 +119,9 @@ def test_resume_from_a_checkpoint_written_in_msh22_gives_the_same_curve(block_ru
         if ck.name != "step_30":
             shutil.rmtree(ck)
     msh = d / "loading" / "ckpt" / "step_30" / "mesh.msh"
-    savemesh_to_msh22(msh, msh)
-    assert msh.read_text().startswith("$MeshFormat")
+    assert mesh_file_format(msh) == "gmsh"
+    msh22_to_savemesh(msh, msh)
+    assert mesh_file_format(msh) == "freefem"
     path = load_stage(cfg, d, resume=True)
     with h5py.File(path) as f, h5py.File(path0) as g:
         assert f.attrs["resumed_from_step"] == 30

@@ -5,12 +5,13 @@
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
 ``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
-``edp/verify_mesh_file.edp``: a mesh bamg refuses, written and read back by mesh_file.idp;
+``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation.
 """
 
 import math
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ import pytest
 from cemgran.config import preset
 from cemgran.freefem import EDP_DIR, FreeFemError, run, write_pref
 from cemgran.loading import oedometer_analytic
+
+DATA = Path(__file__).parent / "data"
 
 pytestmark = pytest.mark.freefem
 if shutil.which("FreeFem++") is None:
@@ -287,29 +290,43 @@ def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path)
         nodes, segments, par["delta"], par["tol"])
 
 
-def test_a_mesh_bamg_refuses_is_written_in_msh22_and_read_back_exactly(tmp_path):
+def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back_exactly(
+        tmp_path):
     # Two bodies whose free surfaces overlap: savemesh (bamg) refuses the mesh, as it
-    # refused paper-x's last state. SaveMeshOrGmsh writes it in MSH 2.2 instead, and
-    # ReadMeshAnyFormat gives back the same vertices, triangles, regions and edges.
+    # refused paper-x's last state. A patch of px24's step 40, a bond piece overlapping the
+    # rest of its bond across an eroded sliver's void: savemesh writes it without 19 of its
+    # 54 triangles (px24's checkpoint lost 8 so, and readmesh of it crashed). A mesh of
+    # triangles below gmshload's area floor. WriteGmshMesh and ReadMeshAnyFormat give back
+    # the same vertices, triangles, regions and edges.
     from cemgran.probing import mesh_file_format, read_freefem_mesh
 
     prog = _program(tmp_path, "verify_mesh_file.edp")
-    out = run(prog, args=["-out", "mesh_file.txt"], timeout=60)
+    shutil.copy(DATA / "overlapping_bond_patch.msh", tmp_path)
+    run(prog, args=["-out", "mesh_file.txt", "-patch", "overlapping_bond_patch.msh"],
+        timeout=60)
     got = {k: float(v) for k, v in
            (ln.split() for ln in (tmp_path / "mesh_file.txt").read_text().splitlines())}
-    assert got["ok_saved"] == 1 and got["lap_saved"] == 2
-    assert "bamg refused" in out
-    assert got["lap_xy_err"] == 0.0          # 17 digits: the coordinates exactly
-    assert got["lap_tri_diff"] == 0 and got["lap_edge_diff"] == 0 and got["lap_p1_err"] == 0
-    assert got["lap_nt"] == got["lap_nt0"] == 144 and got["lap_nbe"] == got["lap_nbe0"] == 48
+    # what savemesh makes of them: the valid mesh whole, the overlap refused, the patch cut
+    assert got["ok_savemesh_nt"] == 144 and got["lap_savemesh_nt"] == -1
+    assert got["patch_savemesh_nt"] < got["patch_nt0"] == 54
+    for tag, nt, nbe in (("ok", 144, 42), ("lap", 144, 48), ("patch", 54, 33), ("tiny", 8, 8)):
+        assert got[f"{tag}_xy_err"] == 0.0          # 17 digits: the coordinates exactly
+        assert got[f"{tag}_tri_diff"] == 0 and got[f"{tag}_edge_diff"] == 0
+        assert got[f"{tag}_p1_err"] == 0
+        assert got[f"{tag}_nt"] == got[f"{tag}_nt0"] == nt
+        assert got[f"{tag}_nbe"] == got[f"{tag}_nbe0"] == nbe
     assert got["lap_area"] == pytest.approx(2.3, rel=1e-12)   # 1 + 1.3 (the overlap counts twice)
-    # the savemesh file of the valid mesh: same triangles, 12 digits
-    assert got["ok_tri_diff"] == 0 and 0 < got["ok_xy_err"] < 1e-10
+    # an older run's savemesh file is still read, to the same triangles
+    assert got["ok_sm_tri_diff"] == 0 and got["ok_sm_nt"] == 144
     # Python reads both formats alike
     assert mesh_file_format(tmp_path / "lap.msh") == "gmsh"
-    assert mesh_file_format(tmp_path / "ok.msh") == "freefem"
+    assert mesh_file_format(tmp_path / "ok_savemesh.msh") == "freefem"
+    # triangles of 1.25e-11 (gmshload's floor is 1e-8): scaled by 2^20 in the file, exact
+    xy, tri, _ = read_freefem_mesh(tmp_path / "tiny.msh")
+    assert tri.shape == (8, 3) and xy.max() == 1e-5 and sorted(set(xy[:, 0])) == [0, 5e-6, 1e-5]
+    assert got["tiny_area"] == pytest.approx(1e-10, rel=1e-12)
     # (side by side the bodies share the 7 vertices of x = 1; overlapping, none)
-    for name, nv in (("ok", 91), ("lap", 98)):
+    for name, nv in (("ok", 91), ("ok_savemesh", 91), ("lap", 98)):
         xy, tri, reg = read_freefem_mesh(tmp_path / f"{name}.msh")
         assert xy.shape == (nv, 2) and tri.shape == (144, 3)
         np.testing.assert_array_equal(np.unique(reg), [1, 2])
