@@ -265,6 +265,13 @@ class LoadingConfig:
         ``paper-x`` it made step 36 take 7 iterations instead of 153 (px23's checkpoint
         30), but the full run px24 stopped at 1.37 % after a balance that failed
         following such an erosion, and its 0.8 % state's probes crashed (session 15).
+    sliver_flips : bool
+        Repair a bond sliver below ``sliver_quality`` by flipping its longest edge with
+        the neighbouring triangle of the same bond (``edp/flip.idp``) before any erosion
+        of it, at the start of a step (with ``slivers_before``) and when an ALE motion
+        would turn it over; the slivers a flip cannot mend are eroded as before. An eroded
+        sliver leaves a void the material then goes through (px24: 2.5e-4 mm2 folded over
+        after the 2.3e-6 mm2 eroded from bond 100366). False, the default.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -288,6 +295,7 @@ class LoadingConfig:
     sliver_quality: float = 0.0
     stall_iterations: int = 0
     slivers_before: bool = False
+    sliver_flips: bool = False
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5

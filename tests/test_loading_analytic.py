@@ -193,3 +193,10 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     assert 'sliversBefore = getARGV("-slivers-before", 0);' in text
     cfg_on = with_value(cfg, "loading.slivers_before", True)
     assert template_context(cfg_on, tmp_path)["slivers_before"] == 1
+    # the sliver flip (edp/flip.idp): off unless asked for, then rendered on
+    assert template_context(preset("paper-x"), tmp_path)["sliver_flips"] == 0
+    assert 'sliverFlips = getARGV("-sliver-flips", 0);' in text
+    cfg_flip = with_value(cfg, "loading.sliver_flips", True)
+    prog_flip, _ = render_program(cfg_flip, tmp_path / "flip")
+    assert 'sliverFlips = getARGV("-sliver-flips", 1);' in prog_flip.read_text()
+    assert 'include "flip.idp"' in prog_flip.read_text()

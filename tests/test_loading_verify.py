@@ -6,7 +6,8 @@
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
 ``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
-``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation.
+``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
+``edp/verify_flip.edp``: a bond sliver flipped away with its neighbour, the state's integrals kept.
 """
 
 import math
@@ -384,6 +385,27 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     assert got["sliver_bond"] >= 1 and got["sliver_bead"] >= 1
     assert got["sliver_marked"] == got["sliver_marked_bond"] == got["sliver_bond"]
     assert got["sliver_ok"] == 1 and got["sliver_removed"] == got["sliver_marked"]
+
+
+def test_a_bond_sliver_is_flipped_away_with_its_neighbour_and_the_state_integrals_kept(tmp_path):
+    """edp/verify_flip.edp: a cap sliver in the bond and one in a bead (checks listed there)."""
+    prog = _program(tmp_path, "verify_flip.edp")
+    run(prog, args=["-out", "flip.txt"], timeout=60)
+    got = {k: float(v) for k, v in
+           (ln.split() for ln in (tmp_path / "flip.txt").read_text().splitlines())}
+    # the bond's sliver goes, by one flip of two triangles; the bead's is left as it is
+    assert got["bond_slivers_before"] == 1 and got["bond_slivers_after"] == 0
+    assert got["bead_slivers_before"] == 1 and got["bead_slivers_after"] == 1
+    assert got["flipped"] == 1 and got["changed"] == 2
+    # nothing removed or moved: same vertices, regions, labels, areas
+    assert got["nt_diff"] == 0 and got["nv_diff"] == 0 and got["xy_err"] == 0
+    assert got["label_diff"] == 0 and got["region_diff"] == 0
+    assert got["bond_area_err"] < 1e-14 and got["bead_area_err"] == 0
+    # the state: every other triangle's dofs as they were, the flipped pair at its mean,
+    # so that every field's integral is kept
+    assert got["other_diff"] == 0 and got["pair_spread"] == 0
+    for f in ("sxx", "syy", "sxy", "szz", "ep", "d", "dprate"):
+        assert got[f"int_err_{f}"] < 1e-12, f
 
 
 def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
