@@ -271,7 +271,7 @@ class LoadingConfig:
         of it, at the start of a step (with ``slivers_before``) and when an ALE motion
         would turn it over; the slivers a flip cannot mend are eroded as before. An eroded
         sliver leaves a void the material then goes through (px24: 2.5e-4 mm2 folded over
-        after the 2.3e-6 mm2 eroded from bond 100366). False, the default.
+        after the 1.6e-6 mm2 eroded from bond 100366). False, the default.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
