@@ -467,6 +467,34 @@ def read_state_fields(path: str | Path) -> StateFields:
                        bond_damage=b[:, 0], bond_eps_p_max=b[:, 1], bond_d_max=b[:, 2])
 
 
+def checkpoint_to_resume(work: Path, sha: str) -> int | None:
+    """The checkpoint a resumed loading starts from: the last complete one, if written by
+    the program whose sha256 is ``sha`` (another program's would not give the same run)."""
+    stamp = work / "ckpt" / "program.sha256"
+    if not stamp.is_file() or stamp.read_text().strip() != sha:
+        return None
+    return latest_checkpoint(work)
+
+
+def states_kept_on_resume(cfg: RunConfig, run_dir: str | Path) -> list[str]:
+    """The stored states a resumed ``load_stage(cfg, run_dir, resume=True)`` keeps.
+
+    Those of the load steps up to the checkpoint it resumes from (the later ones are
+    written again), complete on disk; none when it would start over.
+    """
+    run_dir = Path(run_dir)
+    work = run_dir / "loading"
+    if not (run_dir / "mesh" / "loading.msh").is_file() or not (work / "ckpt").is_dir():
+        return []
+    _, sha = render_program(cfg, run_dir)
+    start = checkpoint_to_resume(work, sha)
+    if start is None:
+        return []
+    return [name for step, name, _ in state_steps(cfg) if step <= start
+            and (work / "states" / name / "fields.txt").is_file()
+            and (work / "states" / name / "mesh.msh").is_file()]
+
+
 def latest_checkpoint(work: Path) -> int | None:
     """The last complete checkpoint step in ``work/ckpt`` (its state ends with END)."""
     best = None
@@ -725,11 +753,9 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     work = run_dir / "loading"
     program, sha = render_program(cfg, run_dir, tangent=tangent, **options)
     stamp = work / "ckpt" / "program.sha256"
-    start = None
+    start = checkpoint_to_resume(work, sha) if resume else None
     stamped = stamp.read_text().strip() if resume and stamp.is_file() else None
-    if stamped == sha:
-        start = latest_checkpoint(work)
-    elif stamped is not None and latest_checkpoint(work) is not None:
+    if stamped is not None and stamped != sha and latest_checkpoint(work) is not None:
         # A checkpoint of another program (a changed config or cemgran) would not give
         # the uninterrupted run's result: say so, since the run starts over.
         print(f"cemgran load: the loading program changed since {work / 'ckpt'} was "

@@ -142,9 +142,16 @@ def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: st
     return rows
 
 
+class DoubletSkipped(ValueError):
+    """The records are too short for one moving window: the run has no doublet."""
+
+
 def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency: float
                   ) -> list[dict]:
-    """The doublet (MWCS) δv = δl − δt series over consecutive states (Figure 14)."""
+    """The doublet (MWCS) δv = δl − δt series over consecutive states (Figure 14).
+
+    Raises :class:`DoubletSkipped` when the records are shorter than the MWCS window.
+    """
     chosen = select_probes(probes, direction, frequency)
     if len(chosen) < 2:
         return []
@@ -166,12 +173,18 @@ def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency:
     fmin = min(d.mwcs_fmin_MHz, 0.5 * frequency)
     window = max(d.mwcs_window_us, 4.0 / frequency)
     step = max(d.mwcs_step_us, window / 4)
+    tmin = max(d.tmin_us, float(t[0]))
+    if tmax - tmin < window:
+        # a short record (a block has no coda): no window to compare, not a failed run
+        raise DoubletSkipped(f"doublet at {frequency:g} MHz skipped: the records' "
+                             f"[{tmin:.3g}, {tmax:.3g}] µs are shorter than the MWCS window "
+                             f"{window:.3g} µs (set probe.duration_us or dvv.mwcs_window_us)")
     rows = dvv.doublet_series(
         {p["state"]: r["traces"][on] for p, r in zip(chosen, recs)},
         [p["strain"] for p in chosen], [float(r["attrs"]["thickness_mm"]) for r in recs],
         t, method="mwcs", window=window, step=step, fmin=fmin, fmax=fmax,
         smoothing=d.mwcs_smoothing, min_coherence=d.mwcs_min_coherence,
-        tmin=max(d.tmin_us, float(t[0])), tmax=tmax)
+        tmin=tmin, tmax=tmax)
     return [{"name": r["state"], "strain": r["strain"], "dl": r["dl"], "dt": r["dt"],
              "dv": r["dv"], "dv_linear": r["dv_linear"], "error": r["error"],
              "pair_dv": r["pair_dv"], "pair_error": r["pair_error"]} for r in rows]
@@ -215,12 +228,18 @@ def measure_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
         "loading": {k: info["attrs"].get(k) for k in ("M0_GPa", "strain_first_plastic",
                                                        "strain_first_damage")} if info else {},
         "states": velocity_table(cfg, probes, info, axis, f_lo),
-        "doublet": doublet_table(cfg, probes, axis, f_hi),
+        "doublet": [],
         # The time of flight of the doublet's own pulses, which the paper sets beside the
         # doublet in Figure 14b ("from the same dynamic simulations").
         "states_doublet_frequency": (velocity_table(cfg, probes, info, axis, f_hi)
                                      if f_hi != f_lo else []),
     }
+    try:
+        result["doublet"] = doublet_table(cfg, probes, axis, f_hi)
+    except DoubletSkipped as exc:
+        result["doublet_skipped"] = str(exc)
+        if reporter is not None:
+            reporter.info(f"measure: WARNING: {exc}")
     if {"x", "y"} <= set(dirs):
         result["anisotropy"] = anisotropy_table(cfg, probes, info, out, f_lo)
     if reporter is not None:

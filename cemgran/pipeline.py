@@ -22,6 +22,7 @@ from pathlib import Path
 from . import __version__
 from .config import RunConfig
 from .progress import Reporter, format_duration
+from .resources import ResourceMeter, StageResources, format_mib, kernel_peak_process_mib
 from .store import atomic_write_text, digest
 
 
@@ -53,6 +54,11 @@ STAGES = (
     Stage("report", (), ("report/summary.json", "report/summary.md")),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
+
+
+# Seconds between two samples of the run's memory (cemgran.resources): a stage's peak
+# lasting less can be missed; the paper-scale stages hold theirs for minutes.
+RESOURCE_SAMPLE_S = 1.0
 
 
 class StageError(RuntimeError):
@@ -99,14 +105,18 @@ def stage_keys(cfg: RunConfig) -> dict[str, str]:
     return keys
 
 
-def _read_done(out: Path) -> dict[str, str]:
-    path = out / "stages.json"
+def _read_json(path: Path) -> dict:
+    """A JSON table of the run directory; empty when missing or cut by a kill."""
     if not path.is_file():
         return {}
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError:
         return {}
+
+
+def _read_done(out: Path) -> dict[str, str]:
+    return _read_json(out / "stages.json")
 
 
 def _record_done(out: Path, done: dict[str, str]) -> None:
@@ -185,9 +195,11 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
         for later in STAGE_NAMES[STAGE_NAMES.index(stage.name):]:
             done.pop(later, None)
         _record_done(out, done)
+        meter = ResourceMeter(RESOURCE_SAMPLE_S)
         try:
-            _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
-                        probe_ahead="probe" in wanted)
+            with meter:
+                _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
+                            probe_ahead="probe" in wanted)
         except (KeyboardInterrupt, SystemExit):   # Ctrl-C, or a kill (the CLI's SIGTERM)
             rep.info(f"{stage.name}: interrupted; continue with the same command and --resume")
             raise
@@ -202,12 +214,29 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
                 f"--resume") from exc
         done[stage.name] = keys[stage.name]
         _record_done(out, done)
+        _record_resources(out, stage.name, meter.result)
         status[stage.name] = "ran"
         upstream_ran = True
-        rep.info(f"{stage.name}: done in {format_duration(rep.elapsed(stage.name))}")
+        r = meter.result
+        rep.info(f"{stage.name}: done in {format_duration(rep.elapsed(stage.name))} "
+                 f"(CPU {format_duration(r.cpu_s)}, peak memory {format_mib(r.peak_tree_mib)}"
+                 f" in all, {format_mib(r.peak_process_mib)} in one process)")
     rep.info(f"run: finished in {format_duration(time.monotonic() - t_run)}; "
+             f"largest process {format_mib(kernel_peak_process_mib())}; "
              f"report in {out / 'report'}")
     return status
+
+
+def read_resources(out: str | Path) -> dict[str, dict]:
+    """``DIR/resources.json``: stage → its last run's :class:`StageResources` (as a dict)
+    and ``finished`` (epoch s); stages never run here are absent."""
+    return _read_json(Path(out) / "resources.json")
+
+
+def _record_resources(out: Path, name: str, used: StageResources) -> None:
+    table = read_resources(out)
+    table[name] = {**used.as_dict(), "finished": round(time.time(), 1)}
+    atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")
 
 
 def _report_blas(rep: Reporter) -> None:
@@ -235,8 +264,13 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
 
         total = cfg.loading.final_strain
         # The loading takes one core: the others probe its states as they are written.
-        ahead = (ProbeAhead(cfg, out, jobs - 1, log=reporter.info)
-                 if probe_ahead and jobs > 1 else None)
+        ahead = None
+        if probe_ahead and jobs > 1:
+            from .loading import states_kept_on_resume
+
+            # a resumed loading's states up to its checkpoint are final: probe them now
+            kept = states_kept_on_resume(cfg, out) if resume else []
+            ahead = ProbeAhead(cfg, out, jobs - 1, log=reporter.info, kept=kept)
         try:
             func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
         except LoadingIncomplete as exc:

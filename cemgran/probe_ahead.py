@@ -9,7 +9,9 @@ result is the same as probing after the loading; only the waiting is gone.
 
 A state counts as written when its ``fields.txt`` exists (the loading renames it into
 place last) and is newer than the start of this loading run: a state left by an earlier
-run, which this one may rewrite, is not probed ahead.
+run, which this one may rewrite, is not probed ahead, unless it is one a resumed loading
+keeps (``kept``, from :func:`cemgran.loading.states_kept_on_resume`): those are probed
+from the start, beside the resumed loading.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from pathlib import Path
 
@@ -64,15 +66,18 @@ def _probe_task(args) -> str:
     return str(probe_stage(cfg, out, state, f, d))
 
 
-def written_states(out: str | Path, since: float) -> list[str]:
-    """States of ``DIR/loading/states`` complete and written at or after ``since`` (epoch s)."""
+def written_states(out: str | Path, since: float, kept: Iterable[str] = ()) -> list[str]:
+    """States of ``DIR/loading/states`` complete and written at or after ``since`` (epoch s),
+    or named in ``kept`` (those a resumed loading keeps, written before it started)."""
     root = Path(out) / "loading" / "states"
     if not root.is_dir():
         return []
+    kept = set(kept)
     names = []
     for p in root.iterdir():
         done = p / "fields.txt"
-        if done.is_file() and (p / "mesh.msh").is_file() and done.stat().st_mtime >= since:
+        if done.is_file() and (p / "mesh.msh").is_file() and (
+                p.name in kept or done.stat().st_mtime >= since):
             names.append(p.name)
     return sorted(names, key=lambda n: (n != "initial", n))
 
@@ -96,15 +101,20 @@ class ProbeAhead:
         Where the probes run (default: a pool of ``workers`` fresh processes).
     task : callable, optional
         What runs one probe, given ``(cfg, out, state, frequency, direction)``.
+    kept : iterable of str
+        States written before this loading started that it keeps (a resumed loading's
+        states up to its checkpoint): probed ahead as the new ones.
     """
 
     def __init__(self, cfg: RunConfig, out: str | Path, workers: int,
                  log: Callable[[str], None] | None = None, poll_s: float = 5.0,
-                 executor: Executor | None = None, task: Callable | None = None):
+                 executor: Executor | None = None, task: Callable | None = None,
+                 kept: Iterable[str] = ()):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.cfg, self.out, self.log, self.poll_s = cfg, Path(out), log or (lambda s: None), poll_s
         self.since = time.time() - 1.0        # mtime resolution: a state written now counts
+        self.kept = tuple(kept)
         self.task = task or _probe_task
         # spawn: the watcher is a thread beside the loading's pipe, fork would copy both
         self.pool = executor or ProcessPoolExecutor(
@@ -124,7 +134,7 @@ class ProbeAhead:
     def ready(self) -> list[Task]:
         """The probe tasks whose state is written and that are not submitted yet."""
         tasks = []
-        for s in written_states(self.out, self.since):
+        for s in written_states(self.out, self.since, self.kept):
             if not self.wanted(s):
                 continue
             for f in self.cfg.probe.frequencies_MHz:
@@ -156,11 +166,14 @@ class ProbeAhead:
             self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} failed: {exc}")
 
     def _watch(self) -> None:
-        while not self._stop.wait(self.poll_s):
+        # a first look at once: a resumed loading's kept states are ready from the start
+        while True:
             try:
                 self.submit_ready()
             except Exception as exc:  # noqa: BLE001 - a look that fails is tried again
                 self.log(f"probe ahead: {exc}")
+            if self._stop.wait(self.poll_s):
+                return
 
     def abort(self) -> None:
         """Stop at once (the run is interrupted): cancel what has not started and end the

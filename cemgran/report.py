@@ -245,6 +245,42 @@ def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
     }
 
 
+def stage_resources(out: Path) -> dict[str, dict]:
+    """What each stage of the run cost when it last ran (``DIR/resources.json``, written
+    by the pipeline as each stage ends: the report's own stage is not in it yet)."""
+    from .pipeline import STAGE_NAMES, read_resources
+
+    table = read_resources(out)
+    return {n: table[n] for n in STAGE_NAMES if n in table and n != "report"}
+
+
+def resources_markdown(resources: dict[str, dict]) -> str:
+    """A table of the stages' wall and CPU time and peak memory."""
+    from .progress import format_duration
+    from .resources import format_mib
+
+    if not resources:
+        return ""
+    lines = ["", "## What the run cost", "",
+             "Each stage when it last ran (a stage cached by a later run keeps its first "
+             "figures). Memory: resident sets sampled every second, summed over the "
+             "run's processes (the driver, FreeFEM, the probe workers), and the largest "
+             "single process.", "",
+             "| stage | wall | CPU | peak memory, all processes | largest process |",
+             "|---|---:|---:|---:|---:|"]
+    for name, r in resources.items():
+        lines.append(f"| {name} | {format_duration(r['wall_s'])} | "
+                     f"{format_duration(r['cpu_s'])} | {format_mib(r['peak_tree_mib'])} | "
+                     f"{format_mib(r['peak_process_mib'])} |")
+    wall = sum(r["wall_s"] for r in resources.values())
+    peak = max(r["peak_tree_mib"] for r in resources.values())
+    lines.append(f"| **all** | {format_duration(wall)} | "
+                 f"{format_duration(sum(r['cpu_s'] for r in resources.values()))} | "
+                 f"{format_mib(peak)} | "
+                 f"{format_mib(max(r['peak_process_mib'] for r in resources.values()))} |")
+    return "\n".join(lines) + "\n"
+
+
 FigureMaker = Callable[[RunConfig, Path, dict, Path], list[Path]]
 
 
@@ -272,10 +308,12 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
         if paths:
             made.extend(paths)
         else:
-            missing.append((name, "this run has no data for it"))
+            why = analysis.get("doublet_skipped") if "doublet" in name else None
+            missing.append((name, why or "this run has no data for it"))
         if reporter is not None and paths:
             reporter.info(f"report: {name} → {', '.join(p.name for p in paths)}")
     summ = summary(cfg, out, analysis)
+    summ["resources"] = stage_resources(out)
     summ["figures"] = [str(p.relative_to(rdir)) for p in made]
     summ["figures_not_made"] = [{"figure": n, "reason": r} for n, r in missing]
     atomic_write_text(rdir / "summary.json", json.dumps(summ, indent=2, default=float) + "\n")
@@ -293,6 +331,7 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
             "`loading.h5`).\n\n"), 1)
     md += "\n" + states_markdown(analysis)
+    md += resources_markdown(summ["resources"])
     if made:
         md += "\n## Figures\n\n" + "\n".join(f"- [{p.name}]({p.relative_to(rdir)})"
                                                 for p in made if p.suffix == ".png") + "\n"

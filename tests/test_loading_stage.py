@@ -17,7 +17,13 @@ import pytest
 from meshfiles import msh22_to_savemesh
 
 from cemgran.config import preset, validate, with_value
-from cemgran.loading import load_stage, oedometer_analytic
+from cemgran.loading import (
+    latest_checkpoint,
+    load_stage,
+    oedometer_analytic,
+    state_steps,
+    states_kept_on_resume,
+)
 from cemgran.probing import mesh_file_format, read_freefem_mesh
 
 pytestmark = pytest.mark.freefem
@@ -98,6 +104,11 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
     proc.wait()
     assert target.is_file(), "the run did not reach its step-25 checkpoint"
     assert not (d / "loading.h5").exists()
+    # what the pipeline probes beside the resumed loading: the states up to its checkpoint
+    ck = latest_checkpoint(d / "loading")
+    kept = states_kept_on_resume(cfg, d)
+    assert kept == [n for step, n, _ in state_steps(cfg) if step <= ck]
+    assert "initial" in kept and "e0.0600" not in kept
     path = load_stage(cfg, d, resume=True)
     with h5py.File(path) as f, h5py.File(path0) as g:
         assert f.attrs["resumed_from_step"] >= 25
@@ -136,10 +147,13 @@ def test_resume_with_a_changed_program_says_it_starts_over(tmp_path, capsys):
     d = tmp_path / "run"
     mesh_block(cfg, d)
     load_stage(cfg, d)
+    assert states_kept_on_resume(cfg, d) == ["initial", "e0.0100"]
     capsys.readouterr()
     with h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
         assert f.attrs["resumed_from_step"] == 0
     assert "program changed" in capsys.readouterr().err
+    # its checkpoints are the other program's: a resume of this one would start over
+    assert states_kept_on_resume(cfg, d) == []
     with h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
         assert f.attrs["resumed_from_step"] == 10   # same program: from its last checkpoint
     assert "program changed" not in capsys.readouterr().err

@@ -128,6 +128,26 @@ def test_report_writes_summary_table_and_figures(run_dir):
     assert any("Figure 2" in f["figure"] for f in summ["figures_not_made"])
 
 
+def test_records_shorter_than_the_moving_window_skip_the_doublet_not_the_run(run_dir):
+    # a block has no coda and short records: `cemgran run --preset block` failed here
+    cfg = load_config("small")
+    from cemgran.config import with_value
+
+    cfg = with_value(cfg, "dvv.mwcs_window_us", 50.0)     # longer than the 40-µs records
+    lines = []
+
+    class Rep:
+        info = staticmethod(lines.append)
+
+    analysis = json.loads(measure_stage(cfg, run_dir, reporter=Rep).read_text())
+    assert analysis["doublet"] == []
+    assert "shorter than the MWCS window 50" in analysis["doublet_skipped"]
+    assert any("WARNING: doublet at 1.5 MHz skipped" in s for s in lines)
+    assert analysis["states"][2]["V_mps"] == pytest.approx(1e3 * SPEEDS[2], rel=2e-3)
+    md = report_stage(cfg, run_dir).read_text()
+    assert "- Figure 14 (doublet): doublet at 1.5 MHz skipped" in md
+
+
 def test_comparison_rows_relative_difference():
     vals = {p.key: None for p in PAPER}
     vals["M0_GPa"] = 11.34

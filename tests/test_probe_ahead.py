@@ -39,6 +39,9 @@ def test_written_states_are_the_complete_ones_of_this_run(tmp_path):
     (half / "mesh.msh").write_text("mesh")                     # fields.txt not yet renamed
     write_state(tmp_path, "initial")
     assert written_states(tmp_path, now - 1) == ["initial", "e0.0040"]
+    # a resumed loading keeps e0.0020: it counts, the half-written e0.0060 still does not
+    assert written_states(tmp_path, now - 1, kept=["e0.0020", "e0.0060"]) == [
+        "initial", "e0.0020", "e0.0040"]
     assert written_states(tmp_path / "nothing", now) == []
 
 
@@ -74,6 +77,20 @@ def test_states_are_probed_as_they_are_written_and_the_rest_cancelled(tmp_path):
     assert outcome[("e0.0158", 0.75, "y")] == "cancelled"
     assert ("e0.0020", 0.75, "y") not in outcome
     assert any("e0.0080 at 0.75 MHz along y done" in s for s in lines)
+
+
+def test_the_states_a_resumed_loading_keeps_are_probed_at_once(tmp_path):
+    cfg = with_value(load_config("small"), "probe.directions", ("y",))
+    hour_ago = time.time() - 3600
+    write_state(tmp_path, "initial", mtime=hour_ago)     # before the interruption
+    write_state(tmp_path, "e0.0040", mtime=hour_ago)     # after the checkpoint: rewritten
+    ran = []
+    ahead = ProbeAhead(cfg, tmp_path, 1, poll_s=60, executor=ThreadPoolExecutor(1),
+                       task=lambda args: ran.append(args[2]), kept=["initial"])
+    # submitted by the first look, not after the first 60-s poll
+    wait_for(lambda: len(ran) == len(cfg.probe.frequencies_MHz))
+    ahead.finish()
+    assert set(ran) == {"initial"}
 
 
 def test_only_the_listed_states_are_probed_ahead(tmp_path):
