@@ -64,19 +64,25 @@ def _self():
     return os.getpid()
 
 
+def own_mib():
+    """This process's resident memory (pytest with the suite's modules: 100s of MiB)."""
+    return tree_rss_kib(_self())[1] / 1024
+
+
 def test_the_meter_sees_a_peak_of_a_stage_and_its_time():
+    big = int(own_mib()) + 150               # larger than this process: the largest one
     with ResourceMeter(interval_s=0.05) as m:
-        child = hold(150, 0.6)
+        child = hold(big, 0.6)
         child.wait()
         time.sleep(0.2)
     r = m.result
-    assert r.peak_process_mib >= 148
+    assert r.peak_process_mib >= big - 2
     assert r.peak_tree_mib >= r.peak_process_mib
     assert r.wall_s >= 0.8 and r.samples >= 5
     assert r.cpu_s > 0                   # the child's, waited for
     with ResourceMeter(interval_s=0.05) as quiet:
         time.sleep(0.2)
-    assert quiet.result.peak_process_mib < 148     # a new meter starts from nothing
+    assert quiet.result.peak_process_mib < big - 100    # a new meter starts from nothing
     with pytest.raises(ValueError, match="interval_s"):
         ResourceMeter(interval_s=0)
 
@@ -87,10 +93,12 @@ def test_format_mib():
 
 
 def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, monkeypatch):
+    big = int(own_mib()) + 120
+
     def stage(name, outputs):
         def run(cfg, out, **kw):
-            if name == "load":           # a loading that holds 120 MiB for a while
-                hold(120, 0.5).wait()
+            if name == "load":           # a loading larger than the driver, for a while
+                hold(big, 0.5).wait()
             if name == "report":
                 from cemgran.report import resources_markdown, stage_resources
 
@@ -109,9 +117,9 @@ def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, mon
     pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
     res = pipeline.read_resources(tmp_path)
     assert list(res) == list(pipeline.STAGE_NAMES)
-    assert res["load"]["peak_process_mib"] >= 118
+    assert res["load"]["peak_process_mib"] >= big - 2
     assert res["load"]["wall_s"] >= 0.5
-    assert res["pack"]["peak_process_mib"] < 118
+    assert res["pack"]["peak_process_mib"] < big - 80
     log = (tmp_path / "run.log").read_text()
     assert "load: done in" in log and "in one process)" in log
     md = (tmp_path / "report" / "resources.md").read_text()
