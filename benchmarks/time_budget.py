@@ -7,7 +7,9 @@ step with its clock time), ``RUN_DIR/loading/curve.txt`` (CPU seconds and Newton
 iterations per step) and ``RUN_DIR/loading/freefem.log`` (the loading program's cuts,
 halvings, erosions (slivers before a step included) and re-meshes, each said before
 the PROGRESS line of its step).
-Works on a run still going. Prints tables; not a pass/fail test.
+Works on a run still going. Prints tables; not a pass/fail test. A stage's start, end
+and wall are those of its last attempt; "all of them" sums the attempts of a run
+interrupted and resumed (a loading killed, then resumed from its checkpoint).
 
 A step is "regular" when it had no cut, no halving, no erosion and no re-mesh. The wall
 time of a step is the difference of the clock times of its line and the previous one in
@@ -85,7 +87,8 @@ def clock_lines(text: str) -> list[tuple[float, str]]:
 
 
 def stage_spans(lines: list[tuple[float, str]]) -> dict[str, tuple[float, float | None]]:
-    """``{stage: (start, end or None while running)}`` in seconds since the first line."""
+    """``{stage: (start, end or None while running)}`` of each stage's last attempt, in
+    seconds since the first line."""
     spans: dict[str, tuple[float, float | None]] = {}
     for t, msg in lines:
         if m := STAGE_RUN.match(msg):
@@ -93,6 +96,32 @@ def stage_spans(lines: list[tuple[float, str]]) -> dict[str, tuple[float, float 
         elif (m := STAGE_DONE.match(msg)) and m[1] in spans:
             spans[m[1]] = (spans[m[1]][0], t)
     return spans
+
+
+def stage_attempts(lines: list[tuple[float, str]]) -> dict[str, list[float]]:
+    """``{stage: [wall seconds of each attempt]}``: a resumed run's loading is the sum of
+    its attempts. An attempt ends with its stage's ``done``, ``FAILED`` or ``interrupted``
+    line; one killed without a word (``kill -9``) ends at the last line logged before the
+    next invocation (its ``BLAS:`` line) or the end of the log. The last attempt of a
+    stage still running counts up to the last line."""
+    out: dict[str, list[float]] = {}
+    open_: dict[str, float] = {}
+    last = 0.0
+    for t, msg in lines:
+        if msg.startswith("BLAS:"):         # a new invocation: what was open was killed
+            for name, t0 in open_.items():
+                out.setdefault(name, []).append(last - t0)
+            open_ = {}
+        if m := STAGE_RUN.match(msg):
+            open_[m[1]] = t
+        else:
+            name, _, rest = msg.partition(": ")
+            if name in open_ and (rest.startswith(("done in", "FAILED", "interrupted"))):
+                out.setdefault(name, []).append(t - open_.pop(name))
+        last = t
+    for name, t0 in open_.items():
+        out.setdefault(name, []).append(last - t0)
+    return out
 
 
 def step_walls(lines: list[tuple[float, str]]) -> dict[int, float]:
@@ -165,8 +194,8 @@ def budget(run_dir: Path) -> dict:
     spans = stage_spans(lines)
     end = lines[-1][0] if lines else 0.0
     ahead = sum(1 for _, msg in lines if PROBE_AHEAD_DONE.match(msg))
-    return {"stages": spans, "elapsed_s": end, "rows": rows, "kinds": kinds,
-            "probes_ahead_done": ahead}
+    return {"stages": spans, "attempts": stage_attempts(lines), "elapsed_s": end,
+            "rows": rows, "kinds": kinds, "probes_ahead_done": ahead}
 
 
 def _hms(s: float | None) -> str:
@@ -190,10 +219,13 @@ def main(argv=None) -> int:
         print(f"{a.run_dir}: the loading has not finished a step yet")
         return 0
     print(f"run {a.run_dir}: {_hms(b['elapsed_s'])} from the first line of run.log to the last")
-    print(f"{'stage':>10s} {'start':>9s} {'end':>9s} {'wall':>9s}")
+    print(f"{'stage':>10s} {'start':>9s} {'end':>9s} {'wall':>9s} {'attempts':>8s} "
+          f"{'all of them':>11s}")
     for name, (t0, t1) in b["stages"].items():
+        tries = b["attempts"].get(name, [])
         print(f"{name:>10s} {_hms(t0):>9s} {_hms(t1):>9s} "
-              f"{_hms(None if t1 is None else t1 - t0):>9s}")
+              f"{_hms(None if t1 is None else t1 - t0):>9s} {len(tries):>8d} "
+              f"{_hms(sum(tries)):>11s}")
     print(f"probes made beside the loading: {b['probes_ahead_done']}")
     rows = b["rows"]
     cpu_total = sum(r["cpu_s"] for r in rows)

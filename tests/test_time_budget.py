@@ -63,6 +63,36 @@ def test_clock_lines_run_across_midnight(tb):
     assert spans["load"] == (30.0, None)       # still running
 
 
+RESUMED_LOG = """\
+[01:00:00] BLAS: openblas
+[01:00:00] pack: running
+[01:00:10] pack: done in 10.0s
+[01:00:10] load: running
+[01:30:10] load: step=1 strain=0.0002 stress=3 (1%, left 5m)
+[02:00:10] BLAS: openblas
+[02:00:10] pack: up to date (key 1), skipped
+[02:00:10] load: running
+[02:10:10] load: FAILED: FreeFEM killed (exit -9)
+[02:20:00] BLAS: openblas
+[02:20:00] load: running
+[02:50:00] load: WARNING: loading stopped at strain 1.394 %
+[02:50:00] load: done in 30m00s
+[02:50:00] probe: running
+[02:55:00] probe: done=1 of=8 state=initial
+"""
+
+
+def test_a_resumed_stage_counts_every_attempt(tb):
+    # killed without a word (the session ended), killed with a FAILED line, then done
+    lines = tb.clock_lines(RESUMED_LOG)
+    tries = tb.stage_attempts(lines)
+    assert tries["load"] == [pytest.approx(1800.0), pytest.approx(600.0),
+                             pytest.approx(1800.0)]
+    assert tries["pack"] == [pytest.approx(10.0)]
+    assert tries["probe"] == [pytest.approx(300.0)]        # still running: to the last line
+    assert tb.stage_spans(lines)["load"] == (pytest.approx(4800.0), pytest.approx(6600.0))
+
+
 def test_step_walls_count_from_the_stage_start_then_step_to_step(tb):
     walls = tb.step_walls(tb.clock_lines(RUN_LOG))
     assert walls == {1: pytest.approx(60.0), 2: pytest.approx(180.0)}
