@@ -318,6 +318,12 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
     summ["figures_not_made"] = [{"figure": n, "reason": r} for n, r in missing]
     atomic_write_text(rdir / "summary.json", json.dumps(summ, indent=2, default=float) + "\n")
     md = comparison_markdown(summ["comparison"], f"cemgran run '{cfg.name}' against the paper")
+    if cfg.loading.axis == "x":
+        # the paper's §2.5-3 numbers are of its compression along y
+        md = md.replace("\n\n", "\n\n" + (
+            "This run compresses along x. The rows from M0 to the doublet are the paper's "
+            "compression along y (§2.5–3), set beside this run's values along x for scale, "
+            "not like for like; the §4 rows are the paper's compression along x.\n\n"), 1)
     ls = summ["loading_status"]
     if not ls["completed"]:
         stop = (f"**The loading stopped at ε = {100 * ls['strain_reached']:.3f} % of "

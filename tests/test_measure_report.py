@@ -148,6 +148,18 @@ def test_records_shorter_than_the_moving_window_skip_the_doublet_not_the_run(run
     assert "- Figure 14 (doublet): doublet at 1.5 MHz skipped" in md
 
 
+def test_a_run_along_x_says_which_rows_are_the_papers_y_experiment(run_dir):
+    from cemgran.config import with_value
+
+    measure_stage(load_config("small"), run_dir)
+    md_y = report_stage(load_config("small"), run_dir).read_text()
+    md_x = report_stage(with_value(load_config("small"), "loading.axis", "x"), run_dir
+                        ).read_text()
+    assert "compresses along x" not in md_y
+    assert "This run compresses along x. The rows from M0 to the doublet" in md_x
+    assert md_x.index("compresses along x") < md_x.index("| quantity |")
+
+
 def test_comparison_rows_relative_difference():
     vals = {p.key: None for p in PAPER}
     vals["M0_GPa"] = 11.34
