@@ -256,9 +256,9 @@ class LoadingConfig:
         An increment is cut when this many Newton iterations have not brought its
         residual 10 % below its best while it is above 1e-3, whatever the iteration
         matrix (0, the default: only the elastic fallback's own rule, 20 iterations).
-        Off in every preset: 8 made ``paper-x``'s steps 35-36 from px23's checkpoint 30
-        take 68 and 117 iterations instead of 119 and 153 (the same states), but no
-        full run has shown it alone (see the README, session 15).
+        8 made ``paper-x``'s steps 35-36 from px23's checkpoint 30 take 68 and 117
+        iterations instead of 119 and 153 (the same states); ``paper-x`` sets 8 since
+        session 17, with ``sliver_flips`` (px28, the README).
     slivers_before : bool
         Also erode the bond slivers below ``sliver_quality`` at the start of every load
         step (False, the default: only those an ALE motion would turn over). On
@@ -271,7 +271,9 @@ class LoadingConfig:
         of it, at the start of a step (with ``slivers_before``) and when an ALE motion
         would turn it over; the slivers a flip cannot mend are eroded as before. An eroded
         sliver leaves a void the material then goes through (px24: 2.5e-4 mm2 folded over
-        after the 1.6e-6 mm2 eroded from bond 100366). False, the default.
+        after the 1.6e-6 mm2 eroded from bond 100366). False, the default; ``paper-x``
+        sets it (without ``slivers_before``): px28 flipped 38 slivers and eroded none to
+        1.59 %, past the 1.37-1.39 % where the runs with ``slivers_before`` stopped.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -422,6 +424,10 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
         "loading.sliver_quality": 1e-3,
+        # px28 (session 17) went past where px24, px25 and px27 (with slivers_before)
+        # stopped, 1.37-1.39 %, flipping 38 slivers and eroding none (README)
+        "loading.stall_iterations": 8,
+        "loading.sliver_flips": True,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },

@@ -188,13 +188,14 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     assert 'contactGeometric = getARGV("-contact-geometric", 2);' in text
     assert 'sliverQuality = getARGV("-sliver-quality", 0.002);' in text
     assert 'stallAnyIters = getARGV("-stall-iterations", 0);' in text
-    assert template_context(preset("paper-x"), tmp_path)["stall_iterations"] == 0
+    assert template_context(preset("paper-x"), tmp_path)["stall_iterations"] == 8
     assert template_context(preset("paper-x"), tmp_path)["slivers_before"] == 0
     assert 'sliversBefore = getARGV("-slivers-before", 0);' in text
     cfg_on = with_value(cfg, "loading.slivers_before", True)
     assert template_context(cfg_on, tmp_path)["slivers_before"] == 1
-    # the sliver flip (edp/flip.idp): off unless asked for, then rendered on
-    assert template_context(preset("paper-x"), tmp_path)["sliver_flips"] == 0
+    # the sliver flip (edp/flip.idp): off unless asked for (paper-x asks), then rendered on
+    assert template_context(preset("small"), tmp_path)["sliver_flips"] == 0
+    assert template_context(preset("paper-x"), tmp_path)["sliver_flips"] == 1
     assert 'sliverFlips = getARGV("-sliver-flips", 0);' in text
     cfg_flip = with_value(cfg, "loading.sliver_flips", True)
     prog_flip, _ = render_program(cfg_flip, tmp_path / "flip")
