@@ -214,10 +214,10 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
                 f"--resume") from exc
         done[stage.name] = keys[stage.name]
         _record_done(out, done)
-        _record_resources(out, stage.name, meter.result)
+        r = meter.result
+        _record_resources(out, stage.name, r)
         status[stage.name] = "ran"
         upstream_ran = True
-        r = meter.result
         rep.info(f"{stage.name}: done in {format_duration(rep.elapsed(stage.name))} "
                  f"(CPU {format_duration(r.cpu_s)}, peak memory {format_mib(r.peak_tree_mib)}"
                  f" in all, {format_mib(r.peak_process_mib)} in one process)")

@@ -272,12 +272,11 @@ def resources_markdown(resources: dict[str, dict]) -> str:
         lines.append(f"| {name} | {format_duration(r['wall_s'])} | "
                      f"{format_duration(r['cpu_s'])} | {format_mib(r['peak_tree_mib'])} | "
                      f"{format_mib(r['peak_process_mib'])} |")
-    wall = sum(r["wall_s"] for r in resources.values())
-    peak = max(r["peak_tree_mib"] for r in resources.values())
-    lines.append(f"| **all** | {format_duration(wall)} | "
-                 f"{format_duration(sum(r['cpu_s'] for r in resources.values()))} | "
-                 f"{format_mib(peak)} | "
-                 f"{format_mib(max(r['peak_process_mib'] for r in resources.values()))} |")
+    rs = list(resources.values())
+    lines.append(f"| **all** | {format_duration(sum(r['wall_s'] for r in rs))} | "
+                 f"{format_duration(sum(r['cpu_s'] for r in rs))} | "
+                 f"{format_mib(max(r['peak_tree_mib'] for r in rs))} | "
+                 f"{format_mib(max(r['peak_process_mib'] for r in rs))} |")
     return "\n".join(lines) + "\n"
 
 
