@@ -5,6 +5,7 @@
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
 ``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
+``edp/verify_contact_vertex.edp``: a wedge's tip pressed into the reflex corner of an L;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
 ``edp/verify_flip.edp``: a bond sliver flipped away with its neighbour, the state's integrals kept.
@@ -289,6 +290,60 @@ def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path)
     assert len({tuple(r) for r in found}) == n_pairs
     assert {tuple(int(v) for v in r) for r in found} == brute_force_pairs(
         nodes, segments, par["delta"], par["tol"])
+
+
+def _key_values(words):
+    return {words[i]: float(words[i + 1]) for i in range(0, len(words) - 1, 2)}
+
+
+def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
+    # A wedge's tip moved into an L-shaped body past its reflex corner V = (1, 1), where
+    # it projects onto neither of the corner's segments: the pair pushes it towards V by
+    # kPen l_s (|T - V| + c). Before session 18 it carried no force at all there.
+    prog = _program(tmp_path, "verify_contact_vertex.edp")
+    run(prog, args=["-out", "vertex.txt"], timeout=60)
+    lines = (tmp_path / "vertex.txt").read_text().splitlines()
+    head = _key_values(lines[0].split())
+    k, c, tip, corner = head["kPen"], head["clearance"], int(head["tip"]), int(head["corner"])
+    cases, pairs = [], []
+    for ln in lines[1:]:
+        w = ln.split()
+        if w[0] == "case":
+            cases.append(_key_values(w[2:]))
+            pairs.append([])
+        else:
+            pairs[-1].append(_key_values(w[1:]))
+    assert len(cases) == 5
+    for case in cases:                                   # every pair's reaction balances it
+        assert abs(case["sumx"]) < 1e-9 and abs(case["sumy"]) < 1e-9
+
+    def vertex_pair(i):
+        case = cases[i]
+        t = np.array([case["tipx"], case["tipy"]])
+        depth = np.hypot(*(t - 1.0))
+        (vp,) = [p for p in pairs[i] if p["vertex"] == 1]
+        assert int(vp["node"]) == tip and corner in (int(vp["a"]), int(vp["b"]))
+        assert vp["gap"] == pytest.approx(-(depth + c), rel=1e-9)
+        assert (vp["nx"], vp["ny"]) == pytest.approx(tuple((1.0 - t) / depth), rel=1e-9)
+        force = k * case["share"] * (depth + c)
+        assert (vp["fx"], vp["fy"]) == pytest.approx(tuple(force * (1.0 - t) / depth), rel=1e-9)
+        return case
+
+    # 3 um inside along the diagonal, and off it: vertex pairs
+    assert vertex_pair(0)["vertex"] == 1 and vertex_pair(4)["vertex"] == 1
+    assert cases[4]["active"] == 1                       # nothing else within the clearance
+    assert (cases[4]["ftipx"], cases[4]["ftipy"]) == pytest.approx(
+        (pairs[4][0]["fx"], pairs[4][0]["fy"]), rel=1e-12)
+    # 1.5 um outside, over both segments: no force
+    assert cases[1]["active"] == 0 and cases[1]["ftipx"] == cases[1]["ftipy"] == 0
+    # 3 um below the lower arm's top: an ordinary pair along that segment's normal (0, 1)
+    (op,) = pairs[2]
+    assert op["vertex"] == 0 and int(op["node"]) == tip
+    assert (op["nx"], op["ny"]) == (0.0, 1.0)
+    assert op["gap"] == pytest.approx(-(0.003 + c), rel=1e-9)
+    assert cases[2]["ftipy"] == pytest.approx(k * cases[2]["share"] * (0.003 + c), rel=1e-9)
+    # 12 um deep, past the search distance: ignored
+    assert cases[3]["active"] == 0
 
 
 def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back_exactly(
