@@ -57,7 +57,8 @@ PAPER = (
     PaperValue("strain_first_plastic", "first plastic strain (%)", 0.00096, "§2.5.2", 100),
     PaperValue("strain_first_damage", "first damage strain (%)", 0.00132, "§2.5.2", 100),
     PaperValue("d_ave_at_1.2%", "d_ave at 1.2 % strain (%)", 0.0054, "§3.3, Fig. 9", 100),
-    PaperValue("dV_over_V_max", "largest dV/V in the elastic part (%)", 0.01, "Fig. 12", 100),
+    PaperValue("dV_over_V_max", "largest dV/V in the elastic part, before the first damage (%)",
+               0.01, "Fig. 12", 100),
     PaperValue("dV_over_V_final", "dV/V at the last state (%)", -0.10, "Fig. 12", 100),
     PaperValue("d_macro_over_d_ave_at_1%", "d_macro / d_ave at 1 % strain", 40.0, "§3.3, Fig. 13"),
     PaperValue("doublet_error_final", "doublet cumulative error, last state (%)", 0.005,
@@ -108,8 +109,14 @@ def run_values(cfg: RunConfig, out: Path, analysis: dict) -> dict[str, float | N
     states = analysis.get("states", [])
     dv = [r["dV_over_V"] for r in states if r.get("dV_over_V") is not None]
     if dv:
-        vals["dV_over_V_max"] = float(max(dv))
         vals["dV_over_V_final"] = float(dv[-1])
+    # The elastic part: the loaded states before the first damage (the initial state's 0
+    # is no measurement of it; paper-x probes none there).
+    first_damage = vals.get("strain_first_damage")
+    elastic = [r["dV_over_V"] for r in states if r.get("dV_over_V") is not None
+               and 0 < r["strain"] and first_damage is not None and r["strain"] <= first_damage]
+    if elastic:
+        vals["dV_over_V_max"] = float(max(elastic))
     vals["d_macro_over_d_ave_at_1%"] = _ratio_at(states, 0.01)
     dbl = analysis.get("doublet", [])
     if dbl:

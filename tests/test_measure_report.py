@@ -193,3 +193,20 @@ def test_report_of_a_loading_without_erosion_says_nothing_of_it(run_dir):
     ls = json.loads((run_dir / "report" / "summary.json").read_text())["loading_status"]
     assert ls["eroded_area_mm2"] == 0 and ls["strain_first_erosion"] is None
     assert "eroded" not in md
+
+
+def test_the_elastic_parts_largest_dv_over_v_is_over_the_states_before_the_first_damage(
+        run_dir):
+    from cemgran.report import run_values
+
+    cfg = load_config("small")
+
+    def largest(strains_dv):
+        states = [{"name": state_name(s), "strain": s, "dV_over_V": dv} for s, dv in strains_dv]
+        return run_values(cfg, run_dir, {"states": states})["dV_over_V_max"]
+
+    # first damage at 0.13 % (the fixture's loading.h5): the states up to it count, the
+    # initial state's 0 and the damaged states' larger values do not
+    assert largest([(0.0, 0.0), (0.001, 0.004), (0.0013, 0.006), (0.004, 0.02)]) == 0.006
+    # paper-x probes no state there: no value, not the initial state's 0
+    assert largest([(0.0, 0.0), (0.004, -0.0036), (0.008, -0.088)]) is None
