@@ -274,6 +274,14 @@ class LoadingConfig:
         after the 1.6e-6 mm2 eroded from bond 100366). False, the default; ``paper-x``
         sets it (without ``slivers_before``): px28 flipped 38 slivers and eroded none to
         1.59 %, past the 1.37-1.39 % where the runs with ``slivers_before`` stopped.
+    contact_geometric : int
+        The body-to-body contact pairs' tangent (``edp/contact.idp``): 0 (the default) the
+        frozen one, ``kPen l_s c cᵀ``, the pair's normal and projection held within an
+        iteration; 1 the full one, differentiated by central differences of a pair's
+        force; 2 the frozen one until the relative residual is below 1e-2, then the full
+        one. 2 passed ``paper-x``'s step 94 from px28's checkpoint 90 in 106 iterations
+        and 2 cuts, where px28 (0) stopped after 7 cuts (session 18, the README); 1 made
+        step 35 worse (session 13).
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -298,6 +306,7 @@ class LoadingConfig:
     stall_iterations: int = 0
     slivers_before: bool = False
     sliver_flips: bool = False
+    contact_geometric: int = 0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -705,6 +714,8 @@ def validate(cfg: RunConfig) -> RunConfig:
            "0 <= value < 0.05 (an equilateral triangle is 0.096)")
     _check(ld.stall_iterations >= 0, "loading.stall_iterations", ld.stall_iterations,
            ">= 0 (0: off)")
+    _check(ld.contact_geometric in (0, 1, 2), "loading.contact_geometric",
+           ld.contact_geometric, "0 (frozen), 1 (full) or 2 (full below a residual of 1e-2)")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

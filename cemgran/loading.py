@@ -220,7 +220,7 @@ CONTACT_PREDICT_PASSES = 4
 # until the residual is below 1e-2, then the full one. On paper-x step 36 (px19's
 # checkpoint 35) an attempt with 3 active pairs took 31 iterations frozen, 15 with 2 (the
 # residual falling by 0.14 an iteration below 1e-2 instead of 0.7); 1 made step 35 worse.
-CONTACT_GEOMETRIC = 0
+# The configuration's loading.contact_geometric sets it; an argument overrides that.
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
@@ -230,7 +230,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
                      contact_max_depth: float = CONTACT_MAX_DEPTH_MM,
                      contact_predict_passes: int = CONTACT_PREDICT_PASSES,
-                     contact_geometric: int = CONTACT_GEOMETRIC, transfer: str = "l2",
+                     contact_geometric: int | None = None, transfer: str = "l2",
                      erosion_max_events: int = 10,
                      sliver_quality: float | None = None) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
@@ -283,7 +283,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         The contact pairs' tangent: 0 the frozen ``kPen l_s c cᵀ``; 1 the full one, their
         normal and projection turning with the segment (central differences of the pair's
         force, ``edp/contact.idp``); 2 the frozen one until the relative residual is below
-        1e-2, then the full one.
+        1e-2, then the full one. None (the default): ``loading.contact_geometric``.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -315,6 +315,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     if not (isinstance(contact_predict_passes, int) and 0 <= contact_predict_passes <= 10):
         raise ValueError(f"contact_predict_passes = {contact_predict_passes!r} is invalid; "
                          "allowed: an integer from 0 to 10")
+    if contact_geometric is None:
+        contact_geometric = cfg.loading.contact_geometric
     if contact_geometric not in (0, 1, 2):
         raise ValueError(f"contact_geometric = {contact_geometric!r} is invalid; allowed: "
                          "0, 1 or 2")

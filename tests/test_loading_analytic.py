@@ -201,3 +201,10 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     prog_flip, _ = render_program(cfg_flip, tmp_path / "flip")
     assert 'sliverFlips = getARGV("-sliver-flips", 1);' in prog_flip.read_text()
     assert 'include "flip.idp"' in prog_flip.read_text()
+    # the contact pairs' tangent: the configuration's key, an argument overriding it
+    assert template_context(cfg, tmp_path)["contact_geometric"] == 0
+    cfg_geo = with_value(cfg, "loading.contact_geometric", 2)
+    assert template_context(cfg_geo, tmp_path)["contact_geometric"] == 2
+    assert template_context(cfg_geo, tmp_path, contact_geometric=0)["contact_geometric"] == 0
+    prog_geo, _ = render_program(cfg_geo, tmp_path / "geo")
+    assert 'contactGeometric = getARGV("-contact-geometric", 2);' in prog_geo.read_text()
