@@ -282,6 +282,12 @@ class LoadingConfig:
         one. 2 passed ``paper-x``'s step 94 from px28's checkpoint 90 in 106 iterations
         and 2 cuts, where px28 (0) stopped after 7 cuts (session 18, the README); 1 made
         step 35 worse (session 13).
+    contact_lock : bool
+        Where the active body-contact pairs change from one Newton iteration to the next
+        and back and the increment stalls, solve it for the set of pairs active then,
+        each a linear spring whatever the sign of its gap, and update the set once
+        converged until it no longer changes (``edp/contact.idp``, ``ContactLock``; at
+        most 8 updates) instead of cutting the increment. False, the default.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -307,6 +313,7 @@ class LoadingConfig:
     slivers_before: bool = False
     sliver_flips: bool = False
     contact_geometric: int = 0
+    contact_lock: bool = False
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5

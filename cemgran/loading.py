@@ -370,6 +370,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         stall_iterations=int(ld.stall_iterations),
         slivers_before=int(ld.slivers_before),
         sliver_flips=int(ld.sliver_flips),
+        contact_lock=int(ld.contact_lock),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )

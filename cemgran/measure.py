@@ -202,7 +202,8 @@ def anisotropy_table(cfg: RunConfig, probes: list[dict], info: dict, out: Path,
         strain = vx[name]["strain"]
         row = {"name": name, "strain": strain, "Vx_mps": vx[name]["V_mps"],
                "Vy_mps": vy[name]["V_mps"], "dVx_over_Vx": vx[name].get("dV_over_V"),
-               "dVy_over_Vy": vy[name].get("dV_over_V"), "d_ave_x": 0.0, "d_ave_y": 0.0}
+               "dVy_over_Vy": vy[name].get("dV_over_V"), "d_ave_x": 0.0, "d_ave_y": 0.0,
+               "wave_mesh_x": vx[name].get("wave_mesh"), "wave_mesh_y": vy[name].get("wave_mesh")}
         st = info.get("states", {}).get(name) if info else None
         if st is not None and st["bond_damage"] is not None and angles is not None:
             area = area_at(info, strain, area0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -600,3 +601,28 @@ def test_windowed_parabola_picker_ignores_numerical_ringing():
     assert tof == pytest.approx(t0, abs=5e-4 / f)
     with pytest.raises(ValueError, match="half_window_us"):
         dvv.first_peak_times(s, t, half_window_us=-1.0)
+
+
+def test_figure_16_rings_the_states_of_either_direction_probed_on_another_wave_mesh(
+        tmp_path, monkeypatch):
+    from cemgran.figures import dvv as figs
+
+    saved = []
+    monkeypatch.setattr(figs, "_save", lambda fig, path: saved.append(fig) or Path(path))
+    e = np.array([0.0, 0.004, 0.008, 0.012])
+    figs.fig16_anisotropy(e, [0, -0.004, -0.088, -0.096], [0, 0.004, -0.029, -0.042],
+                          tmp_path / "f16.png",
+                          wave_mesh_x=["graded", "graded", "uniform", "uniform"],
+                          wave_mesh_y=["graded", "graded", "uniform", "state"])
+    ax = saved[0].axes[0]
+    rings = [(ln.get_label(), list(np.round(ln.get_xdata(), 6)),
+              list(np.round(ln.get_ydata(), 6))) for ln in ax.lines if ln.get_mfc() == "none"]
+    uniform = "probed on a uniform re-mesh (bamg refused the graded one)"
+    own = "probed on the state's own mesh (bamg refused the graded one)"
+    assert rings == [(uniform, [0.8, 1.2], [-8.8, -9.6]),       # x's two
+                     (own, [1.2], [-4.2]), (uniform, [0.8], [-2.9])]   # y's
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [
+        "$dV_x/V_x$", "$dV_y/V_y$", uniform, own]                # each label once
+    with pytest.raises(ValueError, match="wave_mesh"):
+        figs.fig16_anisotropy(e, [0, 0, 0, 0], [0, 0, 0, 0], tmp_path / "bad.png",
+                              wave_mesh_y=["graded"] * 3)

@@ -208,3 +208,7 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     assert template_context(cfg_geo, tmp_path, contact_geometric=0)["contact_geometric"] == 0
     prog_geo, _ = render_program(cfg_geo, tmp_path / "geo")
     assert 'contactGeometric = getARGV("-contact-geometric", 2);' in prog_geo.read_text()
+    # the locked contact set: off unless asked for, then rendered on
+    assert 'contactLockOn = getARGV("-contact-lock", 0);' in text
+    prog_lock, _ = render_program(with_value(cfg, "loading.contact_lock", True), tmp_path / "lk")
+    assert 'contactLockOn = getARGV("-contact-lock", 1);' in prog_lock.read_text()

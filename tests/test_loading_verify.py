@@ -5,7 +5,7 @@
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
 ``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
-``edp/verify_contact_vertex.edp``: a wedge's tip pressed into the reflex corner of an L;
+``edp/verify_contact_vertex.edp``: a wedge's tip pressed into the reflex corner of an L, and the locked contact set;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
 ``edp/verify_flip.edp``: a bond sliver flipped away with its neighbour, the state's integrals kept.
@@ -296,23 +296,31 @@ def _key_values(words):
     return {words[i]: float(words[i + 1]) for i in range(0, len(words) - 1, 2)}
 
 
-def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
-    # A wedge's tip moved into an L-shaped body past its reflex corner V = (1, 1), where
-    # it projects onto neither of the corner's segments: the pair pushes it towards V by
-    # kPen l_s (|T - V| + c). Before session 18 it carried no force at all there.
+def _vertex_program(tmp_path):
+    """Run verify_contact_vertex.edp: its header, cases, their active pairs, lock lines."""
     prog = _program(tmp_path, "verify_contact_vertex.edp")
     run(prog, args=["-out", "vertex.txt"], timeout=60)
     lines = (tmp_path / "vertex.txt").read_text().splitlines()
     head = _key_values(lines[0].split())
-    k, c, tip, corner = head["kPen"], head["clearance"], int(head["tip"]), int(head["corner"])
-    cases, pairs = [], []
+    cases, pairs, locks = [], [], {}
     for ln in lines[1:]:
         w = ln.split()
         if w[0] == "case":
             cases.append(_key_values(w[2:]))
             pairs.append([])
+        elif w[0] == "lock":
+            locks[w[1]] = _key_values(w[2:])
         else:
             pairs[-1].append(_key_values(w[1:]))
+    return head, cases, pairs, locks
+
+
+def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
+    # A wedge's tip moved into an L-shaped body past its reflex corner V = (1, 1), where
+    # it projects onto neither of the corner's segments: the pair pushes it towards V by
+    # kPen l_s (|T - V| + c). Before session 18 it carried no force at all there.
+    head, cases, pairs, _ = _vertex_program(tmp_path)
+    k, c, tip, corner = head["kPen"], head["clearance"], int(head["tip"]), int(head["corner"])
     assert len(cases) == 5
     for case in cases:                                   # every pair's reaction balances it
         assert abs(case["sumx"]) < 1e-9 and abs(case["sumy"]) < 1e-9
@@ -344,6 +352,28 @@ def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
     assert cases[2]["ftipy"] == pytest.approx(k * cases[2]["share"] * (0.003 + c), rel=1e-9)
     # 12 um deep, past the search distance: ignored
     assert cases[3]["active"] == 0
+
+
+def test_a_locked_contact_set_holds_its_pairs_as_springs_until_it_is_updated(tmp_path):
+    # ContactLock at the vertex case, the tip then moved 1.5 um out of the corner: the
+    # locked tip pair pulls it back by kPen l_s (g - c), which the unlocked law never does;
+    # an update empties the set, a second changes nothing; with the empty set locked the
+    # tip 3 um inside the lower arm carries no force until an update takes its pair in.
+    head, cases, _, locks = _vertex_program(tmp_path)
+    k, c = head["kPen"], head["clearance"]
+    assert locks["locked"]["keys"] == 2 and locks["locked"]["active"] == 2
+    out = locks["moved_out"]
+    share = cases[1]["share"]
+    assert out["active"] >= 1 and out["ftipy"] == 0.0
+    assert out["ftipx"] == pytest.approx(-k * share * (1.5e-3 / math.sqrt(2) - c), rel=1e-6)
+    assert cases[1]["ftipx"] == 0.0                       # unlocked: no force out there
+    assert locks["updated"]["changed"] == 1 and locks["updated"]["keys"] == 0
+    assert locks["updated"]["active"] == 0 and locks["updated"]["ftipx"] == 0.0
+    assert locks["updated_again"]["changed"] == 0
+    assert locks["moved_in"]["active"] == 0 and locks["moved_in"]["ftipy"] == 0.0
+    joined = locks["joined"]
+    assert joined["changed"] == 1 and joined["keys"] == 1 and joined["active"] == 1
+    assert joined["ftipy"] == pytest.approx(k * cases[2]["share"] * (0.003 + c), rel=1e-9)
 
 
 def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back_exactly(

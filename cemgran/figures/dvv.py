@@ -169,8 +169,12 @@ def fig14_doublet(rows: Sequence[Mapping], path: str | Path,
 
 
 def fig16_anisotropy(strain: Any, dvx_over_vx: Any, dvy_over_vy: Any, path: str | Path,
-                     strain_y: Any = None) -> Path:
-    """Figure 16: dVx/Vx and dVy/Vy (relative to their initial values) against strain."""
+                     strain_y: Any = None, wave_mesh_x: Any = None,
+                     wave_mesh_y: Any = None) -> Path:
+    """Figure 16: dVx/Vx and dVy/Vy (relative to their initial values) against strain.
+
+    ``wave_mesh_x``, ``wave_mesh_y`` ring the states probed on another wave mesh, as in
+    :func:`fig12_velocity`."""
     e = _arr(strain, "strain")
     ey = e if strain_y is None else _arr(strain_y, "strain_y")
     fx = _arr(dvx_over_vx, "dvx_over_vx", e.size)
@@ -179,11 +183,14 @@ def fig16_anisotropy(strain: Any, dvx_over_vx: Any, dvy_over_vy: Any, path: str 
     ax = fig.add_subplot()
     ax.plot(100 * e, 100 * fx, "o-", color="tab:red", ms=4, label=r"$dV_x/V_x$")
     ax.plot(100 * ey, 100 * fy, "s-", color="tab:blue", ms=4, label=r"$dV_y/V_y$")
+    _mark_other_wave_meshes(ax, 100 * e, 100 * fx, wave_mesh_x, e.size)
+    _mark_other_wave_meshes(ax, 100 * ey, 100 * fy, wave_mesh_y, ey.size)
     ax.axhline(0, color="0.6", lw=0.6)
     ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
     ax.set_ylabel("relative velocity change (%)")
     ax.set_title("Induced anisotropy (compression along x)", fontsize=10)
-    ax.legend(fontsize=8)
+    handles = dict(zip(*reversed(ax.get_legend_handles_labels())))   # one entry a label
+    ax.legend(list(handles.values()), list(handles.keys()), fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 

@@ -227,7 +227,9 @@ def fig16(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     from .dvv import fig16_anisotropy
 
     return [fig16_anisotropy(_column(rows, "strain"), _column(rows, "dVx_over_Vx"),
-                             _column(rows, "dVy_over_Vy"), rdir / "fig16_anisotropy.png")]
+                             _column(rows, "dVy_over_Vy"), rdir / "fig16_anisotropy.png",
+                             wave_mesh_x=[r.get("wave_mesh_x") for r in rows],
+                             wave_mesh_y=[r.get("wave_mesh_y") for r in rows])]
 
 
 MAKERS = {
