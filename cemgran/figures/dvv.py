@@ -179,7 +179,7 @@ def fig16_anisotropy(strain: Any, dvx_over_vx: Any, dvy_over_vy: Any, path: str 
     ey = e if strain_y is None else _arr(strain_y, "strain_y")
     fx = _arr(dvx_over_vx, "dvx_over_vx", e.size)
     fy = _arr(dvy_over_vy, "dvy_over_vy", ey.size)
-    fig = Figure(figsize=(5.5, 3.8))
+    fig = Figure(figsize=(5.5, 4.4))
     ax = fig.add_subplot()
     ax.plot(100 * e, 100 * fx, "o-", color="tab:red", ms=4, label=r"$dV_x/V_x$")
     ax.plot(100 * ey, 100 * fy, "s-", color="tab:blue", ms=4, label=r"$dV_y/V_y$")
@@ -190,7 +190,9 @@ def fig16_anisotropy(strain: Any, dvx_over_vx: Any, dvy_over_vy: Any, path: str 
     ax.set_ylabel("relative velocity change (%)")
     ax.set_title("Induced anisotropy (compression along x)", fontsize=10)
     handles = dict(zip(*reversed(ax.get_legend_handles_labels())))   # one entry a label
-    ax.legend(list(handles.values()), list(handles.keys()), fontsize=8)
+    # below the axes: the two curves fill the panel from corner to corner
+    ax.legend(list(handles.values()), list(handles.keys()), fontsize=8, loc="upper center",
+              bbox_to_anchor=(0.5, -0.17), ncol=2, frameon=False)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
