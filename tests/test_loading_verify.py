@@ -5,7 +5,7 @@
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
 ``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
-``edp/verify_contact_vertex.edp``: a wedge's tip pressed into the reflex corner of an L, and the locked contact set;
+``edp/verify_contact_vertex.edp``: a wedge's tip in an L's reflex corner; the locked contact set;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
 ``edp/verify_flip.edp``: a bond sliver flipped away with its neighbour, the state's integrals kept.
