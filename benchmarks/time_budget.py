@@ -45,17 +45,21 @@ class StepEvents:
     halvings: int = 0      # a move that would distort the mesh: the increment halved
     erosions: int = 0      # sliver or last-resort erosions
     remeshes: int = 0      # re-meshes for a distorted move
+    unbalanced: int = 0    # every halving failed: the best attempt committed unbalanced
     retries: list[str] = field(default_factory=list)
 
     @property
     def regular(self) -> bool:
-        return not (self.cuts or self.halvings or self.erosions or self.remeshes)
+        return not (self.cuts or self.halvings or self.erosions or self.remeshes
+                    or self.unbalanced)
 
     def kind(self) -> str:
         if self.remeshes:
             return "re-meshed"
         if self.erosions:
             return "eroded"
+        if self.unbalanced:
+            return "committed unbalanced"
         if self.halvings:
             return "halved (distortion)"
         if self.cuts:
@@ -150,6 +154,8 @@ def step_events(freefem_log: str) -> dict[int, StepEvents]:
             step = int(line.split("step=")[1].split()[0])
             events[step] = pending
             pending = StepEvents()
+        elif line.startswith("WARNING step ") and "committed unbalanced" in line:
+            pending.unbalanced += 1
         elif line.startswith("WARNING step ") and "no convergence" in line:
             pending.cuts += 1
         elif line.startswith("WARNING step ") and "distort the mesh" in line:

@@ -288,6 +288,13 @@ class LoadingConfig:
         each a linear spring whatever the sign of its gap, and update the set once
         converged until it no longer changes (``edp/contact.idp``, ``ContactLock``; at
         most 8 updates) instead of cutting the increment. False, the default.
+    unbalanced_residual : float
+        The last resort before the loading stops on an increment halved ``max_cuts``
+        times: its attempt at the smallest increment, when it does not converge, is
+        committed at its best iterate if that one's relative residual is below this, and
+        the next step's iterations carry the imbalance (counted as
+        ``program_unbalanced``; the curve's ``residual`` column holds it). 0, the
+        default: never, the run stops there.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -314,6 +321,7 @@ class LoadingConfig:
     sliver_flips: bool = False
     contact_geometric: int = 0
     contact_lock: bool = False
+    unbalanced_residual: float = 0.0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -723,6 +731,8 @@ def validate(cfg: RunConfig) -> RunConfig:
            ">= 0 (0: off)")
     _check(ld.contact_geometric in (0, 1, 2), "loading.contact_geometric",
            ld.contact_geometric, "0 (frozen), 1 (full) or 2 (full below a residual of 1e-2)")
+    _check(0 <= ld.unbalanced_residual < 1, "loading.unbalanced_residual",
+           ld.unbalanced_residual, "0 (never) <= value < 1")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

@@ -212,3 +212,8 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     assert 'contactLockOn = getARGV("-contact-lock", 0);' in text
     prog_lock, _ = render_program(with_value(cfg, "loading.contact_lock", True), tmp_path / "lk")
     assert 'contactLockOn = getARGV("-contact-lock", 1);' in prog_lock.read_text()
+    # the last resort before a stop on too many cuts: off unless asked for
+    assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.0);' in text
+    cfg_unb = with_value(cfg, "loading.unbalanced_residual", 1e-3)
+    prog_unb, _ = render_program(cfg_unb, tmp_path / "unb")
+    assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.001);' in prog_unb.read_text()

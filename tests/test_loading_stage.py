@@ -177,8 +177,9 @@ def two_bead_config(W: float, H: float, R: float, cut: float, h_fine: float,
     return validate(cfg)
 
 
-def two_bead_run(root: Path, h_fine: float) -> float:
-    """One bond between two beads stacked along y; returns the wall force F (N/mm)."""
+def two_bead_case(d: Path, h_fine: float, **over):
+    """One bond between two beads stacked along y, packed and meshed in ``d``; ``over``:
+    configuration values set on top. Returns the configuration."""
     from cemgran.meshing import mesh_stage
     from cemgran.packing import Packing, write_packing
 
@@ -189,14 +190,24 @@ def two_bead_run(root: Path, h_fine: float) -> float:
     c2 = (x0, c1[1] + 2 * R + gap)
     H = c2[1] + R - cut
     cfg = two_bead_config(W, H, R, cut, h_fine, 0.004, 8)
+    for k, v in over.items():
+        cfg = with_value(cfg, k, v)
+    cfg = validate(cfg)
     cutm = np.array([[True, False, False, True], [False, False, True, True]])
     pk = Packing(center=np.array([c1, c2]), radius=np.array([R, R]), cut=cutm,
                  pair=np.array([[0, 1]]), halfwidth=np.array([0.4 * R]), width=W, height=H,
                  wall_cut=cut, g_min=0.01, lam=0.4, seed=0)
-    d = root / f"h{h_fine}"
     d.mkdir(parents=True)
     write_packing(pk, d / "packing.h5", cfg)
     mesh_stage(cfg, d)
+    return cfg
+
+
+def two_bead_run(root: Path, h_fine: float) -> float:
+    """The two-bead case loaded; returns the wall force F (N/mm)."""
+    d = root / f"h{h_fine}"
+    cfg = two_bead_case(d, h_fine)
+    W = cfg.cell.width
     with h5py.File(load_stage(cfg, d)) as f:
         stress = f["curve/stress"][:]
         n_pl = f["curve/n_plastic_bonds"][:]
@@ -210,6 +221,57 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[2] - forces[1]) / forces[2] < 0.02, forces
     # the coarsest mesh is within a few per cent too (measured: 0.3 % steps)
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
+
+
+def test_the_last_resort_commits_the_best_attempt_of_a_step_that_cannot_converge(tmp_path):
+    """A tolerance no iterate reaches (1e-300) on the two-bead case: every attempt fails
+    and the loading stops after ``max_cuts`` halvings, unless ``loading.unbalanced_residual``
+    lets it commit the best-balanced iterate of the increment's attempts (the full one and
+    its halving here), with that attempt's increment. Those are balanced to round-off, so
+    the curve committed so must be the converged one (a step's first guess would not be:
+    the bond yields over these steps)."""
+    from cemgran.freefem import FreeFemError
+
+    ref_cfg = two_bead_case(tmp_path / "ref", 0.04, **{"loading.tolerance": 1e-10})
+    with h5py.File(load_stage(ref_cfg, tmp_path / "ref")) as f:
+        ref = f["curve/stress"][:]
+        assert f["curve/n_plastic_bonds"][-1] == 1, "the bond should have yielded"
+    over = {"loading.tolerance": 1e-300}
+    cfg = two_bead_case(tmp_path / "stop", 0.04, **over)
+    with pytest.raises(FreeFemError, match=r"ERROR step=1 strain=0 residual=\S+ cuts=2"):
+        load_stage(cfg, tmp_path / "stop", max_cuts=1)
+    d = tmp_path / "commit"
+    cfg = two_bead_case(d, 0.04, **over, **{"loading.unbalanced_residual": 1e-9})
+    path = load_stage(cfg, d, max_cuts=1)
+    log = (d / "loading" / "freefem.log").read_text()
+    # each committed increment: the best residuals of its two attempts, the one committed
+    best = re.compile(r"WARNING step \d+: .* best (\S+)\)")
+    chosen = re.compile(r"committed unbalanced: the attempt of level (\d) at residual (\S+)")
+    committed, attempts = [], []
+    for line in log.splitlines():
+        if m := best.search(line):
+            attempts.append(float(m.group(1)))
+        if m := chosen.search(line):
+            # two attempts, or one where the increment before kept the halved size
+            assert len(attempts) in (1, 2)
+            level, res = int(m.group(1)), float(m.group(2))
+            assert res == pytest.approx(min(attempts), rel=1e-5)
+            committed.append((level, res))
+            attempts = []
+    with h5py.File(path) as f:
+        assert f.attrs["completed"] == 1
+        assert f.attrs["program_unbalanced"] == len(committed) >= cfg.loading.n_steps
+        stress, res = f["curve/stress"][:], f["curve/residual"][:]
+        substeps = f["curve/substeps"][:]
+    # a step is one increment where the full one was committed, two where the half was
+    # (measured: always the half, whose round-off is the smaller)
+    levels = [lv for lv, _ in committed]
+    assert levels.count(0) == list(substeps).count(1)
+    assert levels.count(1) == 2 * list(substeps).count(2) > 0
+    assert (res < 1e-9).all()
+    # the converged curve, up to the halved increments' own difference (measured 1.6e-4:
+    # the viscous overstress and the objective update depend on the increment)
+    np.testing.assert_allclose(stress, ref, rtol=1e-3)
 
 
 def squeezed_bond_case(root):

@@ -107,6 +107,15 @@ def test_step_events_belong_to_the_next_progress_line(tb):
     assert ev[4].erosions == 1 and ev[4].kind() == "eroded"   # slivers before the step
     assert ev[5].regular                        # an erosion refused is not one
     assert ev[6].regular                        # the killed attempt before a resume
+    # every halving failed and the best attempt was committed: a cut, then the last resort
+    ev = tb.step_events(
+        "WARNING step 7: no convergence in 44 iterations (residual 0.004, best 0.0039), "
+        "cutting the increment\n"
+        "WARNING step 7: no convergence in 30 iterations (residual 0.2, best 0.1); committed "
+        "unbalanced: the attempt of level 0 at residual 0.0039\n"
+        "PROGRESS step=7 strain=0.0014 iters=74\n")
+    assert (ev[7].cuts, ev[7].unbalanced) == (1, 1)
+    assert ev[7].kind() == "committed unbalanced" and not ev[7].regular
 
 
 def test_budget_groups_cpu_by_kind(tb, tmp_path):
