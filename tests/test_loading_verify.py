@@ -553,6 +553,28 @@ def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(t
     np.testing.assert_allclose(-a[0, 2:4], contact_stress(par, a[0, 1])[0], rtol=0.03)
 
 
+def test_a_locked_increment_converges_by_full_newton_to_the_unlocked_equilibrium(tmp_path):
+    # A 2 um gap closed by 10 um in one step converges in 7 iterations (0.66, 1, 0.023,
+    # 1e-4, ...). With a budget of 2 it is cut at 0.023 (exit 3); with the locked set
+    # (mechanics.idp, -lock 1) the 22 pairs active then are held and the increment goes on
+    # by full Newton, a factorisation an iteration: the same equilibrium, the update
+    # changing nothing.
+    prog = _program(tmp_path, "verify_contact.edp")
+    args = ["-n", "4", "-g0", "0.002", "-delta", "0.01", "-steps", "1", "-rigid", "0"]
+    with pytest.raises(FreeFemError, match="exit 3"):
+        run(prog, args=args + ["-maxit", "2", "-out", "cut.txt"], timeout=120)
+    run(prog, args=args + ["-out", "free.txt"], timeout=120)
+    run(prog, args=args + ["-maxit", "2", "-lock", "1", "-out", "locked.txt"], timeout=120)
+    par, free = _contact_rows(tmp_path / "free.txt")
+    _, locked = _contact_rows(tmp_path / "locked.txt")
+    contacts, iters, fact, locks, updates = locked[0, [4, 5, 11, 12, 13]]
+    assert (locks, updates) == (1, 1) and contacts == free[0, 4] > 0
+    assert fact >= iters > 2          # every iteration after the lock factorised
+    assert fact > free[0, 11]         # where the free run reuses its tangent
+    np.testing.assert_allclose(locked[0, 2:4], free[0, 2:4], rtol=1e-8)
+    np.testing.assert_allclose(-locked[0, 2:4], contact_stress(par, locked[0, 1])[0], rtol=0.03)
+
+
 def test_an_increment_stuck_above_1e_3_is_cut_after_stall_iterations(tmp_path):
     # Plain Newton on the step of the tests above never gets below 0.66; the elastic
     # fallback's own rule gives up after 20 iterations. mechanics.idp's stall rule for any
