@@ -288,6 +288,15 @@ class LoadingConfig:
         each a linear spring whatever the sign of its gap, and update the set once
         converged until it no longer changes (``edp/contact.idp``, ``ContactLock``; at
         most 8 updates) instead of cutting the increment. False, the default.
+    contact_skip_junction : bool
+        Where a bond meets a bead, do not pair a free-surface midpoint next to the
+        junction with the other body's segments from that junction (``edp/contact.idp``,
+        ``contactSkipJunction``): as the cement is squeezed out along the bead the two
+        surfaces leave the junction at a closing angle, and such a node is within the
+        clearance of the other segment by geometry alone. False, the default; ``paper-x``
+        sets it since session 19: from px28's state at step 94, step 95 then passed in 54
+        iterations without a cut (11 active pairs instead of 24), where it had failed with
+        every variant of the lock and of the pairs' tangent.
     unbalanced_residual : float
         The last resort before the loading stops on an increment halved ``max_cuts``
         times: its attempt at the smallest increment, when it does not converge, is
@@ -321,6 +330,7 @@ class LoadingConfig:
     sliver_flips: bool = False
     contact_geometric: int = 0
     contact_lock: bool = False
+    contact_skip_junction: bool = False
     unbalanced_residual: float = 0.0
     max_iterations: int = 25
     tolerance: float = 1e-6
@@ -452,6 +462,11 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # stopped, 1.37-1.39 %, flipping 38 slivers and eroding none (README)
         "loading.stall_iterations": 8,
         "loading.sliver_flips": True,
+        # session 19: px28's step 95 passed once the pairs next to bond-bead junctions were
+        # left out; a step whose every halving still fails is committed at its best
+        # attempt if that is balanced to 1e-2 (counted), rather than stopping the run
+        "loading.contact_skip_junction": True,
+        "loading.unbalanced_residual": 1e-2,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },

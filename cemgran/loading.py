@@ -371,6 +371,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         slivers_before=int(ld.slivers_before),
         sliver_flips=int(ld.sliver_flips),
         contact_lock=int(ld.contact_lock),
+        contact_skip_junction=int(ld.contact_skip_junction),
         unbalanced_residual=float(ld.unbalanced_residual),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],

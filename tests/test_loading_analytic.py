@@ -212,6 +212,11 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     assert 'contactLockOn = getARGV("-contact-lock", 0);' in text
     prog_lock, _ = render_program(with_value(cfg, "loading.contact_lock", True), tmp_path / "lk")
     assert 'contactLockOn = getARGV("-contact-lock", 1);' in prog_lock.read_text()
+    # the pairs next to bond-bead junctions: kept unless asked for (paper-x leaves them out)
+    assert 'contactSkipJunction = getARGV("-contact-skip-junction", 0);' in text
+    prog_px, _ = render_program(preset("paper-x"), tmp_path / "px")
+    assert 'contactSkipJunction = getARGV("-contact-skip-junction", 1);' in prog_px.read_text()
+    assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.01);' in prog_px.read_text()
     # the last resort before a stop on too many cuts: off unless asked for
     assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.0);' in text
     cfg_unb = with_value(cfg, "loading.unbalanced_residual", 1e-3)

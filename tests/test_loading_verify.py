@@ -238,22 +238,26 @@ def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach
     assert iters <= 12
 
 
-def brute_force_pairs(nodes, segments, delta, tol):
+def brute_force_pairs(nodes, segments, delta, tol, skip_junction=False):
     """The pairs the contact search should find: for every contact node, of each of the two
     nearest other bodies within ``delta``, its nearest segment (the first of equals, in the
-    segments' order), with whether the node projects onto the segment (edp/contact.idp)."""
+    segments' order), with whether the node projects onto the segment (edp/contact.idp).
+    ``skip_junction``: a midpoint is not paired with a segment ending at one of its edge's
+    vertices (nodes' columns 5-6)."""
     xy = {int(r[0]): (r[1], r[2]) for r in nodes}
     pa, pb, body = (segments[:, i].astype(int) for i in range(3))
     ax, ay = np.array([xy[a] for a in pa]).T
     bx, by = np.array([xy[b] for b in pb]).T
     tx, ty = bx - ax, by - ay
     pairs = set()
-    for s, x, y, b1, b2 in nodes:
+    for s, x, y, b1, b2, e1, e2 in nodes:
         s = int(s)
         xi0 = ((x - ax) * tx + (y - ay) * ty) / (tx * tx + ty * ty)
         xi = np.clip(xi0, 0.0, 1.0)
         gap = np.sqrt((x - ax - xi * tx) ** 2 + (y - ay - xi * ty) ** 2)
         ok = (pa != s) & (pb != s) & (body != b1) & (body != b2) & (gap < delta)
+        if skip_junction and e1 >= 0:
+            ok &= ~np.isin(pa, (e1, e2)) & ~np.isin(pb, (e1, e2))
         nearest = {}
         for g in np.flatnonzero(ok):
             if body[g] not in nearest or gap[g] < gap[nearest[body[g]]]:
@@ -275,21 +279,34 @@ def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path)
     pack_stage(cfg, tmp_path)
     mesh_stage(cfg, tmp_path)
     prog = _program(tmp_path, "verify_contact_search.edp")
-    run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
-                    "-width", str(cfg.cell.width), "-height", str(cfg.cell.height),
-                    "-out", "search.txt"], timeout=120)
-    lines = (tmp_path / "search.txt").read_text().splitlines()
-    head = lines[0].split()
-    par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
-    n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
-    assert len(lines) == 1 + n_nodes + n_seg + n_pairs
-    nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
-    segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
-    found = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
-    assert n_pairs > 100                        # the displacement brings many surfaces close
-    assert len({tuple(r) for r in found}) == n_pairs
-    assert {tuple(int(v) for v in r) for r in found} == brute_force_pairs(
-        nodes, segments, par["delta"], par["tol"])
+    found = {}
+    for skip in (0, 1):
+        out = f"search{skip}.txt"
+        run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
+                        "-width", str(cfg.cell.width), "-height", str(cfg.cell.height),
+                        "-skip-junction", str(skip), "-out", out], timeout=120)
+        lines = (tmp_path / out).read_text().splitlines()
+        head = lines[0].split()
+        par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+        n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
+        assert len(lines) == 1 + n_nodes + n_seg + n_pairs
+        nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
+        segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
+        pairs = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
+        # the displacement brings many surfaces close (measured 123 pairs; 68 without
+        # those next to the junctions)
+        assert n_pairs > (100 if skip == 0 else 50)
+        found[skip] = {tuple(int(v) for v in r) for r in pairs}
+        assert len(found[skip]) == n_pairs
+        assert found[skip] == brute_force_pairs(nodes, segments, par["delta"], par["tol"],
+                                                skip_junction=bool(skip))
+    # the pairs left out next to the junctions: a midpoint and a segment from its edge's
+    # vertex (the search then finds that node's next-nearest segment, if any, instead)
+    ends = {int(r[0]): (int(r[5]), int(r[6])) for r in nodes}
+    dropped = {(s, g) for s, g, _ in found[0]} - {(s, g) for s, g, _ in found[1]}
+    assert dropped
+    assert all(ends[s][0] in segments[g, :2] or ends[s][1] in segments[g, :2]
+               for s, g in dropped)
 
 
 def _key_values(words):
