@@ -299,9 +299,10 @@ class LoadingConfig:
         every variant of the lock and of the pairs' tangent.
     unbalanced_residual : float
         The last resort before the loading stops on an increment halved ``max_cuts``
-        times: its attempt at the smallest increment, when it does not converge, is
-        committed at its best iterate if that one's relative residual is below this, and
-        the next step's iterations carry the imbalance (counted as
+        times: when its attempt at the smallest increment does not converge either, the
+        best-balanced iterate of all the increment's attempts is committed, with that
+        attempt's increment, if its relative residual is below this, and the next
+        step's iterations carry the imbalance (counted as
         ``program_unbalanced``; the curve's ``residual`` column holds it). 0, the
         default: never, the run stops there.
     max_iterations : int
