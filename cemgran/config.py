@@ -242,6 +242,13 @@ class LoadingConfig:
         initial bond area (``edp/erosion.idp``): where every halving of a step still
         inverts bond triangles, those are removed instead of stopping the run. 0 turns
         erosion off (the run then stops there, naming the bond).
+    erosion_cut_bridges : bool
+        Let the erosion break a bond through (its cement crushed from one body to the
+        other; what is left of it on each side kept, the beads then in contact there) as
+        long as no body is set free: the kept mesh in no more pieces, joined by edges,
+        than before (``edp/erosion.idp``, ``erodeCutBridges``). False, the default: such
+        an erosion is refused and the run stops there (px32 at 1.911 %, bond 100610, in
+        session 19); ``paper-x`` sets it since session 20.
     sliver_quality : float
         A bond triangle whose quality ``2 A / P²`` (equilateral 0.096) is below this is
         eroded, within the same cap: at the start of every load step, and when the ALE
@@ -325,6 +332,7 @@ class LoadingConfig:
     adapt_every: int = 0
     adapt_ratio: float = 0.25
     erosion_max_fraction: float = 1e-3
+    erosion_cut_bridges: bool = False
     sliver_quality: float = 0.0
     stall_iterations: int = 0
     slivers_before: bool = False
@@ -468,6 +476,9 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # attempt if that is balanced to 1e-2 (counted), rather than stopping the run
         "loading.contact_skip_junction": True,
         "loading.unbalanced_residual": 1e-2,
+        # session 20: px32 stopped at 1.911 % on a crushed triangle whose erosion would
+        # have broken bond 100610 through; a bond may be so if no body is set free
+        "loading.erosion_cut_bridges": True,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },

@@ -365,6 +365,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         contact_geometric=int(contact_geometric),
         transfer_l2=int(transfer == "l2"),
         erosion_max_fraction=float(ld.erosion_max_fraction),
+        erosion_cut_bridges=int(ld.erosion_cut_bridges),
         erosion_max_events=int(erosion_max_events),
         sliver_quality=float(sliver_quality),
         stall_iterations=int(ld.stall_iterations),

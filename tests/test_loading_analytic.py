@@ -217,6 +217,9 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     prog_px, _ = render_program(preset("paper-x"), tmp_path / "px")
     assert 'contactSkipJunction = getARGV("-contact-skip-junction", 1);' in prog_px.read_text()
     assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.01);' in prog_px.read_text()
+    # a bond broken through by an erosion that sets no body free: paper-x only
+    assert 'erodeCutBridges = getARGV("-erosion-cut-bridges", 0);' in text
+    assert 'erodeCutBridges = getARGV("-erosion-cut-bridges", 1);' in prog_px.read_text()
     # the last resort before a stop on too many cuts: off unless asked for
     assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.0);' in text
     cfg_unb = with_value(cfg, "loading.unbalanced_residual", 1e-3)

@@ -487,6 +487,20 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     assert got["sliver_bond"] >= 1 and got["sliver_bead"] >= 1
     assert got["sliver_marked"] == got["sliver_marked_bond"] == got["sliver_bond"]
     assert got["sliver_ok"] == 1 and got["sliver_removed"] == got["sliver_marked"]
+    # two bonds between the beads, one marked along bead 2: refused unless bridges may be
+    # cut; then that bond is broken through (kept on bead 1's side: 30 triangles removed of
+    # its 0.1 mm2, measured 0.085 mm2 left) and bead 2 stays whole, held by the other bond;
+    # both bonds marked: refused, bead 2 would be set free
+    assert got["bridge_off_marked"] == got["bridge_marked"] > 0
+    assert got["bridge_off_ok"] == 0 and got["bridge_off_nt_change"] == 0
+    assert got["bridge_ok"] == 1 and got["bridge_cut"] == got["bridge_total_cut"] == 1
+    assert got["bridge_removed"] == got["bridge_nt_change"] == got["bridge_marked"]
+    assert got["bridge_bead2_area_change"] == 0
+    assert got["bridge_up_vertices_on_bead2"] == 0
+    assert 0.5 * got["bridge_up_area"] < got["bridge_up_kept_area"] < got["bridge_up_area"]
+    assert got["bridge_free_marked"] > got["bridge_marked"]
+    assert got["bridge_free_ok"] == 0 and got["bridge_free_nt_change"] == 0
+    assert got["bridge_free_cut"] == 0
 
 
 def test_a_bond_sliver_is_flipped_away_with_its_neighbour_and_the_state_integrals_kept(tmp_path):
