@@ -201,9 +201,11 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
                 _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
                             probe_ahead="probe" in wanted)
         except (KeyboardInterrupt, SystemExit):   # Ctrl-C, or a kill (the CLI's SIGTERM)
+            _record_unfinished(out, stage.name, meter.result)
             rep.info(f"{stage.name}: interrupted; continue with the same command and --resume")
             raise
         except Exception as exc:  # noqa: BLE001 - reported with the stage and the resume hint
+            _record_unfinished(out, stage.name, meter.result)
             rep.info(f"{stage.name}: FAILED: {exc}")
             with open(out / "run.log", "a") as f:
                 f.write(traceback.format_exc())
@@ -214,13 +216,16 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
                 f"--resume") from exc
         done[stage.name] = keys[stage.name]
         _record_done(out, done)
-        r = meter.result
-        _record_resources(out, stage.name, r)
+        r = _record_resources(out, stage.name, meter.result, resumed=resume)
         status[stage.name] = "ran"
         upstream_ran = True
+        attempts = read_resources(out)[stage.name]["attempts"]
+        over = (f"over {attempts} attempts: wall {format_duration(r.wall_s)}, "
+                if attempts > 1 else "")
         rep.info(f"{stage.name}: done in {format_duration(rep.elapsed(stage.name))} "
-                 f"(CPU {format_duration(r.cpu_s)}, peak memory {format_mib(r.peak_tree_mib)}"
-                 f" in all, {format_mib(r.peak_process_mib)} in one process)")
+                 f"({over}CPU {format_duration(r.cpu_s)}, peak memory "
+                 f"{format_mib(r.peak_tree_mib)} in all, {format_mib(r.peak_process_mib)} "
+                 "in one process)")
     rep.info(f"run: finished in {format_duration(time.monotonic() - t_run)}; "
              f"largest process {format_mib(kernel_peak_process_mib())}; "
              f"report in {out / 'report'}")
@@ -228,15 +233,46 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
 
 
 def read_resources(out: str | Path) -> dict[str, dict]:
-    """``DIR/resources.json``: stage → its last run's :class:`StageResources` (as a dict)
-    and ``finished`` (epoch s); stages never run here are absent."""
+    """``DIR/resources.json``: stage → its last run's :class:`StageResources` (as a dict),
+    ``attempts`` and ``finished`` (epoch s); stages never run here are absent. Under
+    ``UNFINISHED``, if any, the attempts of stages interrupted or failed since."""
     return _read_json(Path(out) / "resources.json")
 
 
-def _record_resources(out: Path, name: str, used: StageResources) -> None:
+# The key of resources.json under which interrupted or failed attempts wait for the
+# resumed run that finishes their stage.
+UNFINISHED = "unfinished"
+
+
+def _record_unfinished(out: Path, name: str, used: StageResources) -> None:
+    """Keep what an interrupted or failed attempt of a stage used, for its resumption
+    (a kill -9 leaves no record: its attempt is lost from the figures)."""
     table = read_resources(out)
-    table[name] = {**used.as_dict(), "finished": round(time.time(), 1)}
+    table.setdefault(UNFINISHED, {}).setdefault(name, []).append(used.as_dict())
     atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")
+
+
+def _record_resources(out: Path, name: str, used: StageResources,
+                      resumed: bool = False) -> StageResources:
+    """Record a finished stage; a resumed one also counts its earlier unfinished attempts
+    (times summed, peaks the largest), which a run started over discards. Returns what
+    was recorded."""
+    table = read_resources(out)
+    earlier = table.get(UNFINISHED, {}).pop(name, [])
+    if not table.get(UNFINISHED):
+        table.pop(UNFINISHED, None)
+    total = used
+    if resumed and earlier:
+        parts = [StageResources(**e) for e in earlier] + [used]
+        total = StageResources(
+            wall_s=sum(p.wall_s for p in parts), cpu_s=sum(p.cpu_s for p in parts),
+            peak_tree_mib=max(p.peak_tree_mib for p in parts),
+            peak_process_mib=max(p.peak_process_mib for p in parts),
+            samples=sum(p.samples for p in parts))
+    attempts = 1 + (len(earlier) if resumed else 0)
+    table[name] = {**total.as_dict(), "attempts": attempts, "finished": round(time.time(), 1)}
+    atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")
+    return total
 
 
 def _report_blas(rep: Reporter) -> None:

@@ -270,13 +270,16 @@ def resources_markdown(resources: dict[str, dict]) -> str:
         return ""
     lines = ["", "## What the run cost", "",
              "Each stage when it last ran (a stage cached by a later run keeps its first "
-             "figures). Memory: resident sets sampled every second, summed over the "
-             "run's processes (the driver, FreeFEM, the probe workers), and the largest "
-             "single process.", "",
+             "figures; a resumed stage's figures add up its attempts, but for an attempt "
+             "killed by a signal that cannot be caught). Memory: resident sets sampled "
+             "every second, summed over the run's processes (the driver, FreeFEM, the "
+             "probe workers), and the largest single process.", "",
              "| stage | wall | CPU | peak memory, all processes | largest process |",
              "|---|---:|---:|---:|---:|"]
     for name, r in resources.items():
-        lines.append(f"| {name} | {format_duration(r['wall_s'])} | "
+        n = r.get("attempts", 1)
+        label = f"{name} ({n} attempts)" if n > 1 else name
+        lines.append(f"| {label} | {format_duration(r['wall_s'])} | "
                      f"{format_duration(r['cpu_s'])} | {format_mib(r['peak_tree_mib'])} | "
                      f"{format_mib(r['peak_process_mib'])} |")
     rs = list(resources.values())

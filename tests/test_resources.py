@@ -127,3 +127,43 @@ def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, mon
     # a second run is all cached: the figures of the first are kept
     pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
     assert pipeline.read_resources(tmp_path) == res
+
+
+@pytest.mark.parametrize("resume", [True, False])
+def test_a_resumed_stage_counts_the_attempt_that_was_interrupted(tmp_path, monkeypatch,
+                                                                 resume):
+    # The first attempt of the loading runs 0.4 s and is interrupted; the second runs
+    # 0.1 s. Resumed, the stage's figures are both attempts'; started over, the second's.
+    attempts = []
+
+    def stage(name, outputs):
+        def run(cfg, out, **kw):
+            if name == "load":
+                attempts.append(kw.get("resume"))
+                time.sleep(0.4 if len(attempts) == 1 else 0.1)
+                if len(attempts) == 1:
+                    raise KeyboardInterrupt
+            for o in outputs:
+                (out / o).parent.mkdir(parents=True, exist_ok=True)
+                (out / o).write_text(name)
+        return run
+
+    table = {s.name: stage(s.name, s.outputs) for s in pipeline.STAGES}
+    monkeypatch.setattr(pipeline, "_stage_function", lambda name: table[name])
+    monkeypatch.setattr(pipeline, "RESOURCE_SAMPLE_S", 0.05)
+    rep = Reporter(tmp_path / "run.log", stream=None)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
+    kept = pipeline.read_resources(tmp_path)[pipeline.UNFINISHED]["load"]
+    assert len(kept) == 1 and kept[0]["wall_s"] >= 0.4
+    pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep, resume=resume)
+    res = pipeline.read_resources(tmp_path)
+    assert pipeline.UNFINISHED not in res
+    log = (tmp_path / "run.log").read_text()
+    if resume:
+        assert res["load"]["attempts"] == 2 and res["load"]["wall_s"] >= 0.5
+        assert "over 2 attempts" in log
+    else:
+        assert res["load"]["attempts"] == 1 and 0.1 <= res["load"]["wall_s"] < 0.4
+        assert "over 2 attempts" not in log
+    assert res["pack"]["attempts"] == 1
