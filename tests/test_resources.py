@@ -92,19 +92,12 @@ def test_format_mib():
     assert format_mib(2345.0) == "2.29 GiB"
 
 
-def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, monkeypatch):
-    big = int(own_mib()) + 120
-
+def fake_pipeline(tmp_path, monkeypatch, work):
+    """Stages that call ``work(name, out, kwargs)`` and then write their outputs, the
+    memory sampled every 0.05 s; returns a quiet reporter logging to tmp_path/run.log."""
     def stage(name, outputs):
         def run(cfg, out, **kw):
-            if name == "load":           # a loading larger than the driver, for a while
-                hold(big, 0.5).wait()
-            if name == "report":
-                from cemgran.report import resources_markdown, stage_resources
-
-                (out / "report").mkdir(exist_ok=True)
-                (out / "report" / "resources.md").write_text(
-                    resources_markdown(stage_resources(out)))
+            work(name, out, kw)
             for o in outputs:
                 (out / o).parent.mkdir(parents=True, exist_ok=True)
                 (out / o).write_text(name)
@@ -113,7 +106,23 @@ def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, mon
     table = {s.name: stage(s.name, s.outputs) for s in pipeline.STAGES}
     monkeypatch.setattr(pipeline, "_stage_function", lambda name: table[name])
     monkeypatch.setattr(pipeline, "RESOURCE_SAMPLE_S", 0.05)
-    rep = Reporter(tmp_path / "run.log", stream=None)
+    return Reporter(tmp_path / "run.log", stream=None)
+
+
+def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, monkeypatch):
+    big = int(own_mib()) + 120
+
+    def work(name, out, kw):
+        if name == "load":               # a loading larger than the driver, for a while
+            hold(big, 0.5).wait()
+        if name == "report":
+            from cemgran.report import resources_markdown, stage_resources
+
+            (out / "report").mkdir(exist_ok=True)
+            (out / "report" / "resources.md").write_text(
+                resources_markdown(stage_resources(out)))
+
+    rep = fake_pipeline(tmp_path, monkeypatch, work)
     pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
     res = pipeline.read_resources(tmp_path)
     assert list(res) == list(pipeline.STAGE_NAMES)
@@ -136,22 +145,14 @@ def test_a_resumed_stage_counts_the_attempt_that_was_interrupted(tmp_path, monke
     # 0.1 s. Resumed, the stage's figures are both attempts'; started over, the second's.
     attempts = []
 
-    def stage(name, outputs):
-        def run(cfg, out, **kw):
-            if name == "load":
-                attempts.append(kw.get("resume"))
-                time.sleep(0.4 if len(attempts) == 1 else 0.1)
-                if len(attempts) == 1:
-                    raise KeyboardInterrupt
-            for o in outputs:
-                (out / o).parent.mkdir(parents=True, exist_ok=True)
-                (out / o).write_text(name)
-        return run
+    def work(name, out, kw):
+        if name == "load":
+            attempts.append(kw.get("resume"))
+            time.sleep(0.4 if len(attempts) == 1 else 0.1)
+            if len(attempts) == 1:
+                raise KeyboardInterrupt
 
-    table = {s.name: stage(s.name, s.outputs) for s in pipeline.STAGES}
-    monkeypatch.setattr(pipeline, "_stage_function", lambda name: table[name])
-    monkeypatch.setattr(pipeline, "RESOURCE_SAMPLE_S", 0.05)
-    rep = Reporter(tmp_path / "run.log", stream=None)
+    rep = fake_pipeline(tmp_path, monkeypatch, work)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
     kept = pipeline.read_resources(tmp_path)[pipeline.UNFINISHED]["load"]
