@@ -43,6 +43,7 @@ import contextlib
 import itertools
 import json
 import math
+import signal
 import threading
 import time
 from collections.abc import Iterator
@@ -70,15 +71,20 @@ def gmsh_session(verbose: bool = False, threads: int = 1) -> Iterator[object]:
     """An initialised gmsh with one empty model, finalised on exit (even on error).
 
     ``interruptible=False`` keeps gmsh from installing a SIGINT handler, which
-    fails outside the main thread and would steal Ctrl-C from Python.
+    fails outside the main thread and would steal Ctrl-C from Python. gmsh's own
+    initialisation still resets SIGTERM to its default action in the C library, behind
+    Python's back (seen with gmsh 4.15: the CLI's SIGTERM handler then no longer ran, a
+    killed run died without a word in its log): Python's handlers are installed again.
     """
     import gmsh
 
     with _GMSH_LOCK:
+        handlers = _python_signal_handlers()
         try:
             gmsh.initialize(readConfigFiles=False, interruptible=False)
         except TypeError:  # older gmsh without the keyword
             gmsh.initialize(readConfigFiles=False)
+        _reinstall(handlers)
         try:
             gmsh.option.setNumber("General.Terminal", 1 if verbose else 0)
             gmsh.option.setNumber("General.Verbosity", 5 if verbose else 1)
@@ -88,6 +94,22 @@ def gmsh_session(verbose: bool = False, threads: int = 1) -> Iterator[object]:
             yield gmsh
         finally:
             gmsh.finalize()
+            _reinstall(handlers)
+
+
+def _python_signal_handlers() -> dict:
+    """Python's handlers of SIGINT and SIGTERM (none outside the main thread, where
+    they cannot be set)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _reinstall(handlers: dict) -> None:
+    """Set these handlers again at the C library's level, where gmsh changed them."""
+    for signum, handler in handlers.items():
+        if handler is not None:          # None: set outside Python, nothing to restore
+            signal.signal(signum, handler)
 
 
 # ----------------------------------------------------------------------------- MSH reading

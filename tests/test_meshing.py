@@ -298,3 +298,39 @@ def test_paper_meshes(tmp_path):
         assert r["bond_area_mesh_mm2"] == pytest.approx(pk.area.sum(), rel=0.02)
         assert r["bead_area_mesh_mm2"] == pytest.approx(pk.bead_area.sum(), rel=0.01)
     assert rep["total_time_s"] < 120
+
+
+def test_a_gmsh_session_leaves_the_cli_s_signal_handlers_working():
+    # gmsh's initialisation resets SIGTERM to its default action in the C library: a
+    # `cemgran run` killed after its mesh stage died at once, with no word in its log and
+    # its probe pool's semaphores leaked. In a child: both signals, during a session and
+    # after it, must reach Python's handlers.
+    import subprocess
+    import sys
+
+    code = """
+import os, signal
+from cemgran.cli import terminate_on_sigterm
+from cemgran.meshing import gmsh_session
+terminate_on_sigterm()
+
+def hit(signum):
+    try:
+        os.kill(os.getpid(), signum)
+        for _ in range(1000):
+            pass
+    except SystemExit as exc:
+        return f"exit {exc.code}"
+    except KeyboardInterrupt:
+        return "interrupt"
+    return "nothing"
+
+with gmsh_session():
+    print("during", hit(signal.SIGTERM), hit(signal.SIGINT), flush=True)
+print("after", hit(signal.SIGTERM), hit(signal.SIGINT), flush=True)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:2] == ["during exit 143 interrupt",
+                                           "after exit 143 interrupt"]
