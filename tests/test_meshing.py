@@ -313,6 +313,8 @@ import os, signal
 from cemgran.cli import terminate_on_sigterm
 from cemgran.meshing import gmsh_session
 terminate_on_sigterm()
+# Python's own Ctrl-C handler, whatever was inherited (a background job ignores SIGINT)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 def hit(signum):
     try:
