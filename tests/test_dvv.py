@@ -577,6 +577,9 @@ def test_states_on_another_wave_mesh_are_ringed():
     rings = {ln.get_label(): ln.get_xdata().tolist() for ln in ax.get_lines()}
     assert rings == {"probed on the state's own mesh (bamg refused the graded one)": [1.4],
                      "probed on a uniform re-mesh (bamg refused the graded one)": [1.2]}
+    # each kind its own ring, told apart in the legend
+    looks = {(ln.get_marker(), ln.get_mec()) for ln in ax.get_lines()}
+    assert len(looks) == 2
     ax = Figure().add_subplot()
     figs._mark_other_wave_meshes(ax, x, y, ["graded"] * 4, 4)
     figs._mark_other_wave_meshes(ax, x, y, None, 4)

@@ -34,9 +34,15 @@ def _arr(x: Any, name: str, n: int | None = None) -> np.ndarray:
     return a
 
 
+# The ring of a state probed on another kind of wave mesh: marker, colour, per kind.
+RING_STYLES = {"uniform": ("o", "tab:orange"), "state": ("s", "tab:purple"),
+               "graded": ("D", "tab:green")}
+
+
 def _mark_other_wave_meshes(ax, x: np.ndarray, y: np.ndarray, wave_mesh, n: int) -> None:
     """Ring the states probed on another kind of wave mesh than the first state's (bamg
-    refused their re-mesh), so that a jump there is not read as physics alone."""
+    refused their re-mesh), so that a jump there is not read as physics alone; each
+    kind of mesh its own ring."""
     if wave_mesh is None:
         return
     kinds = list(wave_mesh)
@@ -45,7 +51,8 @@ def _mark_other_wave_meshes(ax, x: np.ndarray, y: np.ndarray, wave_mesh, n: int)
     other = np.array([k is not None and kinds[0] is not None and k != kinds[0] for k in kinds])
     for kind in sorted({k for k, o in zip(kinds, other) if o}):
         sel = other & np.array([k == kind for k in kinds])
-        ax.plot(x[sel], y[sel], "o", ms=10, mfc="none", mec="tab:orange", mew=1.5,
+        marker, colour = RING_STYLES.get(kind, ("h", "tab:gray"))
+        ax.plot(x[sel], y[sel], marker, ms=10, mfc="none", mec=colour, mew=1.5,
                 label=f"probed on {WAVE_MESH_PHRASES.get(kind, kind)} "
                       f"(bamg refused the {kinds[0]} one)")
 
