@@ -216,10 +216,9 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
                 f"--resume") from exc
         done[stage.name] = keys[stage.name]
         _record_done(out, done)
-        r = _record_resources(out, stage.name, meter.result, resumed=resume)
+        r, attempts = _record_resources(out, stage.name, meter.result, resumed=resume)
         status[stage.name] = "ran"
         upstream_ran = True
-        attempts = read_resources(out)[stage.name]["attempts"]
         over = (f"over {attempts} attempts: wall {format_duration(r.wall_s)}, "
                 if attempts > 1 else "")
         rep.info(f"{stage.name}: done in {format_duration(rep.elapsed(stage.name))} "
@@ -253,10 +252,10 @@ def _record_unfinished(out: Path, name: str, used: StageResources) -> None:
 
 
 def _record_resources(out: Path, name: str, used: StageResources,
-                      resumed: bool = False) -> StageResources:
+                      resumed: bool = False) -> tuple[StageResources, int]:
     """Record a finished stage; a resumed one also counts its earlier unfinished attempts
     (times summed, peaks the largest), which a run started over discards. Returns what
-    was recorded."""
+    was recorded and over how many attempts."""
     table = read_resources(out)
     earlier = table.get(UNFINISHED, {}).pop(name, [])
     if not table.get(UNFINISHED):
@@ -272,7 +271,7 @@ def _record_resources(out: Path, name: str, used: StageResources,
     attempts = 1 + (len(earlier) if resumed else 0)
     table[name] = {**total.as_dict(), "attempts": attempts, "finished": round(time.time(), 1)}
     atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")
-    return total
+    return total, attempts
 
 
 def _report_blas(rep: Reporter) -> None:
