@@ -59,6 +59,9 @@ STAGE_NAMES = tuple(s.name for s in STAGES)
 # Seconds between two samples of the run's memory (cemgran.resources): a stage's peak
 # lasting less can be missed; the paper-scale stages hold theirs for minutes.
 RESOURCE_SAMPLE_S = 1.0
+# Seconds between two records of the running stage's resources in DIR/attempt.json: what a
+# kill -9 (or the machine stopping) loses of an attempt's figures.
+ATTEMPT_RECORD_S = 30.0
 
 
 class StageError(RuntimeError):
@@ -195,7 +198,10 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
         for later in STAGE_NAMES[STAGE_NAMES.index(stage.name):]:
             done.pop(later, None)
         _record_done(out, done)
-        meter = ResourceMeter(RESOURCE_SAMPLE_S)
+        _recover_lost_attempt(out, rep)
+        meter = ResourceMeter(RESOURCE_SAMPLE_S, progress_s=ATTEMPT_RECORD_S,
+                              on_progress=lambda used, n=stage.name: _record_attempt(out, n,
+                                                                                    used))
         try:
             with meter:
                 _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
@@ -241,14 +247,46 @@ def read_resources(out: str | Path) -> dict[str, dict]:
 # The key of resources.json under which interrupted or failed attempts wait for the
 # resumed run that finishes their stage.
 UNFINISHED = "unfinished"
+# The running stage's resources so far (ATTEMPT_RECORD_S): found at the start of a stage,
+# it is an attempt that ended without a word (kill -9, the machine stopping).
+ATTEMPT_FILE = "attempt.json"
+
+
+def _record_attempt(out: Path, name: str, used: StageResources) -> None:
+    """Write what the running attempt of stage ``name`` has used so far."""
+    try:
+        atomic_write_text(out / ATTEMPT_FILE, json.dumps(
+            {"stage": name, **used.as_dict(), "updated": round(time.time(), 1)}) + "\n")
+    except OSError:              # a full disk: the attempt goes on without its record
+        pass
+
+
+def _recover_lost_attempt(out: Path, rep: Reporter) -> None:
+    """Keep, as unfinished, the attempt a kill -9 left in ``DIR/attempt.json``."""
+    path = out / ATTEMPT_FILE
+    try:
+        last = json.loads(path.read_text())
+        name = last.pop("stage")
+        last.pop("updated", None)
+        used = StageResources(**last)
+    except FileNotFoundError:
+        return
+    except (ValueError, KeyError, TypeError):     # unreadable: nothing to recover
+        path.unlink(missing_ok=True)
+        return
+    rep.info(f"{name}: an earlier attempt ended without a word (kill -9, or the machine "
+             f"stopped); it is counted to its last record: wall "
+             f"{format_duration(used.wall_s)}, CPU {format_duration(used.cpu_s)}")
+    _record_unfinished(out, name, used)
 
 
 def _record_unfinished(out: Path, name: str, used: StageResources) -> None:
-    """Keep what an interrupted or failed attempt of a stage used, for its resumption
-    (a kill -9 leaves no record: its attempt is lost from the figures)."""
+    """Keep what an interrupted, failed or killed attempt of a stage used, for its
+    resumption (a kill -9's to its last record in ``DIR/attempt.json``)."""
     table = read_resources(out)
     table.setdefault(UNFINISHED, {}).setdefault(name, []).append(used.as_dict())
     atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")
+    (out / ATTEMPT_FILE).unlink(missing_ok=True)
 
 
 def _record_resources(out: Path, name: str, used: StageResources,
@@ -271,6 +309,7 @@ def _record_resources(out: Path, name: str, used: StageResources,
     attempts = 1 + (len(earlier) if resumed else 0)
     table[name] = {**total.as_dict(), "attempts": attempts, "finished": round(time.time(), 1)}
     atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")
+    (out / ATTEMPT_FILE).unlink(missing_ok=True)
     return total, attempts
 
 

@@ -270,10 +270,10 @@ def resources_markdown(resources: dict[str, dict]) -> str:
         return ""
     lines = ["", "## What the run cost", "",
              "Each stage when it last ran (a stage cached by a later run keeps its first "
-             "figures; a resumed stage's figures add up its attempts, but for an attempt "
-             "killed by a signal that cannot be caught). Memory: resident sets sampled "
-             "every second, summed over the run's processes (the driver, FreeFEM, the "
-             "probe workers), and the largest single process.", "",
+             "figures; a resumed stage's figures add up its attempts, one killed by a signal "
+             "that cannot be caught to its last record, at most 30 s before). Memory: "
+             "resident sets sampled every second, summed over the run's processes (the "
+             "driver, FreeFEM, the probe workers), and the largest single process.", "",
              "| stage | wall | CPU | peak memory, all processes | largest process |",
              "|---|---:|---:|---:|---:|"]
     for name, r in resources.items():

@@ -17,11 +17,13 @@ import resource
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 PROC = Path("/proc")
 PAGE_KIB = os.sysconf("SC_PAGE_SIZE") // 1024
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 def _parent_map(proc: Path = PROC) -> dict[int, list[int]]:
@@ -70,6 +72,38 @@ def tree_rss_kib(root: int, proc: Path = PROC) -> tuple[int, int]:
     return total, largest
 
 
+def descendants_cpu_s(root: int, proc: Path = PROC) -> float:
+    """CPU time of the processes still running below ``root`` (not ``root`` itself), with
+    that of the children they have waited for; ``getrusage`` sees a child only once it
+    has been waited for, so a loading's FreeFEM is invisible to it until it ends.
+
+    Parameters
+    ----------
+    root : int
+        The pid at the top of the tree.
+    proc : Path
+        The proc file system.
+
+    Returns
+    -------
+    float
+        Seconds (utime + stime + cutime + cstime of each descendant).
+    """
+    children = _parent_map(proc)
+    ticks = 0
+    todo = list(children.get(root, ()))
+    while todo:
+        pid = todo.pop()
+        todo.extend(children.get(pid, ()))
+        try:
+            fields = (proc / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+            # fields 14-17 of stat (utime, stime, cutime, cstime); 3 is fields[0] here
+            ticks += sum(int(f) for f in fields[11:15])
+        except (OSError, IndexError, ValueError):
+            continue
+    return ticks / CLOCK_TICKS
+
+
 @dataclass
 class StageResources:
     """What one stage used.
@@ -111,16 +145,39 @@ class ResourceMeter:
         Seconds between two samples of the process tree.
     pid : int, optional
         The top of the tree (default: this process).
+    on_progress : callable, optional
+        Called with :meth:`so_far` about every ``progress_s`` seconds while the block
+        runs, from the sampling thread (a record that outlives a kill -9).
+    progress_s : float
+        Seconds between two calls of ``on_progress``.
     """
 
-    def __init__(self, interval_s: float = 1.0, pid: int | None = None):
+    def __init__(self, interval_s: float = 1.0, pid: int | None = None,
+                 on_progress: Callable[[StageResources], None] | None = None,
+                 progress_s: float = 30.0):
         if interval_s <= 0:
             raise ValueError(f"interval_s = {interval_s} is invalid; allowed: > 0")
+        if progress_s <= 0:
+            raise ValueError(f"progress_s = {progress_s} is invalid; allowed: > 0")
         self.interval_s = interval_s
         self.pid = os.getpid() if pid is None else pid
         self.result = StageResources()
+        self.on_progress = on_progress
+        self.progress_s = progress_s
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def so_far(self) -> StageResources:
+        """What the block has used until now: its wall time, the CPU time of this
+        process, of the children it has waited for and of those still running, and the
+        peaks sampled so far."""
+        r = self.result
+        cpu = _cpu_seconds() - self._cpu0
+        if self.pid == os.getpid():
+            cpu += descendants_cpu_s(self.pid)
+        return StageResources(wall_s=time.monotonic() - self._t0, cpu_s=cpu,
+                              peak_tree_mib=r.peak_tree_mib,
+                              peak_process_mib=r.peak_process_mib, samples=r.samples)
 
     def _sample(self) -> None:
         try:
@@ -133,8 +190,12 @@ class ResourceMeter:
         r.samples += 1
 
     def _run(self) -> None:
+        last = time.monotonic()
         while not self._stop.wait(self.interval_s):
             self._sample()
+            if self.on_progress is not None and time.monotonic() - last >= self.progress_s:
+                last = time.monotonic()
+                self.on_progress(self.so_far())
 
     def __enter__(self) -> ResourceMeter:
         self._t0, self._cpu0 = time.monotonic(), _cpu_seconds()

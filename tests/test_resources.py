@@ -168,3 +168,92 @@ def test_a_resumed_stage_counts_the_attempt_that_was_interrupted(tmp_path, monke
         assert res["load"]["attempts"] == 1 and 0.1 <= res["load"]["wall_s"] < 0.4
         assert "over 2 attempts" not in log
     assert res["pack"]["attempts"] == 1
+
+
+def test_the_cpu_of_running_descendants_is_read_from_their_stat(tmp_path):
+    from cemgran.resources import CLOCK_TICKS, descendants_cpu_s
+
+    def stat(pid, ppid, comm, utime, stime, cutime, cstime):
+        d = tmp_path / str(pid)
+        d.mkdir()
+        rest = " ".join(["0"] * 9)        # fields 5-13 between ppid and utime
+        (d / "stat").write_text(f"{pid} ({comm}) R {ppid} {rest} {utime} {stime} "
+                                f"{cutime} {cstime} 20 0 1 0\n")
+
+    stat(10, 1, "python", 500, 500, 0, 0)           # the root: not counted
+    stat(11, 10, "Free Fem) ++", 100, 20, 3, 2)     # a child, odd name
+    stat(12, 11, "sh", 7, 1, 0, 0)                  # a grandchild
+    stat(13, 1, "other", 999, 999, 0, 0)            # another tree
+    assert descendants_cpu_s(10, tmp_path) == pytest.approx((125 + 8) / CLOCK_TICKS)
+
+
+# a child that burns 0.5 s of CPU, says so, and burns 0.5 s more
+BUSY = ("import time\nt = time.process_time()\nwhile time.process_time() - t < 0.5: pass\n"
+        "print('half', flush=True)\nwhile time.process_time() - t < 1.0: pass\n")
+
+
+def test_the_meter_reports_a_running_child_cpu_so_far():
+    seen = []
+    with ResourceMeter(0.05, on_progress=seen.append, progress_s=0.1) as m:
+        child = subprocess.Popen([sys.executable, "-c", BUSY], stdout=subprocess.PIPE,
+                                 text=True)
+        assert child.stdout.readline().strip() == "half"
+        during = m.so_far().cpu_s        # the child runs: getrusage cannot see it yet
+        child.wait()
+        time.sleep(0.15)
+    assert 0.5 <= during < 1.0
+    assert m.result.cpu_s >= 1.0
+    assert len(seen) >= 3 and all(b.wall_s >= a.wall_s for a, b in zip(seen, seen[1:]))
+
+
+# the loading of a fake pipeline in a child process, writing its resources every 0.1 s
+KILLED_RUN = """
+import sys, time
+from pathlib import Path
+from cemgran import pipeline
+from cemgran.config import load_config
+from cemgran.progress import Reporter
+
+def stage(name):
+    def run(cfg, out, **kw):
+        if name == "load":
+            time.sleep(60)
+        for o in next(s for s in pipeline.STAGES if s.name == name).outputs:
+            (out / o).parent.mkdir(parents=True, exist_ok=True)
+            (out / o).write_text(name)
+    return run
+
+pipeline._stage_function = stage
+pipeline.RESOURCE_SAMPLE_S = 0.05
+pipeline.ATTEMPT_RECORD_S = 0.1
+out = Path(sys.argv[1])
+pipeline.run_pipeline(load_config("small"), out, reporter=Reporter(out / "run.log",
+                                                                    stream=None))
+"""
+
+
+def test_an_attempt_killed_without_a_word_is_counted_to_its_last_record(tmp_path,
+                                                                        monkeypatch):
+    child = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(tmp_path)])
+    record = tmp_path / pipeline.ATTEMPT_FILE
+    deadline = time.monotonic() + 60
+    import json
+
+    while time.monotonic() < deadline:          # until the loading has run 0.5 s
+        if record.is_file() and json.loads(record.read_text()).get("wall_s", 0) >= 0.5:
+            break
+        time.sleep(0.05)
+    child.kill()                                # kill -9: no handler runs
+    assert child.wait() == -9
+    last = json.loads(record.read_text())
+    assert last["stage"] == "load" and pipeline.UNFINISHED not in \
+        pipeline.read_resources(tmp_path)
+
+    rep = fake_pipeline(tmp_path, monkeypatch, lambda name, out, kw: time.sleep(0.1))
+    pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep, resume=True)
+    res = pipeline.read_resources(tmp_path)
+    assert res["load"]["attempts"] == 2
+    assert res["load"]["wall_s"] >= last["wall_s"] + 0.1
+    assert res["pack"]["attempts"] == 1 and pipeline.UNFINISHED not in res
+    assert not record.exists()
+    assert "load: an earlier attempt ended without a word" in (tmp_path / "run.log").read_text()
