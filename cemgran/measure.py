@@ -6,7 +6,9 @@ writes ``DIR/analysis.json``:
 - ``states``: per probed state at the lowest frequency (the paper's 0.15 MHz), along the
   loading axis: time of flight of the summed trace (first peak, minus the source's first
   peak), its statistics over the receivers, the thickness, V, dV/V against the initial
-  state, d_ave (from the loading curve), d_macro of eq. (1) and d_macro / d_ave;
+  state probed on the same kind of wave mesh (``V0_mps``, ``reference_wave_mesh``; a
+  state whose graded re-mesh bamg refused has its own reference, :func:`cemgran.probing.
+  reference_tasks`), d_ave (from the loading curve), d_macro of eq. (1) and d_macro / d_ave;
 - ``doublet``: the δv = δl − δt series at the highest frequency (the paper's 1.5 MHz)
   over consecutive states, accumulated back to the initial state (Figure 14);
 - ``anisotropy``: when both directions were probed, Vx, Vy and the average damage of the
@@ -24,28 +26,33 @@ import numpy as np
 
 from . import damage, dvv
 from .config import RunConfig
-from .probing import read_probe, summed_trace, wave_mesh_label
+from .probing import read_probe, reference_label, summed_trace, wave_mesh_label
 from .store import atomic_write_text
 
 
 def discover_probes(out: Path) -> list[dict]:
-    """Every finished probe of the run: ``{path, state, frequency_MHz, direction, strain}``."""
+    """Every finished probe of the run: ``{path, state, frequency_MHz, direction, strain,
+    reference}`` (``reference``: the wave-mesh kind of a reference probe of the initial
+    state, None for the probe of a state)."""
     found = []
     for path in sorted((out / "probes").glob("*/probe.h5")):
         with h5py.File(path, "r") as f:
             a = f.attrs
             found.append({"path": path, "state": str(a["state"]),
                           "frequency_MHz": float(a["frequency_MHz"]),
-                          "direction": str(a["direction"]), "strain": float(a["strain"])})
+                          "direction": str(a["direction"]), "strain": float(a["strain"]),
+                          "reference": reference_label(path)})
     return found
 
 
 def select_probes(probes: list[dict], direction: str | None = None,
-                  frequency: float | None = None) -> list[dict]:
-    """The probes along ``direction`` at ``frequency`` (None: any), in loading order."""
+                  frequency: float | None = None, references: bool = False) -> list[dict]:
+    """The probes along ``direction`` at ``frequency`` (None: any), in loading order: those
+    of the states, or with ``references`` the reference probes of the initial state."""
     return sorted((p for p in probes
                    if (direction is None or p["direction"] == direction)
-                   and (frequency is None or math.isclose(p["frequency_MHz"], frequency))),
+                   and (frequency is None or math.isclose(p["frequency_MHz"], frequency))
+                   and (p.get("reference") is not None) == references),
                   key=lambda p: p["strain"])
 
 
@@ -129,9 +136,18 @@ def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: st
                      "d_ave": d_ave_at(info, p["strain"]),
                      "wave_mesh": wave_mesh_label(rec["attrs"]), **v})
     if rows and rows[0]["strain"] == 0:
-        v0, v0s = rows[0]["V_mps"], rows[0]["V_stats_mps"]
+        # The initial state on each kind of wave mesh: a state is compared with the one
+        # probed on its own kind (a coarser mesh alone lowers V by about 2 %).
+        initial = {rows[0]["wave_mesh"]: (rows[0]["V_mps"], rows[0]["V_stats_mps"])}
+        for p in select_probes(probes, direction, frequency, references=True):
+            v = probe_velocity(read_probe(p["path"]), cfg.dvv.tof_threshold,
+                               cfg.dvv.tof_half_window)
+            initial.setdefault(p["reference"], (v["V_mps"], v["V_stats_mps"]))
         along = direction == cfg.loading.axis
         for r in rows:
+            kind = r["wave_mesh"] if r["wave_mesh"] in initial else rows[0]["wave_mesh"]
+            v0, v0s = initial[kind]
+            r["V0_mps"], r["reference_wave_mesh"] = v0, kind
             r["dV_over_V"] = r["V_mps"] / v0 - 1
             r["dV_over_V_stats"] = r["V_stats_mps"] / v0s - 1
             # Eq. (1) assumes the density rises as 1/(1-ε): true along the loading axis only.

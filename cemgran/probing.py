@@ -33,7 +33,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -845,6 +845,93 @@ def _probe_worker(args) -> str:
     return str(probe_stage(cfg, out_dir, state, f, d, progress=_worker_progress))
 
 
+# ------------------------------------------------------------- like-for-like references
+
+# probes/initial-<f>-<dir>-ref-<kind>: the initial state probed on the kind of wave mesh
+# (WAVE_MESH_LABELS) some later state fell back to, the reference of that state's dV/V.
+REFERENCE_TAG = "-ref-"
+
+
+def reference_label(probe_path: str | Path) -> str | None:
+    """The wave-mesh kind a reference probe stands for (``probes/initial-0.15-x-ref-uniform/
+    probe.h5`` → ``"uniform"``), None for the probe of a state."""
+    name = Path(probe_path).parent.name
+    return name.split(REFERENCE_TAG, 1)[1] if REFERENCE_TAG in name else None
+
+
+def reference_tasks(probe_files: list[str | Path]) -> list[tuple[float, str, int]]:
+    """The references a set of finished probes needs: ``(frequency, direction, kind)``.
+
+    A state whose graded wave re-mesh bamg refused is probed on a coarser kind of mesh (a
+    uniform re-mesh, or its own loading mesh), which alone shifts V: on the ``paper-x``
+    sample the initial state on the uniform re-mesh is 2.0 % slower than on the graded one
+    (2563.7 against 2615.3 m/s at 0.15 MHz along x). The dV/V of such a state is like for
+    like against the initial state probed on its kind of mesh; this lists those to make.
+    Only for an initial state re-meshed from the loading's (``probe.mesh_source =
+    "loading"``), whose kinds are those of the states.
+    """
+    import h5py
+
+    initial: dict[tuple[float, str], int] = {}
+    others: dict[tuple[float, str], set[int]] = {}
+    for path in probe_files:
+        if reference_label(path) is not None:
+            continue
+        with h5py.File(path, "r") as h:
+            a = h.attrs
+            if "fem_wave_mesh_kind" not in a:
+                continue
+            key = (round(float(a["frequency_MHz"]), 9), str(a["direction"]))
+            kind = int(a["fem_wave_mesh_kind"])
+            if str(a["state"]) == "initial":
+                if str(a.get("mesh_source", "")) == "loading":
+                    initial[key] = kind
+            else:
+                others.setdefault(key, set()).add(kind)
+    return [(f, d, k) for (f, d), kinds in sorted(others.items()) if (f, d) in initial
+            for k in sorted(kinds) if k < initial[(f, d)]]
+
+
+def reference_probe(cfg: RunConfig, out_dir: str | Path, frequency_MHz: float,
+                    direction: str, kind: int, progress: Progress | None = None) -> Path:
+    """Probe the initial state on the kind of wave mesh ``kind`` (1 a uniform re-mesh at
+    ``mesh.h_wave``, 0 its own loading mesh as is); see :func:`reference_tasks`.
+
+    Returns
+    -------
+    Path
+        ``DIR/probes/initial-<f>-<dir>-ref-<kind label>/probe.h5``.
+
+    Raises
+    ------
+    ConfigError
+        For a kind other than 0 or 1.
+    RuntimeError
+        When the wave program made another kind of mesh than asked.
+    """
+    if kind not in (0, 1):
+        raise ConfigError("kind", kind, "0 (the state's own mesh) or 1 (a uniform re-mesh)")
+    si = state_input(cfg, out_dir, "initial", "loading")
+    if kind == 0:
+        si = replace(si, remesh_h=0.0)
+    path = probe_stage(cfg, out_dir, "initial", frequency_MHz, direction, progress,
+                       mesh_source="loading", state_files=si, bond_size_factor=1.0,
+                       tag=REFERENCE_TAG + WAVE_MESH_LABELS[kind])
+    import h5py
+
+    with h5py.File(path, "r") as h:
+        made = int(h.attrs.get("fem_wave_mesh_kind", kind))
+    if made != kind:
+        raise RuntimeError(f"{path}: asked for {WAVE_MESH_KINDS[kind]} of the initial state, "
+                           f"the wave program made {WAVE_MESH_KINDS.get(made, made)}")
+    return path
+
+
+def _reference_worker(args) -> str:
+    cfg, out_dir, f, d, kind = args
+    return str(reference_probe(cfg, out_dir, f, d, kind, progress=_worker_progress))
+
+
 _LAST_DECILE: dict[tuple, int] = {}
 
 
@@ -879,23 +966,42 @@ def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
     Returns
     -------
     list of Path
-        The ``probe.h5`` files in task order.
+        The ``probe.h5`` files in task order, then the references of the states probed on
+        a coarser kind of wave mesh than the initial state (:func:`reference_tasks`).
     """
     if not isinstance(jobs, int) or jobs < 1:
         raise ConfigError("jobs", jobs, "an integer >= 1")
     tasks = probe_tasks(cfg, out_dir)
-    if jobs == 1 or len(tasks) == 1:
-        return [probe_stage(cfg, out_dir, s, f, d, progress=progress) for s, f, d in tasks]
+    paths = _run_tasks(
+        _probe_worker, lambda args: probe_stage(*args, progress=progress),
+        [((cfg, str(out_dir), s, f, d), {"state": s, "frequency": f"{f:g}", "direction": d})
+         for s, f, d in tasks], jobs, progress)
+    refs = reference_tasks(paths)
+    return paths + _run_tasks(
+        _reference_worker, lambda args: reference_probe(*args, progress=progress),
+        [((cfg, str(out_dir), f, d, k), {"state": f"initial{REFERENCE_TAG}"
+                                         f"{WAVE_MESH_LABELS[k]}", "frequency": f"{f:g}",
+                                         "direction": d}) for f, d, k in refs],
+        jobs, progress)
+
+
+def _run_tasks(worker: Callable, inline: Callable, tasks: list[tuple[tuple, dict]],
+               jobs: int, progress: Progress | None) -> list[Path]:
+    """Run each task ``(args, label)``, ``jobs`` side by side; the paths in task order.
+
+    One at a time: ``inline(args)`` in this process (every progress dict reaches
+    ``progress``); with a pool: ``worker(args)``, one progress dict per finished task
+    (``{"done": k, "of": n, **label}``).
+    """
+    if jobs == 1 or len(tasks) <= 1:
+        return [Path(inline(args)) for args, _ in tasks]
     results: dict[int, Path] = {}
     with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
-        futs = {pool.submit(_probe_worker, (cfg, str(out_dir), s, f, d)): i
-                for i, (s, f, d) in enumerate(tasks)}
+        futs = {pool.submit(worker, args): i for i, (args, _) in enumerate(tasks)}
         for k, fut in enumerate(as_completed(futs), 1):
             i = futs[fut]
             results[i] = Path(fut.result())
             if progress:
-                s, f, d = tasks[i]
-                progress({"done": str(k), "of": str(len(tasks)), "state": s,
-                          "frequency": f"{f:g}", "direction": d})
+                progress({"done": str(k), "of": str(len(tasks)), **tasks[i][1]})
     return [results[i] for i in range(len(tasks))]
 

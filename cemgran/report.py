@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from .config import RunConfig
+from .probing import WAVE_MESH_PHRASES
 from .store import atomic_write_text
 
 
@@ -197,6 +198,21 @@ def states_markdown(analysis: dict) -> str:
         out += ["", f"bamg refused the {rows[0]['wave_mesh']} wave mesh of "
                     f"{', '.join(others)}: probed on the mesh named in the last column "
                     "(ringed in Figures 12 and 13)."]
+        refs = {r["reference_wave_mesh"]: r["V0_mps"] for r in rows
+                if r.get("reference_wave_mesh") not in (None, rows[0].get("wave_mesh"))}
+        if refs:
+            first = rows[0]["wave_mesh"]
+            out.append("Their dV/V and d_macro are against the initial state probed on the "
+                       "same kind of mesh: V0 = " + ", ".join(
+                           f"{v:.1f} m/s on {WAVE_MESH_PHRASES.get(k, k)}"
+                           for k, v in sorted(refs.items()))
+                       + f" (on {WAVE_MESH_PHRASES.get(first, first)}: "
+                       f"{rows[0]['V_mps']:.1f} m/s).")
+        if any(r.get("reference_wave_mesh") == rows[0].get("wave_mesh")
+               and r.get("wave_mesh") != rows[0].get("wave_mesh") for r in rows):
+            out.append("The initial state was not probed on every state's kind of mesh: "
+                       "those states' dV/V are against it on the first kind, not like for "
+                       "like.")
     return "\n".join(out) + "\n"
 
 

@@ -210,3 +210,33 @@ def test_the_elastic_parts_largest_dv_over_v_is_over_the_states_before_the_first
     assert largest([(0.0, 0.0), (0.001, 0.004), (0.0013, 0.006), (0.004, 0.02)]) == 0.006
     # paper-x probes no state there: no value, not the initial state's 0
     assert largest([(0.0, 0.0), (0.004, -0.0036), (0.008, -0.088)]) is None
+
+
+def test_a_state_on_another_wave_mesh_is_compared_with_the_initial_state_on_it(run_dir):
+    # The initial state on the uniform re-mesh, 2 % slower than on the graded one (as on
+    # the paper-x sample): the uniform state e0.0080 is compared with it.
+    slow = 0.98 * SPEEDS[0]
+    for f in (0.75, 1.5):
+        write_probe(run_dir / "probes" / f"initial-{f:g}-y-ref-uniform" / "probe.h5",
+                    "initial", 0.0, f, "y", slow, mesh_kind=1)
+    cfg = load_config("small")
+    rows = json.loads(measure_stage(cfg, run_dir).read_text())["states"]
+    assert [r["name"] for r in rows] == ["initial", "e0.0040", "e0.0080"]   # not a state
+    assert [r["reference_wave_mesh"] for r in rows] == ["graded", "graded", "uniform"]
+    assert rows[1]["dV_over_V"] == pytest.approx(SPEEDS[1] / SPEEDS[0] - 1, abs=2e-3)
+    assert rows[2]["V0_mps"] == pytest.approx(1e3 * slow, rel=2e-3)
+    assert rows[2]["dV_over_V"] == pytest.approx(SPEEDS[2] / slow - 1, abs=2e-3)
+    v0 = rows[2]["V0_mps"]
+    assert rows[2]["d_macro"] == pytest.approx(1 - (rows[2]["V_mps"] / v0) ** 2
+                                               / (1 - STRAINS[2]), abs=1e-12)
+    md = report_stage(cfg, run_dir).read_text()
+    assert "against the initial state probed on the same kind of mesh: V0 = 2646" in md
+    assert "not like for like" not in md
+
+
+def test_without_its_reference_a_state_on_another_mesh_is_said_not_like_for_like(run_dir):
+    cfg = load_config("small")
+    rows = json.loads(measure_stage(cfg, run_dir).read_text())["states"]
+    assert rows[2]["reference_wave_mesh"] == "graded"
+    assert rows[2]["dV_over_V"] == pytest.approx(SPEEDS[2] / SPEEDS[0] - 1, abs=2e-3)
+    assert "not like for like" in report_stage(cfg, run_dir).read_text()

@@ -190,3 +190,30 @@ def test_bead_gathers_and_sum():
     tr = np.arange(16.0).reshape(8, 2)
     region = np.array([0, 4, 4, 0, 1, 1, 1, 100001])
     assert summed_trace(tr, region).tolist() == tr[region > 0].sum(0).tolist()
+
+
+def test_a_state_on_a_coarser_wave_mesh_gets_the_initial_state_on_that_mesh(block_run):
+    from cemgran.probing import reference_label, reference_tasks
+
+    cfg, out = block_run
+    cfg = with_value(cfg, "probe.directions", ("x",))
+    cfg = with_value(cfg, "probe.states", ("initial", "e0.0300"))
+    cfg = with_value(cfg, "probe.mesh_source", "loading")
+    first = probe_all(cfg, out)
+    assert len(first) == 2 and reference_tasks(first) == []     # the same kind: no reference
+    initial_kind = read_probe(first[0])["attrs"]["fem_wave_mesh_kind"]
+    assert initial_kind > 0
+    # as when bamg refuses to re-mesh a folded state: probed on its own loading mesh
+    with h5py.File(first[1], "r+") as h:
+        h.attrs["fem_wave_mesh_kind"] = 0
+    assert reference_tasks(first) == [(1.5, "x", 0)]
+    paths = probe_all(cfg, out)
+    assert paths[:2] == first and len(paths) == 3
+    ref = paths[2]
+    assert ref.parent.name == "initial-1.5-x-ref-state" and reference_label(ref) == "state"
+    a = read_probe(ref)["attrs"]
+    assert a["state"] == "initial" and a["fem_wave_mesh_kind"] == 0
+    assert a["fem_n_triangles"] == a["fem_n_triangles_state"]      # the mesh as it is
+    # the undamaged block on its coarse loading mesh: the same speed, to the mesh's error
+    assert velocity(ref) == pytest.approx(velocity(first[0]), rel=0.01)
+    assert reference_tasks(paths) == [(1.5, "x", 0)]     # the reference is not a state
