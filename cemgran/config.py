@@ -312,6 +312,15 @@ class LoadingConfig:
         step's iterations carry the imbalance (counted as
         ``program_unbalanced``; the curve's ``residual`` column holds it). 0, the
         default: never, the run stops there.
+    unbalanced_stagnation : float
+        With ``unbalanced_residual``: when a halving of the increment does not bring the
+        best residual of its attempt below this fraction of the kept attempt's (that of a
+        larger increment), the halvings are not helping: the kept attempt is committed
+        then, if balanced below ``unbalanced_residual``, rather than after ``max_cuts``
+        halvings (counted as ``program_unbalanced_stagnant``). 0, the default: off.
+        ``paper-x`` sets 0.95 since session 21: px37's step 95 was halved six times at
+        best residuals 0.00864, 0.00852, 0.00846, 0.00843, 0.00841, 0.00840, and then
+        every 1/64 of the step was committed unbalanced at 0.0084 apart.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -341,6 +350,7 @@ class LoadingConfig:
     contact_lock: bool = False
     contact_skip_junction: bool = False
     unbalanced_residual: float = 0.0
+    unbalanced_stagnation: float = 0.0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -476,6 +486,9 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # attempt if that is balanced to 1e-2 (counted), rather than stopping the run
         "loading.contact_skip_junction": True,
         "loading.unbalanced_residual": 1e-2,
+        # session 21: px37's step 95 stayed at a residual of 0.0084 through six halvings
+        # (README, "Paper-scale results"): committed once halving stops helping
+        "loading.unbalanced_stagnation": 0.95,
         # session 20: px32 stopped at 1.911 % on a crushed triangle whose erosion would
         # have broken bond 100610 through; a bond may be so if no body is set free
         "loading.erosion_cut_bridges": True,
@@ -760,6 +773,8 @@ def validate(cfg: RunConfig) -> RunConfig:
            ld.contact_geometric, "0 (frozen), 1 (full) or 2 (full below a residual of 1e-2)")
     _check(0 <= ld.unbalanced_residual < 1, "loading.unbalanced_residual",
            ld.unbalanced_residual, "0 (never) <= value < 1")
+    _check(0 <= ld.unbalanced_stagnation <= 1, "loading.unbalanced_stagnation",
+           ld.unbalanced_stagnation, "0 (off) <= value <= 1")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

@@ -374,6 +374,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         contact_lock=int(ld.contact_lock),
         contact_skip_junction=int(ld.contact_skip_junction),
         unbalanced_residual=float(ld.unbalanced_residual),
+        unbalanced_stagnation=float(ld.unbalanced_stagnation),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )

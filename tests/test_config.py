@@ -82,6 +82,7 @@ def test_overrides_are_typed_and_applied_in_order():
     ("loading.stall_iterations=-1", "loading.stall_iterations", ">= 0"),
     ("loading.contact_geometric=3", "loading.contact_geometric", "2 (full below"),
     ("loading.unbalanced_residual=-1e-3", "loading.unbalanced_residual", "0 (never)"),
+    ("loading.unbalanced_stagnation=1.5", "loading.unbalanced_stagnation", "<= 1"),
 ])
 def test_invalid_values_are_rejected_naming_key_value_and_range(override, key, fragment):
     with pytest.raises(ConfigError) as err:

@@ -1,6 +1,7 @@
 """The analytic plane-strain oedometer and the loading stage's pure helpers (no FreeFEM)."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -225,3 +226,7 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     cfg_unb = with_value(cfg, "loading.unbalanced_residual", 1e-3)
     prog_unb, _ = render_program(cfg_unb, tmp_path / "unb")
     assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.001);' in prog_unb.read_text()
+    # halvings that stop helping end at once: paper-x only
+    stag = re.compile(r'unbalancedStagnation = getARGV\("-unbalanced-stagnation",\s*(\S+)\);')
+    assert stag.search(text).group(1) == "0.0"
+    assert stag.search(prog_px.read_text()).group(1) == "0.95"

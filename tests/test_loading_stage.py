@@ -417,3 +417,37 @@ def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     assert stress[-1] > 0.7 * stress.max()                 # which does not collapse
     assert np.all(np.diff(d_ave) >= -1e-12) and d_ave[-1] > 0.005
     assert n_dm[-1] >= 5
+
+
+def test_halvings_that_stop_helping_commit_the_larger_increment_at_once(tmp_path):
+    """With ``loading.unbalanced_stagnation``, an attempt after a halving that balances no
+    better than that fraction of the kept attempt's ends the halvings: the kept attempt,
+    of the larger increment, is committed at once. On the two-bead case at a tolerance no
+    iterate reaches, every halving balances only to round-off like the full increment;
+    with a fraction of 1e-30 no halving counts as helping, so every increment is
+    committed whole after one halving, however many ``max_cuts`` allows (six here, which
+    the last resort alone would go through at every increment)."""
+    d = tmp_path / "stagnant"
+    over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
+            "loading.unbalanced_stagnation": 1e-30}
+    cfg = two_bead_case(d, 0.04, **over)
+    path = load_stage(cfg, d, max_cuts=6)
+    log = (d / "loading" / "freefem.log").read_text()
+    tried = re.compile(r"WARNING step \d+: no convergence in \d+ iterations")
+    chosen = re.compile(r"committed unbalanced: the attempt of level (\d) at residual \S+"
+                        r" \(halving stopped helping\)")
+    attempts, levels = 0, []
+    for line in log.splitlines():
+        if tried.search(line):
+            attempts += 1
+        if m := chosen.search(line):
+            assert attempts == 2          # the whole increment and one halving
+            levels.append(int(m.group(1)))
+            attempts = 0
+    assert levels == [0] * cfg.loading.n_steps
+    with h5py.File(path) as f:
+        assert f.attrs["completed"] == 1
+        assert f.attrs["program_unbalanced"] == f.attrs["program_unbalanced_stagnant"] \
+            == cfg.loading.n_steps
+        assert (f["curve/substeps"][:] == 1).all()
+        assert (f["curve/residual"][:] < 1e-9).all()
