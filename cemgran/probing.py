@@ -927,9 +927,26 @@ def reference_probe(cfg: RunConfig, out_dir: str | Path, frequency_MHz: float,
     return path
 
 
-def _reference_worker(args) -> str:
+def _reference_or_none(args, progress: Progress | None = None) -> str | None:
+    """:func:`reference_probe`, or None with a warning where it fails: without its
+    reference a state is compared with the initial state on the first kind of mesh, and
+    the report says so; the run goes on."""
+    from .freefem import FreeFemError
+
     cfg, out_dir, f, d, kind = args
-    return str(reference_probe(cfg, out_dir, f, d, kind, progress=_worker_progress))
+    try:
+        return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress))
+    except (FreeFemError, RuntimeError) as exc:
+        pdir = probe_dir(out_dir, "initial", f, d)
+        (pdir.with_name(pdir.name + REFERENCE_TAG + WAVE_MESH_LABELS[kind]) / "probe.h5"
+         ).unlink(missing_ok=True)
+        print(f"cemgran: WARNING: no reference for {WAVE_MESH_KINDS[kind]} at {f:g} MHz "
+              f"along {d}: {exc}", file=sys.stderr, flush=True)
+        return None
+
+
+def _reference_worker(args) -> str | None:
+    return _reference_or_none(args, progress=_worker_progress)
 
 
 _LAST_DECILE: dict[tuple, int] = {}
@@ -977,30 +994,34 @@ def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
         [((cfg, str(out_dir), s, f, d), {"state": s, "frequency": f"{f:g}", "direction": d})
          for s, f, d in tasks], jobs, progress)
     refs = reference_tasks(paths)
-    return paths + _run_tasks(
-        _reference_worker, lambda args: reference_probe(*args, progress=progress),
+    return paths + [r for r in _run_tasks(
+        _reference_worker, lambda args: _reference_or_none(args, progress=progress),
         [((cfg, str(out_dir), f, d, k), {"state": f"initial{REFERENCE_TAG}"
                                          f"{WAVE_MESH_LABELS[k]}", "frequency": f"{f:g}",
                                          "direction": d}) for f, d, k in refs],
-        jobs, progress)
+        jobs, progress) if r is not None]
 
 
 def _run_tasks(worker: Callable, inline: Callable, tasks: list[tuple[tuple, dict]],
-               jobs: int, progress: Progress | None) -> list[Path]:
-    """Run each task ``(args, label)``, ``jobs`` side by side; the paths in task order.
+               jobs: int, progress: Progress | None) -> list[Path | None]:
+    """Run each task ``(args, label)``, ``jobs`` side by side; the paths in task order
+    (None where the task gave none).
 
     One at a time: ``inline(args)`` in this process (every progress dict reaches
     ``progress``); with a pool: ``worker(args)``, one progress dict per finished task
     (``{"done": k, "of": n, **label}``).
     """
+    def as_path(result) -> Path | None:
+        return None if result is None else Path(result)
+
     if jobs == 1 or len(tasks) <= 1:
-        return [Path(inline(args)) for args, _ in tasks]
-    results: dict[int, Path] = {}
+        return [as_path(inline(args)) for args, _ in tasks]
+    results: dict[int, Path | None] = {}
     with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
         futs = {pool.submit(worker, args): i for i, (args, _) in enumerate(tasks)}
         for k, fut in enumerate(as_completed(futs), 1):
             i = futs[fut]
-            results[i] = Path(fut.result())
+            results[i] = as_path(fut.result())
             if progress:
                 progress({"done": str(k), "of": str(len(tasks)), **tasks[i][1]})
     return [results[i] for i in range(len(tasks))]

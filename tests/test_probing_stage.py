@@ -217,3 +217,28 @@ def test_a_state_on_a_coarser_wave_mesh_gets_the_initial_state_on_that_mesh(bloc
     # the undamaged block on its coarse loading mesh: the same speed, to the mesh's error
     assert velocity(ref) == pytest.approx(velocity(first[0]), rel=0.01)
     assert reference_tasks(paths) == [(1.5, "x", 0)]     # the reference is not a state
+
+
+def test_a_reference_that_fails_is_left_out_with_a_warning(block_run, monkeypatch, capsys):
+    from cemgran import probing
+
+    cfg, out = block_run
+    cfg = with_value(cfg, "probe.directions", ("x",))
+    cfg = with_value(cfg, "probe.states", ("initial", "e0.0300"))
+    cfg = with_value(cfg, "probe.mesh_source", "loading")
+    paths = probe_all(cfg, out)
+    with h5py.File(paths[1], "r+") as h:
+        h.attrs["fem_wave_mesh_kind"] = 1     # as if probed on the uniform fallback
+    stale = out / "probes" / "initial-1.5-x-ref-uniform" / "probe.h5"
+
+    def refused(cfg, out_dir, f, d, kind, progress=None):
+        stale.parent.mkdir(parents=True, exist_ok=True)
+        stale.write_text("half written")
+        raise RuntimeError("bamg refused the initial state too")
+
+    monkeypatch.setattr(probing, "reference_probe", refused)
+    capsys.readouterr()
+    again = probe_all(cfg, out)
+    assert [p.parent.name for p in again] == ["initial-1.5-x", "e0.0300-1.5-x"]
+    assert not stale.exists()
+    assert "no reference for a uniform re-mesh at 1.5 MHz along x" in capsys.readouterr().err
