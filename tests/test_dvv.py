@@ -629,3 +629,25 @@ def test_figure_16_rings_the_states_of_either_direction_probed_on_another_wave_m
     with pytest.raises(ValueError, match="wave_mesh"):
         figs.fig16_anisotropy(e, [0, 0, 0, 0], [0, 0, 0, 0], tmp_path / "bad.png",
                               wave_mesh_y=["graded"] * 3)
+
+
+def test_figure_12_shows_the_initial_state_on_each_kind_of_mesh_used_as_a_reference(
+        tmp_path, monkeypatch):
+    from cemgran.figures import dvv as figs
+
+    saved = []
+    monkeypatch.setattr(figs, "_save", lambda fig, path: saved.append(fig) or Path(path))
+    e = np.array([0.0, 0.004, 0.008])
+    figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4], tmp_path / "f12.png",
+                        wave_mesh=["graded", "graded", "uniform"],
+                        references={"uniform": 2563.7})
+    ax, ax2 = saved[0].axes
+    refs = [(ln.get_label(), list(ln.get_xdata()), list(ln.get_ydata())) for ln in ax.lines
+            if "reference" in ln.get_label()]
+    assert refs == [("initial state on a uniform re-mesh: 2564 m/s (their dV/V reference)",
+                     [0.0], [2563.7])]
+    assert refs[0][0] in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert ax2.get_ylabel() == "dV/V against the first state (%)"
+    figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4], tmp_path / "g12.png")
+    assert not [ln for ln in saved[1].axes[0].lines if "reference" in ln.get_label()]
+    assert saved[1].axes[1].get_ylabel() == "dV/V (%)"

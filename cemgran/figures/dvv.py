@@ -59,11 +59,14 @@ def _mark_other_wave_meshes(ax, x: np.ndarray, y: np.ndarray, wave_mesh, n: int)
 
 def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
                    error_mps: Any = None, label: str = "time of flight, summed trace",
-                   frequency_MHz: float | None = None, wave_mesh: Any = None) -> Path:
+                   frequency_MHz: float | None = None, wave_mesh: Any = None,
+                   references: dict[str, float] | None = None) -> Path:
     """Figure 12: wave velocity V against the macroscopic strain (with dV/V on the right).
 
     ``wave_mesh`` (one label per state, e.g. ``"graded"``, ``"uniform"``) rings the states
-    probed on another kind of wave mesh than the first state's.
+    probed on another kind of wave mesh than the first state's; ``references`` (kind →
+    V, m/s) adds the initial state probed on those kinds at zero strain, in their ring,
+    the reference of those states' dV/V.
     """
     e = _arr(strain, "strain")
     v = _arr(velocity_mps, "velocity_mps", e.size)
@@ -72,6 +75,11 @@ def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
     yerr = None if error_mps is None else _arr(error_mps, "error_mps", e.size)
     ax.errorbar(100 * e, v, yerr=yerr, fmt="o-", color="k", ms=4, capsize=2, label=label)
     _mark_other_wave_meshes(ax, 100 * e, v, wave_mesh, e.size)
+    for kind, v_ref in sorted((references or {}).items()):
+        marker, colour = RING_STYLES.get(kind, ("h", "tab:gray"))
+        ax.plot([0.0], [v_ref], marker, ms=7, color=colour, alpha=0.8,
+                label=f"initial state on {WAVE_MESH_PHRASES.get(kind, kind)}: "
+                      f"{v_ref:.0f} m/s (their dV/V reference)")
     ax.set_xlabel(r"$\varepsilon_{macro}$ (%)")
     ax.set_ylabel("V (m/s)")
     title = "Velocity during loading"
@@ -81,7 +89,7 @@ def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
     ax2 = ax.twinx()
     lo, hi = ax.get_ylim()
     ax2.set_ylim(100 * (lo / v[0] - 1), 100 * (hi / v[0] - 1))
-    ax2.set_ylabel("dV/V (%)")
+    ax2.set_ylabel("dV/V against the first state (%)" if references else "dV/V (%)")
     ax.legend(loc="lower left", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, path)
