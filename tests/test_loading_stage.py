@@ -451,3 +451,26 @@ def test_halvings_that_stop_helping_commit_the_larger_increment_at_once(tmp_path
             == cfg.loading.n_steps
         assert (f["curve/substeps"][:] == 1).all()
         assert (f["curve/residual"][:] < 1e-9).all()
+
+
+def test_an_unbalanced_attempt_that_would_crush_the_mesh_is_not_committed_again(tmp_path):
+    """The last resort commits the kept attempt; when its move would distort the mesh the
+    increment is halved and tried again. The kept attempt must not come back at the end
+    of those halvings: from level 0 it did, for ever (px37's step 98, session 21). Here
+    every move counts as distorting (a distortion ratio of 1 - 1e-6): the loading stops
+    on the cuts, no kept attempt committed twice."""
+    from cemgran.freefem import FreeFemError
+
+    d = tmp_path / "crush"
+    over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
+            "loading.timeout_s": 60.0}
+    cfg = two_bead_case(d, 0.04, **over)
+    with pytest.raises(FreeFemError, match=r"ERROR step=1 "):
+        load_stage(cfg, d, max_cuts=2, distort_ratio=1 - 1e-6)
+    log = (d / "loading" / "freefem.log").read_text()
+    commits = re.findall(r"committed unbalanced: the attempt of level (\d) at residual (\S+)",
+                         log)
+    # measured: levels 1, 2, then 2 after a re-mesh, each its own attempt; without the
+    # rule the level-1 attempt came back 119 times in the 60 s before the timeout
+    assert 1 <= len(commits) == len(set(commits)) <= 4, commits
+    assert "the move would distort the mesh" in log
