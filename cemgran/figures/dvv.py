@@ -90,7 +90,7 @@ def fig12_velocity(strain: Any, velocity_mps: Any, path: str | Path,
     lo, hi = ax.get_ylim()
     ax2.set_ylim(100 * (lo / v[0] - 1), 100 * (hi / v[0] - 1))
     ax2.set_ylabel("dV/V against the first state (%)" if references else "dV/V (%)")
-    ax.legend(loc="lower left", fontsize=8)
+    ax.legend(loc="best", fontsize=7)      # the falling curve leaves either corner free
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
