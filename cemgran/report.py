@@ -216,6 +216,28 @@ def states_markdown(analysis: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def doublet_mesh_markdown(analysis: dict) -> str:
+    """A word on the doublet's pairs of consecutive states probed on different kinds of
+    wave mesh: their δv carries the change of mesh, which the time of flight's references
+    measure on the initial state (``V0_mps`` of each kind)."""
+    if not analysis.get("doublet"):
+        return ""
+    rows = analysis.get("states_doublet_frequency") or analysis.get("states", [])
+    pairs = []
+    for a, b in zip(rows, rows[1:]):
+        if a.get("wave_mesh") and b.get("wave_mesh") and a["wave_mesh"] != b["wave_mesh"]:
+            bias = (f"{100 * (b['V0_mps'] / a['V0_mps'] - 1):+.2f} % in V on the initial state"
+                    if b.get("reference_wave_mesh") == b["wave_mesh"]
+                    and a.get("reference_wave_mesh") == a["wave_mesh"] else "not measured")
+            pairs.append(f"{a['name']} → {b['name']} ({a['wave_mesh']} → {b['wave_mesh']}: "
+                         f"{bias})")
+    if not pairs:
+        return ""
+    return ("The doublet compares consecutive states; these pairs change the kind of wave "
+            "mesh, and their δv and the cumulative δv after them carry that change: "
+            + "; ".join(pairs) + ".\n")
+
+
 def loading_status(cfg: RunConfig, out: Path) -> dict:
     """Whether the loading reached its final strain: ``{completed, strain_reached, reason}``."""
     path = out / "loading.h5"
@@ -362,6 +384,8 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
             "`loading.h5`).\n\n"), 1)
     md += "\n" + states_markdown(analysis)
+    if note := doublet_mesh_markdown(analysis):
+        md += "\n" + note
     md += resources_markdown(summ["resources"])
     if made:
         md += "\n## Figures\n\n" + "\n".join(f"- [{p.name}]({p.relative_to(rdir)})"

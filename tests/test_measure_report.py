@@ -1,6 +1,7 @@
 """Measurement and report stages on a synthetic run directory with known velocities."""
 
 import json
+import re
 
 import h5py
 import numpy as np
@@ -232,6 +233,10 @@ def test_a_state_on_another_wave_mesh_is_compared_with_the_initial_state_on_it(r
     md = report_stage(cfg, run_dir).read_text()
     assert "against the initial state probed on the same kind of mesh: V0 = 2646" in md
     assert "not like for like" not in md
+    # the doublet's pair across the change of mesh is named, with the mesh's own shift
+    shift = re.search(r"carry that change: e0\.0040 → e0\.0080 \(graded → uniform: "
+                      r"(\S+) % in V on the initial state\)\.", md)
+    assert float(shift.group(1)) == pytest.approx(-2.0, abs=0.05)
 
 
 def test_without_its_reference_a_state_on_another_mesh_is_said_not_like_for_like(run_dir):
@@ -239,4 +244,6 @@ def test_without_its_reference_a_state_on_another_mesh_is_said_not_like_for_like
     rows = json.loads(measure_stage(cfg, run_dir).read_text())["states"]
     assert rows[2]["reference_wave_mesh"] == "graded"
     assert rows[2]["dV_over_V"] == pytest.approx(SPEEDS[2] / SPEEDS[0] - 1, abs=2e-3)
-    assert "not like for like" in report_stage(cfg, run_dir).read_text()
+    md = report_stage(cfg, run_dir).read_text()
+    assert "not like for like" in md
+    assert "e0.0040 → e0.0080 (graded → uniform: not measured)" in md
