@@ -936,7 +936,7 @@ def _reference_or_none(args, progress: Progress | None = None) -> str | None:
     cfg, out_dir, f, d, kind = args
     try:
         return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress))
-    except (FreeFemError, RuntimeError) as exc:
+    except (FreeFemError, RuntimeError, OSError, ValueError) as exc:
         pdir = probe_dir(out_dir, "initial", f, d)
         (pdir.with_name(pdir.name + REFERENCE_TAG + WAVE_MESH_LABELS[kind]) / "probe.h5"
          ).unlink(missing_ok=True)

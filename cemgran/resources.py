@@ -195,7 +195,10 @@ class ResourceMeter:
             self._sample()
             if self.on_progress is not None and time.monotonic() - last >= self.progress_s:
                 last = time.monotonic()
-                self.on_progress(self.so_far())
+                try:
+                    self.on_progress(self.so_far())
+                except Exception:  # noqa: BLE001 - a record lost, not the memory samples
+                    pass
 
     def __enter__(self) -> ResourceMeter:
         self._t0, self._cpu0 = time.monotonic(), _cpu_seconds()
