@@ -158,6 +158,14 @@ def velocity_table(cfg: RunConfig, probes: list[dict], info: dict, direction: st
     return rows
 
 
+def reference_velocities(rows: list[dict]) -> dict[str, float]:
+    """Kind of wave mesh → V0 (m/s) of the initial state's references that the states of a
+    :func:`velocity_table` were compared with, the first state's own kind left out."""
+    first = rows[0].get("wave_mesh") if rows else None
+    return {r["reference_wave_mesh"]: r["V0_mps"] for r in rows
+            if r.get("reference_wave_mesh") not in (None, first)}
+
+
 class DoubletSkipped(ValueError):
     """The records are too short for one moving window: the run has no doublet."""
 

@@ -859,6 +859,11 @@ def reference_label(probe_path: str | Path) -> str | None:
     return name.split(REFERENCE_TAG, 1)[1] if REFERENCE_TAG in name else None
 
 
+def reference_tag(kind: int) -> str:
+    """The suffix of the directory of the initial state's reference probe on ``kind``."""
+    return REFERENCE_TAG + WAVE_MESH_LABELS[kind]
+
+
 def reference_tasks(probe_files: list[str | Path]) -> list[tuple[float, str, int]]:
     """The references a set of finished probes needs: ``(frequency, direction, kind)``.
 
@@ -916,7 +921,7 @@ def reference_probe(cfg: RunConfig, out_dir: str | Path, frequency_MHz: float,
         si = replace(si, remesh_h=0.0)
     path = probe_stage(cfg, out_dir, "initial", frequency_MHz, direction, progress,
                        mesh_source="loading", state_files=si, bond_size_factor=1.0,
-                       tag=REFERENCE_TAG + WAVE_MESH_LABELS[kind])
+                       tag=reference_tag(kind))
     import h5py
 
     with h5py.File(path, "r") as h:
@@ -938,8 +943,7 @@ def _reference_or_none(args, progress: Progress | None = None) -> str | None:
         return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress))
     except (FreeFemError, RuntimeError, OSError, ValueError) as exc:
         pdir = probe_dir(out_dir, "initial", f, d)
-        (pdir.with_name(pdir.name + REFERENCE_TAG + WAVE_MESH_LABELS[kind]) / "probe.h5"
-         ).unlink(missing_ok=True)
+        (pdir.with_name(pdir.name + reference_tag(kind)) / "probe.h5").unlink(missing_ok=True)
         print(f"cemgran: WARNING: no reference for {WAVE_MESH_KINDS[kind]} at {f:g} MHz "
               f"along {d}: {exc}", file=sys.stderr, flush=True)
         return None
@@ -996,9 +1000,9 @@ def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
     refs = reference_tasks(paths)
     return paths + [r for r in _run_tasks(
         _reference_worker, lambda args: _reference_or_none(args, progress=progress),
-        [((cfg, str(out_dir), f, d, k), {"state": f"initial{REFERENCE_TAG}"
-                                         f"{WAVE_MESH_LABELS[k]}", "frequency": f"{f:g}",
-                                         "direction": d}) for f, d, k in refs],
+        [((cfg, str(out_dir), f, d, k), {"state": "initial" + reference_tag(k),
+                                         "frequency": f"{f:g}", "direction": d})
+         for f, d, k in refs],
         jobs, progress) if r is not None]
 
 

@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from .config import RunConfig
+from .measure import reference_velocities
 from .probing import WAVE_MESH_PHRASES
 from .store import atomic_write_text
 
@@ -198,8 +199,7 @@ def states_markdown(analysis: dict) -> str:
         out += ["", f"bamg refused the {rows[0]['wave_mesh']} wave mesh of "
                     f"{', '.join(others)}: probed on the mesh named in the last column "
                     "(ringed in Figures 12 and 13)."]
-        refs = {r["reference_wave_mesh"]: r["V0_mps"] for r in rows
-                if r.get("reference_wave_mesh") not in (None, rows[0].get("wave_mesh"))}
+        refs = reference_velocities(rows)
         if refs:
             first = rows[0]["wave_mesh"]
             out.append("Their dV/V and d_macro are against the initial state probed on the "

@@ -195,10 +195,11 @@ def fig12_13(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[
     strain = _column(rows, "strain")
     f = analysis.get("tof_frequency_MHz")
     meshes = [r.get("wave_mesh") for r in rows]
-    refs = {r["reference_wave_mesh"]: r["V0_mps"] for r in rows
-            if r.get("reference_wave_mesh") not in (None, rows[0].get("wave_mesh"))}
+    from ..measure import reference_velocities
+
     out = [fig12_velocity(strain, _column(rows, "V_mps"), rdir / "fig12_velocity.png",
-                          frequency_MHz=f, wave_mesh=meshes, references=refs)]
+                          frequency_MHz=f, wave_mesh=meshes,
+                          references=reference_velocities(rows))]
     if all(r.get("d_macro") is not None for r in rows):
         out.append(fig13_d_macro(strain, _column(rows, "d_macro"), rdir / "fig13_d_macro.png",
                                  d_ave=_column(rows, "d_ave"), wave_mesh=meshes))
