@@ -30,14 +30,15 @@ def _out_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="run directory (created)")
 
 
-def build_config(args: argparse.Namespace) -> RunConfig:
+def build_config(args: argparse.Namespace, run_dir: Path | None = None) -> RunConfig:
     """The validated configuration of a command's arguments.
 
     Without ``--preset`` and ``--config``, a run directory's own ``config.toml`` (written
     by an earlier command) is the starting point, so stage commands on one directory agree.
+    That directory is ``run_dir`` if given, else ``--out``.
     """
     path = args.config
-    out = getattr(args, "out", None)
+    out = run_dir if run_dir is not None else getattr(args, "out", None)
     if path is None and args.preset is None and out is not None \
             and (Path(out) / "config.toml").is_file():
         path = Path(out) / "config.toml"
@@ -161,9 +162,12 @@ def cmd_dvv(args) -> int:
 
 
 def cmd_render(args) -> int:
-    cfg = build_config(args)
     name = Path(args.template).name
+    if args.out.is_dir():
+        raise ConfigError("--out", str(args.out),
+                          f"the program's file, e.g. {args.out / name.removesuffix('.j2')}")
     run_dir = args.run_dir or args.out.parent
+    cfg = build_config(args, run_dir)
     if name.startswith("quasistatic"):
         from .loading import render_program
 
@@ -264,9 +268,11 @@ def make_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render a FreeFEM program to run by hand")
     p.add_argument("template", help="quasistatic.edp.j2 or wave.edp.j2")
     _config_args(p)
-    _out_arg(p)
-    p.add_argument("--run-dir", type=Path, help="run directory whose files it reads "
-                   "(default: the output's directory)")
+    p.add_argument("--out", metavar="FILE", required=True, type=Path,
+                   help="the program to write, e.g. RUN/loading/quasistatic.edp (its "
+                   "directory is created, the macro libraries copied beside it)")
+    p.add_argument("--run-dir", type=Path, help="run directory whose files (mesh, "
+                   "config.toml) it reads (default: the program's directory)")
     p.add_argument("--state", default="initial", help="(wave) state to probe")
     p.add_argument("--frequency", type=float, default=0.15, help="(wave) MHz")
     p.add_argument("--direction", choices=("x", "y"), default="y", help="(wave) axis")

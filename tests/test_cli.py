@@ -115,3 +115,20 @@ def test_render_writes_runnable_programs_with_libraries(tmp_path, capsys):
             assert (out.parent / lib).read_text() == (EDP_DIR / lib).read_text()
         assert "FreeFem++ -nw" in capsys.readouterr().out
     assert main(["render", "nope.edp.j2", "--out", str(tmp_path / "x.edp")]) == 2
+
+
+def test_render_reads_the_run_directorys_config_and_wants_a_file(tmp_path, capsys):
+    from cemgran.meshing import mesh_stage
+
+    run = tmp_path / "run"
+    cfg = load_config("block", overrides=["loading.n_steps=77"])
+    run.mkdir()
+    (run / "config.toml").write_text(cfg.to_toml())
+    mesh_stage(cfg, run)
+    out = tmp_path / "elsewhere" / "quasistatic.edp"
+    # no --config: the run directory's config.toml (not one beside the program)
+    assert main(["render", "quasistatic.edp.j2", "--out", str(out), "--run-dir", str(run)]) == 0
+    assert "int nSteps = 77;" in out.read_text()
+    # a directory for --out is refused with the file it wants
+    assert main(["render", "quasistatic.edp.j2", "--out", str(run), "--run-dir", str(run)]) == 2
+    assert "quasistatic.edp" in capsys.readouterr().err
