@@ -232,7 +232,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      contact_predict_passes: int = CONTACT_PREDICT_PASSES,
                      contact_geometric: int | None = None, transfer: str = "l2",
                      erosion_max_events: int = 10,
-                     sliver_quality: float | None = None) -> dict:
+                     sliver_quality: float | None = None,
+                     fail_after_crush: bool = False) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -296,6 +297,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     sliver_quality : float, optional
         Overrides ``loading.sliver_quality`` (the erosion of a sliver in the way of the ALE
         mesh motion; 0: erosion only as the last resort).
+    fail_after_crush : bool
+        Testing: every attempt of a step after one whose converged move would crush the
+        mesh fails to converge, as px37's halvings of step 98 did; the last resort then
+        erodes what that move crushes (``quasistatic.edp.j2``, ``crushLevel``).
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -375,6 +380,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         contact_skip_junction=int(ld.contact_skip_junction),
         unbalanced_residual=float(ld.unbalanced_residual),
         unbalanced_stagnation=float(ld.unbalanced_stagnation),
+        fail_after_crush=bool(fail_after_crush),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )

@@ -474,3 +474,35 @@ def test_an_unbalanced_attempt_that_would_crush_the_mesh_is_not_committed_again(
     # rule the level-1 attempt came back 119 times in the 60 s before the timeout
     assert 1 <= len(commits) == len(set(commits)) <= 4, commits
     assert "the move would distort the mesh" in log
+
+
+def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(tmp_path):
+    """px37's step 98: the whole increment converged but its move inverted a bond
+    triangle, and every halving, started afresh, failed to converge; the loading stopped.
+    The last resort now erodes what the converged move would crush and tries that
+    increment again. Here the halvings are made to fail (``fail_after_crush``) on the
+    squeezed bond: without the rule the loading stops at the first crush (step 8, 0.8 %);
+    with it (measured) the crushed corner, 4 triangles, is eroded and the loading goes on
+    to step 13, where the next erosion would pass the cap."""
+    from cemgran.loading import LoadingIncomplete
+
+    cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.05)
+    with pytest.raises(LoadingIncomplete) as info:
+        load_stage(cfg, tmp_path, body_contact=False, fail_after_crush=True)
+    log = (tmp_path / "loading" / "freefem.log").read_text()
+    first = re.search(r"WARNING step (\d+): the move would distort the mesh", log)
+    assert first, "the case should crush the bond"
+    first_step = int(first.group(1))
+    rescues = log.count("erosion: no halving converged; the converged attempt of level")
+    assert rescues >= 1
+    with h5py.File(info.value.path) as f:
+        strain = f["curve/strain"][:]
+        assert int(f.attrs["program_crush_retries"]) >= 1
+        assert int(f.attrs["program_eroded"]) > 0
+        assert f["curve/eroded_area"][-1] > 0
+    # past the step of the first crush, every halving of it failing
+    assert len(strain) - 1 > first_step and strain[-1] > strain[first_step]
+    # never more rescues in a step than erosion events allowed, and none without erosion
+    assert rescues <= 10 * (len(strain) - first_step + 1)
+    # each rescue erodes (the only erosions here)
+    assert int(re.search(r"crush_retries=(\d+)", log).group(1)) == log.count("erosion: removed")
