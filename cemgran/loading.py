@@ -586,9 +586,62 @@ def von_mises(s: np.ndarray) -> np.ndarray:
                    + 3 * sxy ** 2)
 
 
+STOP_STATE_DIR = "stop_state"
+
+
+def adopt_stop_state(cfg: RunConfig, work: Path) -> str | None:
+    """Make the state a stopped loading program wrote (``DIR/loading/stop_state``) one of
+    its states, ``states/e<strain>``, so that it is probed and measured like the others.
+
+    Returns its name; None (and the directory removed) when there is none, when it is
+    incomplete, or when it is a configured state already stored (a stop at the end of
+    that state's step).
+    """
+    src = work / STOP_STATE_DIR
+    fields = src / "fields.txt"
+    if not fields.is_file():
+        shutil.rmtree(src, ignore_errors=True)
+        return None
+    try:
+        strain = read_state_fields(fields).strain
+    except ValueError:
+        shutil.rmtree(src, ignore_errors=True)
+        return None
+    name = state_name(strain)
+    dest = work / "states" / name
+    if strain <= 0 or name in {n for _, n, _ in state_steps(cfg)} or dest.exists():
+        shutil.rmtree(src, ignore_errors=True)
+        return None
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    src.rename(dest)
+    return name
+
+
+def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
+    """Remove the states an earlier stopped attempt adopted (every stored state that is not
+    a configured one), their probes (``DIR/probes/<state>-*``) and its ``stop_state``: a
+    resumed loading goes past them. Returns their names."""
+    shutil.rmtree(work / STOP_STATE_DIR, ignore_errors=True)
+    configured = {n for _, n, _ in state_steps(cfg)} | {"initial"}
+    removed = []
+    root = work / "states"
+    for p in sorted(root.iterdir()) if root.is_dir() else []:
+        if p.is_dir() and p.name not in configured:
+            shutil.rmtree(p)
+            for probe in (work.parent / "probes").glob(f"{p.name}-*"):
+                shutil.rmtree(probe, ignore_errors=True)
+            removed.append(p.name)
+    return removed
+
+
 def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
-                     extra_attrs: dict | None = None) -> Path:
-    """Parse ``DIR/loading`` (curve, states) and write ``DIR/loading.h5`` atomically."""
+                     extra_attrs: dict | None = None, stop_state: str | None = None) -> Path:
+    """Parse ``DIR/loading`` (curve, states) and write ``DIR/loading.h5`` atomically.
+
+    ``stop_state``: the name of the state a stopped loading was adopted as
+    (:func:`adopt_stop_state`), stored beside the configured ones at its own strain with
+    ``stop = 1``.
+    """
     work = run_dir / "loading"
     curve = read_curve(work / "curve.txt")
     if len(curve["step"]) == 0:
@@ -630,14 +683,18 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                       "body_contacts", "eroded_area"):
             g[extra] = curve[extra]
         sg = f.create_group("states")
-        for step, name, s in state_steps(cfg):
+        stored = [(step, name, s, False) for step, name, s in state_steps(cfg)]
+        if stop_state is not None:
+            stored.append((int(curve["step"][-1]), stop_state, None, True))
+        for step, name, s, stop in stored:
             fields = work / "states" / name / "fields.txt"
             if not fields.is_file():
                 continue
             st = read_state_fields(fields)
             h = sg.create_group(name)
-            h.attrs["strain"] = s
+            h.attrs["strain"] = st.strain if stop else s
             h.attrs["step"] = step
+            h.attrs["stop"] = int(stop)
             h.attrs["step_strain"] = st.strain
             h.attrs["width_mm"] = float(np.ptp(st.vertices[:, 0]))
             h.attrs["height_mm"] = float(np.ptp(st.vertices[:, 1]))
@@ -775,7 +832,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
               f"written (sha {stamped[:12]} → {sha[:12]}); its checkpoints are discarded "
               "and the loading starts over", file=sys.stderr)
     if start is None:
-        for sub in ("ckpt", "states"):
+        for sub in ("ckpt", "states", STOP_STATE_DIR):
             shutil.rmtree(work / sub, ignore_errors=True)
         (work / "curve.txt").unlink(missing_ok=True)
         (work / "ckpt").mkdir(parents=True, exist_ok=True)
@@ -783,6 +840,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         args: tuple[str, ...] = ()
     else:
         truncate_curve(work / "curve.txt", start)
+        remove_stop_states(cfg, work)
         args = ("-restart", str(start))
     t0 = time.monotonic()
     from .freefem import FreeFemError
@@ -799,11 +857,13 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
                        if ln.startswith("ERROR")), exc.message)
         reason = explain_stop(reason, run_dir / "packing.h5")
         reached = float(read_curve(curve)["strain"][-1])
+        stop_state = adopt_stop_state(cfg, work)
         path = write_loading_h5(cfg, run_dir, sha, {
             **program_counts(exc.tail, "COUNTS"),
             "resumed_from_step": start if start else 0, "completed": 0,
             "stopped_at_strain": reached, "stop_reason": reason,
-            "freefem_seconds": round(time.monotonic() - t0, 2)})
+            "stop_state": stop_state or "",
+            "freefem_seconds": round(time.monotonic() - t0, 2)}, stop_state=stop_state)
         raise LoadingIncomplete(path, reached, cfg.loading.final_strain, reason) from None
     if "DONE steps=" not in output:
         # MUMPS aborts through MPI_ABORT with exit status 0: never trust a silent end.
@@ -842,7 +902,8 @@ def program_counts(output: str, tag: str) -> dict[str, int]:
 __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_law",
            "yield_radius_factor", "render_program",
            "template_context", "load_stage", "read_curve", "read_state_fields",
-           "write_loading_h5", "program_counts", "latest_checkpoint", "state_steps",
+           "write_loading_h5", "adopt_stop_state", "remove_stop_states", "program_counts",
+           "latest_checkpoint", "state_steps",
            "initial_modulus",
            "von_mises", "write_vtu"]
 

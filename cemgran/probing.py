@@ -521,13 +521,24 @@ def read_wave_outputs(work: str | Path, program_sha256: str = "") -> WaveResult:
 # ----------------------------------------------------------------------------- stage
 
 
-def state_strain(cfg: RunConfig, state: str) -> float:
-    """The macroscopic strain of a named state (``initial`` → 0, ``e0.0051`` → 0.0051)."""
+def state_strain(cfg: RunConfig, state: str, out_dir: str | Path | None = None) -> float:
+    """The macroscopic strain of a named state (``initial`` → 0, ``e0.0051`` → 0.0051).
+
+    A state that is not a configured one (where a stopped loading stood,
+    :func:`cemgran.loading.adopt_stop_state`) has its exact strain in the first line of
+    its ``fields.txt`` in ``out_dir``; without it, the strain its name gives.
+    """
     if state == "initial":
         return 0.0
     for s in cfg.loading.states:
         if state_name(s) == state:
             return float(s)
+    fields = Path(out_dir) / "loading" / "states" / state / "fields.txt" if out_dir else None
+    if fields is not None and fields.is_file():
+        with open(fields) as fh:
+            head = fh.readline().split()
+        if len(head) >= 2 and head[0] == "strain":
+            return float(head[1])
     m = re.fullmatch(r"e(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)", state)
     if not m:
         raise ConfigError("state", state, '"initial" or a stored state name such as "e0.0051"')
@@ -632,7 +643,7 @@ def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, 
     si = state_files or state_input(cfg, run_dir, state, mesh_source)
     mats = materials or WaveMaterials.from_config(cfg)
     dt = cfg.probe.dt_us or auto_dt(f)
-    hint = _thickness_hint(cfg, state_strain(cfg, state), d)
+    hint = _thickness_hint(cfg, state_strain(cfg, state, run_dir), d)
     duration = cfg.probe.duration_us or auto_duration(hint, min(mats.cp_grain, mats.cp_bond), f)
     return {"mesh_file": si.mesh_file, "materials": mats, "frequency_MHz": float(f),
             "direction": d, "dt_us": dt, "nsteps": math.ceil(duration / dt - 1e-9),
@@ -722,7 +733,7 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     if direction not in DIRECTION_LABELS:
         raise ConfigError("direction", direction, '"x" or "y"')
     _check_positive("frequency_MHz", frequency_MHz, "MHz")
-    strain = state_strain(cfg, state)
+    strain = state_strain(cfg, state, out_dir)
     f = float(frequency_MHz)
     if mesh_source is None:
         mesh_source = cfg.probe.mesh_source

@@ -317,6 +317,18 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
         assert f["curve/strain"][-1] == pytest.approx(stop.strain)
         assert np.isfinite(f["curve/body_contacts"][:]).all()
         assert (f["curve/body_contacts"][:] == 0).all()
+        # the state it stopped in is kept as a state to probe, at the strain the ERROR
+        # line gives (the step's increments committed before the stop included)
+        name = f.attrs["stop_state"]
+        error_strain = float(re.search(r"ERROR step=\d+ strain=(\S+)", log).group(1))
+        assert name == f"e{error_strain:.4f}"
+        assert f[f"states/{name}"].attrs["stop"] == 1
+        assert f[f"states/{name}"].attrs["strain"] == pytest.approx(error_strain, rel=1e-5)
+        assert f["curve/strain"][-1] == pytest.approx(error_strain, rel=1e-5)
+    from cemgran.probing import stored_states
+
+    assert name in stored_states(tmp_path)
+    assert not (tmp_path / "loading" / "stop_state").exists()
 
 
 def test_erosion_carries_the_squeezed_bond_to_the_final_strain(tmp_path):
@@ -506,3 +518,27 @@ def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(t
     assert rescues <= 10 * (len(strain) - first_step + 1)
     # each rescue erodes (the only erosions here)
     assert int(re.search(r"crush_retries=(\d+)", log).group(1)) == log.count("erosion: removed")
+
+
+def test_a_resumed_loading_drops_the_states_and_probes_of_an_earlier_stop(tmp_path):
+    """A stop state (``states/e<strain>``, not a configured one) and its probes are removed
+    before a resumed loading goes past it; the configured states stay."""
+    from cemgran.config import load_config
+    from cemgran.loading import adopt_stop_state, remove_stop_states
+
+    cfg = load_config("small")
+    work = tmp_path / "loading"
+    for name in ("initial", "e0.0020", "e0.0031"):
+        (work / "states" / name).mkdir(parents=True)
+    for probe in ("e0.0031-0.75-y", "e0.0031-1.5-y", "e0.0020-0.75-y"):
+        (tmp_path / "probes" / probe).mkdir(parents=True)
+    (work / "stop_state").mkdir()
+    assert remove_stop_states(cfg, work) == ["e0.0031"]
+    assert sorted(p.name for p in (work / "states").iterdir()) == ["e0.0020", "initial"]
+    assert [p.name for p in (tmp_path / "probes").iterdir()] == ["e0.0020-0.75-y"]
+    assert not (work / "stop_state").exists()
+    # an incomplete stop state (no END) is not adopted
+    (work / "stop_state").mkdir()
+    (work / "stop_state" / "fields.txt").write_text("strain 0.0031 d_int 0\n")
+    assert adopt_stop_state(cfg, work) is None
+    assert not (work / "stop_state").exists()

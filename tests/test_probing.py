@@ -115,6 +115,12 @@ def test_state_names_and_probe_dir(tmp_path):
         state_strain(cfg, "middle")
     assert probe_dir(tmp_path, "initial", 0.15, "y").name == "initial-0.15-y"
     assert probe_dir(tmp_path, "e0.0051", 1.5, "x").name == "e0.0051-1.5-x"
+    # a state where a loading stopped: its exact strain, from its fields
+    stop = tmp_path / "loading" / "states" / "e0.0193"
+    stop.mkdir(parents=True)
+    (stop / "fields.txt").write_text("strain 0.019311 d_int 0.1 d_int_clipped 0.1\n")
+    assert state_strain(cfg, "e0.0193", tmp_path) == 0.019311
+    assert state_strain(cfg, "e0.0193") == pytest.approx(0.0193)
 
 
 def test_probe_tasks_cover_states_frequencies_directions(tmp_path):
