@@ -591,30 +591,41 @@ STOP_STATE_DIR = "stop_state"
 
 def adopt_stop_state(cfg: RunConfig, work: Path) -> str | None:
     """Make the state a stopped loading program wrote (``DIR/loading/stop_state``) one of
-    its states, ``states/e<strain>``, so that it is probed and measured like the others.
+    its states, ``states/e<strain>-stop``, so that it is probed and measured like the
+    others (its exact strain is in its ``fields.txt``).
 
     Returns its name; None (and the directory removed) when there is none, when it is
-    incomplete, or when it is a configured state already stored (a stop at the end of
-    that state's step).
+    incomplete, or when it is a stored configured state over again (a stop before any
+    increment of the step after that state's).
     """
     src = work / STOP_STATE_DIR
     fields = src / "fields.txt"
-    if not fields.is_file():
-        shutil.rmtree(src, ignore_errors=True)
-        return None
     try:
-        strain = read_state_fields(fields).strain
-    except ValueError:
+        strain = read_state_fields(fields).strain if fields.is_file() else None
+    except (ValueError, IndexError):
+        strain = None
+    if strain is not None and strain > 0:
+        for _, name, _ in state_steps(cfg):
+            done = work / "states" / name / "fields.txt"
+            if done.is_file() and math.isclose(_state_file_strain(done), strain,
+                                                rel_tol=1e-9):
+                strain = None      # that state, already stored
+                break
+    if strain is None or strain <= 0:
         shutil.rmtree(src, ignore_errors=True)
         return None
-    name = state_name(strain)
+    name = f"{state_name(strain)}-stop"
     dest = work / "states" / name
-    if strain <= 0 or name in {n for _, n, _ in state_steps(cfg)} or dest.exists():
-        shutil.rmtree(src, ignore_errors=True)
-        return None
+    shutil.rmtree(dest, ignore_errors=True)
     dest.parent.mkdir(parents=True, exist_ok=True)
     src.rename(dest)
     return name
+
+
+def _state_file_strain(fields: Path) -> float:
+    """The strain on the first line of a state's ``fields.txt``."""
+    with open(fields) as fh:
+        return float(fh.readline().split()[1])
 
 
 def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
@@ -832,6 +843,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
               f"written (sha {stamped[:12]} → {sha[:12]}); its checkpoints are discarded "
               "and the loading starts over", file=sys.stderr)
     if start is None:
+        remove_stop_states(cfg, work)       # their probes too
         for sub in ("ckpt", "states", STOP_STATE_DIR):
             shutil.rmtree(work / sub, ignore_errors=True)
         (work / "curve.txt").unlink(missing_ok=True)

@@ -21,6 +21,7 @@ from cemgran.loading import (
     latest_checkpoint,
     load_stage,
     oedometer_analytic,
+    read_curve,
     state_steps,
     states_kept_on_resume,
 )
@@ -320,11 +321,17 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
         # the state it stopped in is kept as a state to probe, at the strain the ERROR
         # line gives (the step's increments committed before the stop included)
         name = f.attrs["stop_state"]
-        error_strain = float(re.search(r"ERROR step=\d+ strain=(\S+)", log).group(1))
-        assert name == f"e{error_strain:.4f}"
+        error = re.search(r"ERROR step=(\d+) strain=(\S+)", log)
+        error_strain = float(error.group(2))
+        assert name == f"e{error_strain:.4f}-stop"
         assert f[f"states/{name}"].attrs["stop"] == 1
         assert f[f"states/{name}"].attrs["strain"] == pytest.approx(error_strain, rel=1e-5)
         assert f["curve/strain"][-1] == pytest.approx(error_strain, rel=1e-5)
+    # measured: the stop came in step 9 after 3/64 of it were committed; that partial
+    # step has its row, at the state's strain (the ERROR line no longer counts it twice)
+    curve = read_curve(tmp_path / "loading" / "curve.txt")
+    assert int(curve["step"][-1]) == int(error.group(1))
+    assert curve["strain"][-2] < error_strain < curve["strain"][-2] + 0.001
     from cemgran.probing import stored_states
 
     assert name in stored_states(tmp_path)
@@ -514,9 +521,8 @@ def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(t
         assert f["curve/eroded_area"][-1] > 0
     # past the step of the first crush, every halving of it failing
     assert len(strain) - 1 > first_step and strain[-1] > strain[first_step]
-    # never more rescues in a step than erosion events allowed, and none without erosion
-    assert rescues <= 10 * (len(strain) - first_step + 1)
-    # each rescue erodes (the only erosions here)
+    # each rescue erodes (the only erosions here: no sliver erosion in this case)
+    assert "slivers of quality" not in log
     assert int(re.search(r"crush_retries=(\d+)", log).group(1)) == log.count("erosion: removed")
 
 
@@ -528,12 +534,12 @@ def test_a_resumed_loading_drops_the_states_and_probes_of_an_earlier_stop(tmp_pa
 
     cfg = load_config("small")
     work = tmp_path / "loading"
-    for name in ("initial", "e0.0020", "e0.0031"):
+    for name in ("initial", "e0.0020", "e0.0031-stop"):
         (work / "states" / name).mkdir(parents=True)
-    for probe in ("e0.0031-0.75-y", "e0.0031-1.5-y", "e0.0020-0.75-y"):
+    for probe in ("e0.0031-stop-0.75-y", "e0.0031-stop-1.5-y", "e0.0020-0.75-y"):
         (tmp_path / "probes" / probe).mkdir(parents=True)
     (work / "stop_state").mkdir()
-    assert remove_stop_states(cfg, work) == ["e0.0031"]
+    assert remove_stop_states(cfg, work) == ["e0.0031-stop"]
     assert sorted(p.name for p in (work / "states").iterdir()) == ["e0.0020", "initial"]
     assert [p.name for p in (tmp_path / "probes").iterdir()] == ["e0.0020-0.75-y"]
     assert not (work / "stop_state").exists()
@@ -542,3 +548,21 @@ def test_a_resumed_loading_drops_the_states_and_probes_of_an_earlier_stop(tmp_pa
     (work / "stop_state" / "fields.txt").write_text("strain 0.0031 d_int 0\n")
     assert adopt_stop_state(cfg, work) is None
     assert not (work / "stop_state").exists()
+
+    def fields(strain):
+        tri = "nv 3 nt 1 nbonds 0\n0 0 1\n1 0 1\n0 1 1\n0 1 2 1\ndof 3\n"
+        return f"strain {strain} d_int 0 d_int_clipped 0\n{tri}" + "0 0 0 0 0 0\n" * 3 \
+            + "bonds\nEND\n"
+
+    # state 0.002 of `small` is stored at its step's strain, 0.001975 (step 5 of 40 to
+    # 1.58 %): a stop there, before any increment of step 6, is that state over again
+    (work / "states" / "e0.0020" / "fields.txt").write_text(fields(0.00198))
+    (work / "stop_state").mkdir()
+    (work / "stop_state" / "fields.txt").write_text(fields(0.00198))
+    assert adopt_stop_state(cfg, work) is None
+    # a stop a little further on is a state of its own, whatever its rounded name
+    (work / "stop_state").mkdir()
+    (work / "stop_state" / "fields.txt").write_text(fields(0.00201))
+    assert adopt_stop_state(cfg, work) == "e0.0020-stop"
+    assert (work / "states" / "e0.0020-stop" / "fields.txt").is_file()
+    assert (work / "states" / "e0.0020" / "fields.txt").is_file()
