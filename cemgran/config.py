@@ -492,6 +492,10 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # session 20: px32 stopped at 1.911 % on a crushed triangle whose erosion would
         # have broken bond 100610 through; a bond may be so if no body is set free
         "loading.erosion_cut_bridges": True,
+        # session 22: px39e's steps 96-109 alone took 6455 CPU-s (steps 98, 106 and 108
+        # 1405, 1086 and 1432); with px37's 9744 to step 97 the loading passes the default
+        # 4-hour limit on this 2-core machine
+        "loading.timeout_s": 12 * 3600.0,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
     },
