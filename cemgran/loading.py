@@ -607,7 +607,7 @@ def adopt_stop_state(cfg: RunConfig, work: Path) -> str | None:
     if strain is not None and strain > 0:
         for _, name, _ in state_steps(cfg):
             done = work / "states" / name / "fields.txt"
-            if done.is_file() and math.isclose(_state_file_strain(done), strain,
+            if done.is_file() and math.isclose(state_file_strain(done) or -1.0, strain,
                                                 rel_tol=1e-9):
                 strain = None      # that state, already stored
                 break
@@ -622,10 +622,12 @@ def adopt_stop_state(cfg: RunConfig, work: Path) -> str | None:
     return name
 
 
-def _state_file_strain(fields: Path) -> float:
-    """The strain on the first line of a state's ``fields.txt``."""
+def state_file_strain(fields: str | Path) -> float | None:
+    """The strain on the first line of a state's ``fields.txt`` (None if it names none),
+    without parsing the rest."""
     with open(fields) as fh:
-        return float(fh.readline().split()[1])
+        head = fh.readline().split()
+    return float(head[1]) if len(head) >= 2 and head[0] == "strain" else None
 
 
 def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
@@ -843,8 +845,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
               f"written (sha {stamped[:12]} → {sha[:12]}); its checkpoints are discarded "
               "and the loading starts over", file=sys.stderr)
     if start is None:
-        remove_stop_states(cfg, work)       # their probes too
-        for sub in ("ckpt", "states", STOP_STATE_DIR):
+        remove_stop_states(cfg, work)       # with their probes, and stop_state
+        for sub in ("ckpt", "states"):
             shutil.rmtree(work / sub, ignore_errors=True)
         (work / "curve.txt").unlink(missing_ok=True)
         (work / "ckpt").mkdir(parents=True, exist_ok=True)
@@ -914,6 +916,7 @@ def program_counts(output: str, tag: str) -> dict[str, int]:
 __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_law",
            "yield_radius_factor", "render_program",
            "template_context", "load_stage", "read_curve", "read_state_fields",
+           "state_file_strain",
            "write_loading_h5", "adopt_stop_state", "remove_stop_states", "program_counts",
            "latest_checkpoint", "state_steps",
            "initial_modulus",

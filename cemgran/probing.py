@@ -535,10 +535,10 @@ def state_strain(cfg: RunConfig, state: str, out_dir: str | Path | None = None) 
             return float(s)
     fields = Path(out_dir) / "loading" / "states" / state / "fields.txt" if out_dir else None
     if fields is not None and fields.is_file():
-        with open(fields) as fh:
-            head = fh.readline().split()
-        if len(head) >= 2 and head[0] == "strain":
-            return float(head[1])
+        from .loading import state_file_strain
+
+        if (exact := state_file_strain(fields)) is not None:
+            return exact
     m = re.fullmatch(r"e(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)", state)
     if not m:
         raise ConfigError("state", state, '"initial" or a stored state name such as "e0.0051"')
