@@ -321,6 +321,13 @@ class LoadingConfig:
         ``paper-x`` sets 0.95 since session 21: px37's step 95 was halved six times at
         best residuals 0.00864, 0.00852, 0.00846, 0.00843, 0.00841, 0.00840, and then
         every 1/64 of the step was committed unbalanced at 0.0084 apart.
+    unbalanced_stagnation_floor : float
+        With ``unbalanced_stagnation``: halvings count as not helping only while the kept
+        attempt's residual is at least this; below it the increment is halved on, as
+        without the rule. 0, the default: no floor. ``paper-x`` sets 2.5e-3 since session
+        23: px40's step 36 was committed after one halving at 1.33e-3, where px37 (no
+        rule) had converged after five cuts, and its path then stopped at 1.732 %; the
+        commits on px37's path that took it to 2.17 % (steps 95-108) were at 0.0049-0.0092.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -351,6 +358,7 @@ class LoadingConfig:
     contact_skip_junction: bool = False
     unbalanced_residual: float = 0.0
     unbalanced_stagnation: float = 0.0
+    unbalanced_stagnation_floor: float = 0.0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -489,6 +497,9 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # session 21: px37's step 95 stayed at a residual of 0.0084 through six halvings
         # (README, "Paper-scale results"): committed once halving stops helping
         "loading.unbalanced_stagnation": 0.95,
+        # session 23: but not below 2.5e-3, where px40's step 36 was committed (1.33e-3)
+        # and px37's path converged
+        "loading.unbalanced_stagnation_floor": 2.5e-3,
         # session 20: px32 stopped at 1.911 % on a crushed triangle whose erosion would
         # have broken bond 100610 through; a bond may be so if no body is set free
         "loading.erosion_cut_bridges": True,
@@ -779,6 +790,11 @@ def validate(cfg: RunConfig) -> RunConfig:
            ld.unbalanced_residual, "0 (never) <= value < 1")
     _check(0 <= ld.unbalanced_stagnation <= 1, "loading.unbalanced_stagnation",
            ld.unbalanced_stagnation, "0 (off) <= value <= 1")
+    _check(ld.unbalanced_stagnation_floor >= 0
+           and (ld.unbalanced_residual == 0
+                or ld.unbalanced_stagnation_floor < ld.unbalanced_residual),
+           "loading.unbalanced_stagnation_floor", ld.unbalanced_stagnation_floor,
+           "0 (none) <= value < loading.unbalanced_residual")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

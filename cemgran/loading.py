@@ -380,6 +380,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         contact_skip_junction=int(ld.contact_skip_junction),
         unbalanced_residual=float(ld.unbalanced_residual),
         unbalanced_stagnation=float(ld.unbalanced_stagnation),
+        unbalanced_stagnation_floor=float(ld.unbalanced_stagnation_floor),
         fail_after_crush=bool(fail_after_crush),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],

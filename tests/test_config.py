@@ -83,6 +83,8 @@ def test_overrides_are_typed_and_applied_in_order():
     ("loading.contact_geometric=3", "loading.contact_geometric", "2 (full below"),
     ("loading.unbalanced_residual=-1e-3", "loading.unbalanced_residual", "0 (never)"),
     ("loading.unbalanced_stagnation=1.5", "loading.unbalanced_stagnation", "<= 1"),
+    ("loading.unbalanced_stagnation_floor=-1", "loading.unbalanced_stagnation_floor",
+     "0 (none)"),
 ])
 def test_invalid_values_are_rejected_naming_key_value_and_range(override, key, fragment):
     with pytest.raises(ConfigError) as err:
@@ -90,6 +92,16 @@ def test_invalid_values_are_rejected_naming_key_value_and_range(override, key, f
     assert err.value.key == key
     assert fragment in str(err.value)
     assert key in str(err.value)
+
+
+def test_a_stagnation_floor_above_the_unbalanced_residual_is_rejected():
+    # paper-x commits below 1e-2: a floor there would leave the rule nothing to act on
+    with pytest.raises(ConfigError) as err:
+        load_config("paper-x", overrides=["loading.unbalanced_stagnation_floor=0.02"])
+    assert err.value.key == "loading.unbalanced_stagnation_floor"
+    assert "< loading.unbalanced_residual" in str(err.value)
+    ok = load_config("paper-x", overrides=["loading.unbalanced_stagnation_floor=0.005"])
+    assert ok.loading.unbalanced_stagnation_floor == 0.005
 
 
 def test_bad_files_and_syntax(tmp_path):

@@ -230,3 +230,7 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     stag = re.compile(r'unbalancedStagnation = getARGV\("-unbalanced-stagnation",\s*(\S+)\);')
     assert stag.search(text).group(1) == "0.0"
     assert stag.search(prog_px.read_text()).group(1) == "0.95"
+    floor = re.compile(r'unbalancedStagnationFloor = getARGV\("-unbalanced-stagnation-floor",'
+                       r'\s*(\S+)\);')
+    assert floor.search(text).group(1) == "0.0"
+    assert floor.search(prog_px.read_text()).group(1) == "0.0025"

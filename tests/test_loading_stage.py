@@ -472,6 +472,38 @@ def test_halvings_that_stop_helping_commit_the_larger_increment_at_once(tmp_path
         assert (f["curve/residual"][:] < 1e-9).all()
 
 
+def test_halvings_below_the_stagnation_floor_go_on_to_the_last_cut(tmp_path):
+    """With ``loading.unbalanced_stagnation_floor`` above every residual the case reaches,
+    halvings never count as not helping: each increment goes through all ``max_cuts``
+    halvings, as without the rule, before the last resort commits it (px40's step 36
+    was committed after one halving at 1.33e-3, where five cuts converged on px37's
+    path). The same case as the test above, where every increment stops after one."""
+    d = tmp_path / "floor"
+    over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
+            "loading.unbalanced_stagnation": 1e-30,
+            "loading.unbalanced_stagnation_floor": 5e-10}
+    cfg = two_bead_case(d, 0.04, **over)
+    path = load_stage(cfg, d, max_cuts=3)
+    log = (d / "loading" / "freefem.log").read_text()
+    tried = re.compile(r"WARNING step \d+: no convergence in \d+ iterations")
+    chosen = re.compile(r"committed unbalanced: the attempt of level (\d) at residual (\S+)")
+    attempts, commits = 0, 0
+    for line in log.splitlines():
+        if tried.search(line):
+            attempts += 1
+        if m := chosen.search(line):
+            assert "stopped helping" not in line
+            assert attempts == 4          # the whole increment and three halvings
+            assert float(m.group(2)) < 5e-10
+            commits += 1
+            attempts = 0
+    assert commits >= cfg.loading.n_steps
+    with h5py.File(path) as f:
+        assert f.attrs["completed"] == 1
+        assert f.attrs["program_unbalanced_stagnant"] == 0
+        assert f.attrs["program_unbalanced"] == commits
+
+
 def test_an_unbalanced_attempt_that_would_crush_the_mesh_is_not_committed_again(tmp_path):
     """The last resort commits the kept attempt; when its move would distort the mesh the
     increment is halved and tried again. The kept attempt must not come back at the end
