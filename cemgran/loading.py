@@ -233,7 +233,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      contact_geometric: int | None = None, transfer: str = "l2",
                      erosion_max_events: int = 10,
                      sliver_quality: float | None = None,
-                     fail_after_crush: bool = False) -> dict:
+                     fail_after_crush: bool = False, tangent_plugin: bool = True) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -301,6 +301,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         Testing: every attempt of a step after one whose converged move would crush the
         mesh fails to converge, as px37's halvings of step 98 did; the last resort then
         erodes what that move crushes (``quasistatic.edp.j2``, ``crushLevel``).
+    tangent_plugin : bool
+        The tangent refilled in place by the project's plugin while the mesh topology
+        stays (``edp/tangent.idp``), True, the default; False: FreeFEM's varf assembles
+        it every time, as before session 23 (for comparisons).
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
@@ -382,6 +386,7 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         unbalanced_stagnation=float(ld.unbalanced_stagnation),
         unbalanced_stagnation_floor=float(ld.unbalanced_stagnation_floor),
         fail_after_crush=bool(fail_after_crush),
+        tangent_plugin=int(bool(tangent_plugin)),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
     )

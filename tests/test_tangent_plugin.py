@@ -1,0 +1,85 @@
+"""The project's FreeFEM plugin ``edp/plugin/cemgran_tangent.cpp`` (the loading's tangent
+refilled in place).
+
+``edp/verify_tangent.edp`` checks the plugin's int2d against FreeFEM's varf of the same
+density with random coefficient fields, the boundary terms added, the entries' order kept
+for MUMPSREUSE, refused stale positions and the topology signature. The loading is then
+run both ways on the squeezed bond, through four erosions (new topologies).
+"""
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from test_loading_stage import squeezed_bond_case, with_value
+
+from cemgran.freefem import EDP_DIR, run, write_pref
+from cemgran.loading import load_stage
+
+pytestmark = [pytest.mark.freefem,
+              pytest.mark.skipif(shutil.which("FreeFem++") is None,
+                                 reason="FreeFem++ is not installed")]
+
+
+@pytest.fixture(scope="module")
+def checks(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tangent")
+    for name in ("verify_tangent.edp", "tangent.idp"):
+        shutil.copy(EDP_DIR / name, d / name)
+    write_pref(d)
+    run(d / "verify_tangent.edp", args=["-out", "out.txt"], timeout=300)
+    out = {}
+    for line in (d / "out.txt").read_text().splitlines():
+        name, value = line.split()
+        out[name] = float(value)
+    return out
+
+
+def test_the_refilled_matrix_is_the_varfs(checks):
+    assert checks["missing"] == 0
+    assert checks["written"] == 144 * checks["nt"]
+    assert checks["added"] > 0
+    assert checks["assemble_err"] < 1e-13
+    assert checks["product_err"] < 1e-12
+    # after movemesh: the same positions, the values of the new shape
+    assert checks["moved_written"] == 144 * checks["nt"]
+    assert checks["moved_err"] < 1e-13
+
+
+def test_the_refilled_matrix_factorises_without_a_new_analysis(checks):
+    assert checks["analyses_refill"] == 0
+    assert checks["solve_err"] < 1e-8
+    assert checks["moved_solve_err"] < 1e-8    # the new values, not the old factors
+
+
+def test_positions_and_entries_that_do_not_fit_are_refused(checks):
+    assert checks["stale"] == -1
+    assert checks["add_missing"] == -1
+    assert checks["same_signature"] == 1       # movemesh keeps the topology
+    assert checks["other_signature"] == 1      # a split mesh does not
+
+
+def test_the_loading_gives_the_same_curve_with_the_refilled_tangent(tmp_path):
+    """The squeezed bond eroded four times (each a new topology, so a new varf): the
+    curve with the plugin equals the varf's to the Newton tolerance's echo (measured
+    1.2e-7 relative), every factorisation after the first of a topology refilled."""
+    runs = {}
+    for name, plugin in (("plugin", True), ("varf", False)):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = with_value(squeezed_bond_case(d), "loading.erosion_max_fraction", 0.05)
+        with h5py.File(load_stage(cfg, d, body_contact=False, tangent_plugin=plugin)) as f:
+            runs[name] = {"stress": f["curve/stress"][:], "completed": f.attrs["completed"],
+                          **{k: int(f.attrs[f"program_{k}"]) for k in
+                             ("eroded", "tangent_refills", "tangent_varfs",
+                              "factorisations")}}
+    p, v = runs["plugin"], runs["varf"]
+    assert p["completed"] == v["completed"] == 1
+    assert p["eroded"] > 0 and p["eroded"] == v["eroded"]
+    np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-5, atol=1e-6)
+    assert v["tangent_refills"] == 0 and v["tangent_varfs"] == v["factorisations"]
+    # one varf for the initial mesh and one per erosion event at most
+    assert 2 <= p["tangent_varfs"] <= 1 + p["eroded"]
+    assert p["tangent_refills"] + p["tangent_varfs"] == p["factorisations"]
+    assert p["tangent_refills"] > 10 * p["tangent_varfs"]
