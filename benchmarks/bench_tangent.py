@@ -2,10 +2,12 @@
 (``edp/plugin/cemgran_tangent.cpp``) against FreeFEM's varf, on the loading's own mesh.
 
 Runs ``edp/verify_tangent.edp`` on ``RUN_DIR/mesh/loading.msh`` in ``--repeats`` fresh
-FreeFEM processes, each assembling the P2 tangent (twelve random P1dc coefficient fields)
+FreeFEM processes, each assembling the P2 tangent (twelve P1dc coefficient fields)
 ``--assemblies`` times both ways, and prints the median CPU seconds of one varf, of one
 refill (the coefficients packed and the int2d written), of the boundary terms (their varf
-and tangentAdd), the ratio, and the differences that the verification program measures.
+and tangentAdd), the ratio; then of the displacement gradient and of the internal force,
+FreeFEM's way and the plugin's; and the differences that the verification program
+measures.
 
 Usage::
 
@@ -58,16 +60,21 @@ def main(argv=None) -> int:
         print(f"  #{r}: varf {out['cpu_varf']:.3f}, refill {out['cpu_plugin']:.3f}, "
               f"boundary {out['cpu_boundary']:.3f} CPU-s", flush=True)
     med = {k: statistics.median(j[k] for j in jobs)
-           for k in ("cpu_varf", "cpu_plugin", "cpu_boundary")}
+           for k in ("cpu_varf", "cpu_plugin", "cpu_boundary", "cpu_grad_freefem",
+                     "cpu_grad_plugin", "cpu_internal_varf", "cpu_internal_plugin")}
     both = med["cpu_plugin"] + med["cpu_boundary"]
     print(f"{int(jobs[0]['nt'])} triangles, {a.repeats} processes (medians):")
     print(f"  FreeFEM varf {med['cpu_varf']:.3f} CPU-s; plugin refill {med['cpu_plugin']:.3f} "
           f"+ boundary terms {med['cpu_boundary']:.3f} = {both:.3f} CPU-s; "
           f"ratio {med['cpu_varf'] / both:.1f} "
           f"(refill alone {med['cpu_varf'] / med['cpu_plugin']:.1f})")
+    print(f"  displacement gradient (4 P1dc fields): FreeFEM's interpolation "
+          f"{med['cpu_grad_freefem']:.3f}, plugin {med['cpu_grad_plugin']:.4f} CPU-s; internal "
+          f"force: varf {med['cpu_internal_varf']:.3f}, plugin {med['cpu_internal_plugin']:.4f}")
     print(f"  largest differences: matrix {max(j['assemble_err'] for j in jobs):.1e}, "
           f"after movemesh {max(j['moved_err'] for j in jobs):.1e} (relative to the "
-          f"largest entry); MUMPSREUSE analyses of the refills "
+          f"largest entry), gradient {max(j['grad_err'] for j in jobs):.1e}, internal "
+          f"force {max(j['internal_err'] for j in jobs):.1e}; MUMPSREUSE analyses of the refills "
           f"{max(j['analyses_refill'] for j in jobs):.0f}")
     return 0
 

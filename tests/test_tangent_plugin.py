@@ -1,10 +1,12 @@
-"""The project's FreeFEM plugin ``edp/plugin/cemgran_tangent.cpp`` (the loading's tangent
-refilled in place).
+"""The project's FreeFEM plugin ``edp/plugin/cemgran_tangent.cpp``: the loading's tangent
+refilled in place, its displacement gradient and its internal force.
 
 ``edp/verify_tangent.edp`` checks the plugin's int2d against FreeFEM's varf of the same
-density with random coefficient fields, the boundary terms added, the entries' order kept
-for MUMPSREUSE, refused stale positions and the topology signature. The loading is then
-run both ways on the squeezed bond, through four erosions (new topologies).
+density with coefficient fields that vary inside the triangles, the boundary terms
+added, the entries' order kept for MUMPSREUSE, refused stale positions, the topology
+signature, and the gradient and internal force against FreeFEM's interpolation and
+linear form. The loading is then run both ways on the squeezed bond: through four
+erosions (new topologies), and with body contacts.
 """
 
 import shutil
@@ -60,26 +62,50 @@ def test_positions_and_entries_that_do_not_fit_are_refused(checks):
     assert checks["other_signature"] == 1      # a split mesh does not
 
 
-def test_the_loading_gives_the_same_curve_with_the_refilled_tangent(tmp_path):
-    """The squeezed bond eroded four times (each a new topology, so a new varf): the
-    curve with the plugin equals the varf's to the Newton tolerance's echo (measured
-    1.2e-7 relative), every factorisation after the first of a topology refilled."""
+def test_the_gradient_and_the_internal_force_are_freefems(checks):
+    # P1dc's dofs sit at the vertices shrunk by 1 % towards the centroid: a plugin that
+    # took them at the vertices was off by 5e-4 and 2e-4 here
+    assert checks["grad_err"] < 1e-12
+    assert checks["internal_err"] < 1e-13
+
+
+def _load_both_ways(tmp_path, **options):
     runs = {}
     for name, plugin in (("plugin", True), ("varf", False)):
         d = tmp_path / name
         d.mkdir()
         cfg = with_value(squeezed_bond_case(d), "loading.erosion_max_fraction", 0.05)
-        with h5py.File(load_stage(cfg, d, body_contact=False, tangent_plugin=plugin)) as f:
+        with h5py.File(load_stage(cfg, d, tangent_plugin=plugin, **options)) as f:
             runs[name] = {"stress": f["curve/stress"][:], "completed": f.attrs["completed"],
+                          "contacts": f["curve/body_contacts"][:],
                           **{k: int(f.attrs[f"program_{k}"]) for k in
                              ("eroded", "tangent_refills", "tangent_varfs",
-                              "factorisations")}}
-    p, v = runs["plugin"], runs["varf"]
+                              "factorisations", "analyses")}}
+    return runs["plugin"], runs["varf"]
+
+
+def test_the_loading_gives_the_same_curve_through_erosions(tmp_path):
+    """The squeezed bond eroded four times (each a new topology, so a new varf): the
+    plugin's curve is FreeFEM's forms' to round-off (measured 5.8e-15 relative), with
+    the same factorisations, every one after the first of a topology a refill."""
+    p, v = _load_both_ways(tmp_path, body_contact=False)
     assert p["completed"] == v["completed"] == 1
     assert p["eroded"] > 0 and p["eroded"] == v["eroded"]
-    np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
+    assert p["factorisations"] == v["factorisations"]
     assert v["tangent_refills"] == 0 and v["tangent_varfs"] == v["factorisations"]
     # one varf for the initial mesh and one per erosion event at most
     assert 2 <= p["tangent_varfs"] <= 1 + p["eroded"]
     assert p["tangent_refills"] + p["tangent_varfs"] == p["factorisations"]
+
+
+def test_the_loading_gives_the_same_curve_with_body_contacts(tmp_path):
+    """With the body contact the same bond comes into contact with the bead at step 6, a
+    threshold that a tangent evaluated with the wrong P1dc basis crossed a step later
+    (the curves then 1 % apart); the pairs' stiffness is added to the refilled matrix."""
+    p, v = _load_both_ways(tmp_path)
+    assert p["contacts"].max() > 0
+    np.testing.assert_array_equal(p["contacts"], v["contacts"])
+    np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
+    assert p["factorisations"] == v["factorisations"] and p["analyses"] == v["analyses"]
     assert p["tangent_refills"] > 10 * p["tangent_varfs"]

@@ -22,12 +22,19 @@
 //   tangentAdd(Kt, Kb)                    // Kt += Kb, for a Kb whose entries are all in Kt
 //                                         // (the boundary terms); -1 when one is not
 //   tangentSignature(Th)                  // a checksum of the triangles' vertices
+//   tangentGradient(Th, tanDof, u[], g)   // g: the P2 field's gradient, 4 P1dc fields
+//                                         // (du1/dx, du1/dy, du2/dx, du2/dy)
+//   tangentInternal(Th, tanDof, s, r)     // r := int over qf2pT of sigma : grad w, s: the
+//                                         // stress (sxx, syy, sxy) as 3 P1dc fields
+// The gradient and the internal force replace FreeFEM's interpolation of dx(u) into P1dc
+// (0.28 CPU-s for the four on the paper mesh) and its linear form of Sdot (0.27 CPU-s),
+// both once every Newton iteration.
 //
 // Conventions checked against FreeFEM by edp/verify_tangent.edp: Vh = [P2, P2] has local
 // dofs a + 6 c (node a of the scalar P2 element, component c); P2's nodes are the three
 // vertices, then the midpoints of edges 0, 1, 2 (edge i opposite vertex i); a P1dc field's
-// dofs are 3 k + i at the vertices; qf2pT is FreeFEM's QuadratureFormular_T_2 (reference
-// coordinates (x, y): lambda1 = x, lambda2 = y).
+// dofs are 3 k + i, vertex i's; qf2pT is FreeFEM's QuadratureFormular_T_2 (reference
+// coordinates (x, y): lambda1 = x, lambda2 = y); P1dc's points are shrunk (SHRINK below).
 //
 // Built by cemgran.freefem.build_plugin (needs libfreefem++-dev and g++):
 // cemgran-build: -O2
@@ -50,6 +57,39 @@ typedef const Mesh *pmeshFF;
 namespace {
 
 const int NODES = 6, LOCAL = 12, ENTRIES = LOCAL * LOCAL;
+
+// FreeFEM's P1dc is Lagrange at the vertices shrunk towards the centroid by 1 %: dof i is
+// the field's value at (1 - s) vertex_i + s centroid, and its basis function is
+// (lambda_i - s/3) / (1 - s) (checked by verify_tangent.edp on fields that vary).
+const double SHRINK = 0.01;
+
+// A P1dc field of dofs f[0..2] at the point of barycentric coordinates l.
+inline double P1dcAt(const double *f, const double l[3]) {
+  const double a = 1. / (1. - SHRINK), b = SHRINK / 3.;
+  return a * (f[0] * (l[0] - b) + f[1] * (l[1] - b) + f[2] * (l[2] - b));
+}
+
+// Triangle K's barycentric gradients G and area; At: the P2 basis' gradients at the
+// point of barycentric coordinates l.
+struct P2Grad {
+  R2 G[3];
+  double area;
+  explicit P2Grad(const Triangle &K) {
+    const R2 P[3] = {K[0], K[1], K[2]};
+    area = K.area;
+    for (int i = 0; i < 3; ++i) {
+      const R2 &a = P[(i + 1) % 3], &b = P[(i + 2) % 3];
+      G[i] = R2(a.y - b.y, b.x - a.x) / (2. * area);
+    }
+  }
+  void At(const double l[3], R2 dphi[NODES]) const {
+    for (int i = 0; i < 3; ++i) {
+      dphi[i] = G[i] * (4. * l[i] - 1.);
+      int i1 = (i + 1) % 3, i2 = (i + 2) % 3;
+      dphi[3 + i] = (G[i1] * l[i2] + G[i2] * l[i1]) * 4.;
+    }
+  }
+};
 
 HMat *HashOf(MatrixFF *const &m, const char *who) {
   HMat *A = m ? m->pHM() : nullptr;
@@ -112,28 +152,17 @@ long Assemble(MatrixFF *const &m, pmeshFF const &pTh, KN<long> *const &dof,
   std::fill(A->aij, A->aij + A->nnz, 0.);
   double ke[ENTRIES];
   for (long k = 0; k < ne; ++k) {
-    const Triangle &K = Th[k];
-    const R2 P[3] = {K[0], K[1], K[2]};
-    double area = K.area;
-    R2 G[3];   // gradients of the barycentric coordinates
-    for (int i = 0; i < 3; ++i) {
-      const R2 &a = P[(i + 1) % 3], &b = P[(i + 2) % 3];
-      G[i] = R2(a.y - b.y, b.x - a.x) / (2. * area);
-    }
+    P2Grad B(Th[k]);
     std::fill(ke, ke + ENTRIES, 0.);
     for (int q = 0; q < qf.n; ++q) {
       double l[3] = {1. - qf[q].x - qf[q].y, qf[q].x, qf[q].y};
-      double w = qf[q].a * area;
+      double w = qf[q].a * B.area;
       R2 dphi[NODES];
-      for (int i = 0; i < 3; ++i) {
-        dphi[i] = G[i] * (4. * l[i] - 1.);
-        int i1 = (i + 1) % 3, i2 = (i + 2) % 3;
-        dphi[3 + i] = (G[i1] * l[i2] + G[i2] * l[i1]) * 4.;
-      }
+      B.At(l, dphi);
       double t[12];   // T11 T12 T13 T14 T21 ... T34 at the point (P1dc, linear)
       for (int f = 0; f < 12; ++f) {
         const double *tf = T + (size_t)f * nq + 3 * k;
-        t[f] = w * (tf[0] * l[0] + tf[1] * l[1] + tf[2] * l[2]);
+        t[f] = w * P1dcAt(tf, l);
       }
       // trial (node b, component c): g = (dphi_b, 0) or (0, dphi_b); T g = s (3 values)
       for (int cb = 0; cb < 2; ++cb)
@@ -174,6 +203,75 @@ long AddInto(MatrixFF *const &m, MatrixFF *const &mb) {
   return (long)B->nnz;
 }
 
+void CheckMesh(const Mesh &Th, const KN<long> &dof, const char *who) {
+  if (dof.N() != (long)Th.nt * LOCAL) throw ErrorExec(who, 1);
+}
+
+// The gradient of the P2 field u (Vh's dof array) as four P1dc fields one after the other
+// (du1/dx, du1/dy, du2/dx, du2/dy: each triangle's linear gradient at P1dc's points, as
+// FreeFEM's interpolation Dh g = dx(u1) gives it).
+long Gradient(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &u,
+              KN<double> *const &g) {
+  const Mesh &Th = *pTh;
+  CheckMesh(Th, *dof, "tangentGradient: dof array not of this mesh");
+  long nq = 3L * Th.nt;
+  g->resize(4 * nq);
+  const double o = SHRINK / 3., v = 1. - SHRINK + o;
+  const double vert[3][3] = {{v, o, o}, {o, v, o}, {o, o, v}};
+  for (long k = 0; k < Th.nt; ++k) {
+    P2Grad B(Th[k]);
+    const long *d = &(*dof)[k * LOCAL];
+    for (int i = 0; i < 3; ++i) {
+      R2 dphi[NODES];
+      B.At(vert[i], dphi);
+      double a11 = 0., a12 = 0., a21 = 0., a22 = 0.;
+      for (int a = 0; a < NODES; ++a) {
+        double v1 = (*u)[d[a]], v2 = (*u)[d[a + NODES]];
+        a11 += v1 * dphi[a].x; a12 += v1 * dphi[a].y;
+        a21 += v2 * dphi[a].x; a22 += v2 * dphi[a].y;
+      }
+      long e = 3 * k + i;
+      (*g)[e] = a11; (*g)[nq + e] = a12; (*g)[2 * nq + e] = a21; (*g)[3 * nq + e] = a22;
+    }
+  }
+  return nq;
+}
+
+// The internal force r (Vh's dof array) := int over qf2pT of sigma : grad w, for the
+// stress s = (sxx, syy, sxy) as three P1dc fields one after the other (Sdot of
+// edp/mechanics.idp).
+long Internal(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &s,
+              KN<double> *const &r) {
+  const Mesh &Th = *pTh;
+  CheckMesh(Th, *dof, "tangentInternal: dof array not of this mesh");
+  long nq = 3L * Th.nt;
+  if (s->N() != 3 * nq) throw ErrorExec("tangentInternal: stress not 3 P1dc fields", 1);
+  *r = 0.;
+  const QuadratureFormular &qf = QuadratureFormular_T_2;
+  for (long k = 0; k < Th.nt; ++k) {
+    P2Grad B(Th[k]);
+    const long *d = &(*dof)[k * LOCAL];
+    double re[LOCAL] = {0.};
+    for (int q = 0; q < qf.n; ++q) {
+      double l[3] = {1. - qf[q].x - qf[q].y, qf[q].x, qf[q].y};
+      double w = qf[q].a * B.area;
+      double sig[3];
+      for (int f = 0; f < 3; ++f) {
+        const double *sf = &(*s)[f * nq + 3 * k];
+        sig[f] = w * P1dcAt(sf, l);
+      }
+      R2 dphi[NODES];
+      B.At(l, dphi);
+      for (int a = 0; a < NODES; ++a) {
+        re[a] += sig[0] * dphi[a].x + sig[2] * dphi[a].y;
+        re[a + NODES] += sig[1] * dphi[a].y + sig[2] * dphi[a].x;
+      }
+    }
+    for (int a = 0; a < LOCAL; ++a) (*r)[d[a]] += re[a];
+  }
+  return nq;
+}
+
 // A checksum of the mesh's triangles (vertex numbers, in order): equal for the same
 // topology, different after an erosion, a flip or a re-mesh (the dof numbering with it).
 double Signature(pmeshFF const &pTh) {
@@ -196,6 +294,10 @@ static void Load_Init() {
              new OneOperator5_<long, MatrixFF *, pmeshFF, KN<long> *, KN<long> *, KN<double> *>(Assemble));
   Global.Add("tangentAdd", "(", new OneOperator2_<long, MatrixFF *, MatrixFF *>(AddInto));
   Global.Add("tangentSignature", "(", new OneOperator1_<double, pmeshFF>(Signature));
+  Global.Add("tangentGradient", "(",
+             new OneOperator4_<long, pmeshFF, KN<long> *, KN<double> *, KN<double> *>(Gradient));
+  Global.Add("tangentInternal", "(",
+             new OneOperator4_<long, pmeshFF, KN<long> *, KN<double> *, KN<double> *>(Internal));
 }
 
 LOADFUNC(Load_Init)
