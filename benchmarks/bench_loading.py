@@ -1,10 +1,14 @@
 """Benchmark of the loading stage: time per load step, total, dofs, factorisations,
 Newton iterations, remeshes and peak memory, for the three iteration matrices
 (consistent tangent reused across steps, full Newton, elastic stiffness), and for the
-consistent tangent without the body-to-body contact (mode ``no-contact``).
+consistent tangent without the body-to-body contact (mode ``no-contact``), and for the
+consistent tangent with FreeFEM's own forms instead of the project's plugin (mode
+``varf``: the tangent, the displacement gradient and the internal force assembled by
+FreeFEM every time, as before session 23).
 
     python benchmarks/bench_loading.py [--preset small] [--steps 12] [--dir /tmp/bench]
     python benchmarks/bench_loading.py --modes consistent,no-contact --steps 40
+    python benchmarks/bench_loading.py --modes consistent,varf --steps 40
     python benchmarks/bench_loading.py --summarise RUN_DIR   # figures of a finished / running run
 
 Prints a table; not a pass/fail test.
@@ -62,6 +66,8 @@ def run_mode(cfg, root: Path, mode: str) -> dict:
     tangent, options = mode, {}
     if mode == "no-contact":
         tangent, options = "consistent", {"body_contact": False}
+    elif mode == "varf":
+        tangent, options = "consistent", {"tangent_plugin": False}
     d = root / mode
     if not (d / "mesh" / "loading.msh").is_file():
         d.mkdir(parents=True, exist_ok=True)
