@@ -113,7 +113,7 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
     path = load_stage(cfg, d, resume=True)
     with h5py.File(path) as f, h5py.File(path0) as g:
         assert f.attrs["resumed_from_step"] >= 25
-        np.testing.assert_allclose(f["curve/stress"][:], g["curve/stress"][:], rtol=1e-10)
+        np.testing.assert_allclose(f["curve/stress"][:], g["curve/stress"][:], rtol=1e-13)
         np.testing.assert_allclose(f["states/e0.0600/eps_p"][:], g["states/e0.0600/eps_p"][:],
                                    rtol=1e-10, atol=1e-14)
 
