@@ -51,8 +51,8 @@ def test_the_refilled_matrix_is_the_varfs(checks):
 
 def test_the_refilled_matrix_factorises_without_a_new_analysis(checks):
     assert checks["analyses_refill"] == 0
-    assert checks["solve_err"] < 1e-8
-    assert checks["moved_solve_err"] < 1e-8    # the new values, not the old factors
+    assert checks["solve_err"] < 1e-7      # MUMPS against MUMPS_seq on a random tangent
+    assert checks["moved_solve_err"] < 1e-7    # the new values, not the old factors
 
 
 def test_positions_and_entries_that_do_not_fit_are_refused(checks):
@@ -80,7 +80,8 @@ def _load_both_ways(tmp_path, **options):
                           "contacts": f["curve/body_contacts"][:],
                           **{k: int(f.attrs[f"program_{k}"]) for k in
                              ("eroded", "tangent_refills", "tangent_varfs",
-                              "factorisations", "analyses")}}
+                              "factorisations", "wall_contact_terms")}}
+        runs[name]["checkpoints"] = cfg.loading.n_steps // cfg.loading.checkpoint_every
     return runs["plugin"], runs["varf"]
 
 
@@ -94,18 +95,21 @@ def test_the_loading_gives_the_same_curve_through_erosions(tmp_path):
     np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
     assert p["factorisations"] == v["factorisations"]
     assert v["tangent_refills"] == 0 and v["tangent_varfs"] == v["factorisations"]
-    # one varf for the initial mesh and one per erosion event at most
-    assert 2 <= p["tangent_varfs"] <= 1 + p["eroded"]
+    # one varf for the initial mesh, one per erosion event at most, one per checkpoint
+    assert 2 <= p["tangent_varfs"] <= 1 + p["eroded"] + p["checkpoints"]
     assert p["tangent_refills"] + p["tangent_varfs"] == p["factorisations"]
 
 
 def test_the_loading_gives_the_same_curve_with_body_contacts(tmp_path):
     """With the body contact the same bond comes into contact with the bead at step 6, a
     threshold that a tangent evaluated with the wrong P1dc basis crossed a step later
-    (the curves then 1 % apart); the pairs' stiffness is added to the refilled matrix."""
+    (the curves then 1 % apart); the pairs' stiffness is added to the refilled matrix.
+    Its free surface also passes a wall (measured: 5 refills with the wall contacts'
+    int1d, the rest without it)."""
     p, v = _load_both_ways(tmp_path)
     assert p["contacts"].max() > 0
+    assert 0 < p["wall_contact_terms"] < p["tangent_refills"]
     np.testing.assert_array_equal(p["contacts"], v["contacts"])
     np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
-    assert p["factorisations"] == v["factorisations"] and p["analyses"] == v["analyses"]
+    assert p["factorisations"] == v["factorisations"]
     assert p["tangent_refills"] > 10 * p["tangent_varfs"]

@@ -3,9 +3,9 @@
 // The loading program assembles the tangent of every Newton iteration of a hard step
 // (vTangent of edp/mechanics.idp: int2d(Th, qft = qf2pT) of TangentDensity, P2 vector
 // field, twelve P1dc coefficient fields T11 ... T34). FreeFEM's generic varf takes
-// 3.3-3.9 CPU-s for it on the paper mesh (121k triangles): its element loop evaluates the
-// expression tree at every quadrature point for every pair of basis functions. The same
-// sum written out here takes a fraction of that. The matrix is not built anew: its pattern
+// 2.3-2.6 CPU-s for it on the paper mesh (121k triangles; benchmarks/bench_tangent.py):
+// its element loop evaluates the expression tree at every quadrature point for every pair
+// of basis functions. The same sum written out here takes 0.1. The matrix is not built anew: its pattern
 // (FreeFEM's own assembly of vTangent, once per mesh topology) is kept, and the values are
 // written in place, in the entries' own order, so that the factorisation's analysis
 // (MUMPSREUSE) stays valid.
@@ -203,8 +203,11 @@ long AddInto(MatrixFF *const &m, MatrixFF *const &mb) {
   return (long)B->nnz;
 }
 
-void CheckMesh(const Mesh &Th, const KN<long> &dof, const char *who) {
+// The dof map is of this mesh, and every dof it names is within an array of size n.
+void CheckMap(const Mesh &Th, const KN<long> &dof, long n, const char *who) {
   if (dof.N() != (long)Th.nt * LOCAL) throw ErrorExec(who, 1);
+  for (long e = 0; e < dof.N(); ++e)
+    if (dof[e] < 0 || dof[e] >= n) throw ErrorExec(who, 1);
 }
 
 // The gradient of the P2 field u (Vh's dof array) as four P1dc fields one after the other
@@ -213,7 +216,7 @@ void CheckMesh(const Mesh &Th, const KN<long> &dof, const char *who) {
 long Gradient(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &u,
               KN<double> *const &g) {
   const Mesh &Th = *pTh;
-  CheckMesh(Th, *dof, "tangentGradient: dof array not of this mesh");
+  CheckMap(Th, *dof, u->N(), "tangentGradient: dof array not of this mesh and field");
   long nq = 3L * Th.nt;
   g->resize(4 * nq);
   const double o = SHRINK / 3., v = 1. - SHRINK + o;
@@ -243,7 +246,7 @@ long Gradient(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &u,
 long Internal(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &s,
               KN<double> *const &r) {
   const Mesh &Th = *pTh;
-  CheckMesh(Th, *dof, "tangentInternal: dof array not of this mesh");
+  CheckMap(Th, *dof, r->N(), "tangentInternal: dof array not of this mesh and vector");
   long nq = 3L * Th.nt;
   if (s->N() != 3 * nq) throw ErrorExec("tangentInternal: stress not 3 P1dc fields", 1);
   *r = 0.;
@@ -272,11 +275,14 @@ long Internal(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &s,
   return nq;
 }
 
-// A checksum of the mesh's triangles (vertex numbers, in order): equal for the same
-// topology, different after an erosion, a flip or a re-mesh (the dof numbering with it).
+// A checksum (FNV-1a) of the mesh's sizes and triangles (vertex numbers, in order): equal
+// for the same topology; after an erosion, a flip or a re-mesh (the dof numbering with
+// it) equal only by a 64-bit hash collision.
 double Signature(pmeshFF const &pTh) {
   const Mesh &Th = *pTh;
   uint64_t h = 1469598103934665603ULL;
+  h ^= (uint64_t)Th.nv; h *= 1099511628211ULL;
+  h ^= (uint64_t)Th.nt; h *= 1099511628211ULL;
   for (int k = 0; k < Th.nt; ++k)
     for (int i = 0; i < 3; ++i) {
       h ^= (uint64_t)Th(k, i) + 1;
