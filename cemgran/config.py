@@ -795,6 +795,10 @@ def validate(cfg: RunConfig) -> RunConfig:
                 or ld.unbalanced_stagnation_floor < ld.unbalanced_residual),
            "loading.unbalanced_stagnation_floor", ld.unbalanced_stagnation_floor,
            "0 (none) <= value < loading.unbalanced_residual")
+    # a floor only qualifies the stagnation rule: without the rule it would do nothing
+    _check(ld.unbalanced_stagnation_floor == 0 or ld.unbalanced_stagnation > 0,
+           "loading.unbalanced_stagnation_floor", ld.unbalanced_stagnation_floor,
+           "0 while loading.unbalanced_stagnation is 0 (the rule off)")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

@@ -104,6 +104,17 @@ def test_a_stagnation_floor_above_the_unbalanced_residual_is_rejected():
     assert ok.loading.unbalanced_stagnation_floor == 0.005
 
 
+def test_a_stagnation_floor_without_the_rule_is_rejected():
+    # paper-x has the rule on (0.95): switching it off leaves the floor without effect
+    with pytest.raises(ConfigError) as err:
+        load_config("paper-x", overrides=["loading.unbalanced_stagnation=0"])
+    assert err.value.key == "loading.unbalanced_stagnation_floor"
+    assert "rule off" in str(err.value)
+    ok = load_config("paper-x", overrides=["loading.unbalanced_stagnation=0",
+                                           "loading.unbalanced_stagnation_floor=0"])
+    assert ok.loading.unbalanced_stagnation == 0
+
+
 def test_bad_files_and_syntax(tmp_path):
     with pytest.raises(ConfigError, match="existing TOML"):
         load_config(None, tmp_path / "missing.toml")
