@@ -262,6 +262,14 @@ def _check_positive(name: str, value: float, unit: str) -> None:
         raise ConfigError(name, value, f"a finite number > 0 {unit}")
 
 
+# A probe's time loop writes its state once a minute of CPU: one costs 1.2 CPU-s at the
+# 550k dofs of the paper's 1.5 MHz probes (bench_probe_checkpoint.py), 2 % of the loop, and
+# a probe stopped by a kill loses a minute of it at most (run_wave goes on from the last).
+CHECKPOINT_SECONDS = 60.0
+CHECKPOINT_SLOTS = ("checkpoint_0.txt", "checkpoint_1.txt")
+CHECKPOINT_KEY = "checkpoint.key"
+
+
 def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMaterials,
                  frequency_MHz: float, direction: str = "y", dt_us: float | None = None,
                  nsteps: int | None = None, duration_us: float | None = None,
@@ -270,7 +278,8 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
                  remesh_h: float = 0.0, energy_every: int = 0, snapshot_steps: tuple = (),
                  solver: str = "MUMPS", state: str = "custom",
                  thickness_hint: float | None = None,
-                 bond_size_factor: float = 1.0) -> tuple[Path, str]:
+                 bond_size_factor: float = 1.0, checkpoint_every: int = 0,
+                 checkpoint_seconds: float = CHECKPOINT_SECONDS) -> tuple[Path, str]:
     """Validate the inputs, copy them into ``work_dir`` and render ``wave.edp`` there.
 
     Parameters are those of :func:`run_wave` (without the run controls).
@@ -307,6 +316,10 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         nsteps = math.ceil(duration_us / dt - 1e-9)
     if nsteps < 1:
         raise ConfigError("nsteps", nsteps, ">= 1")
+    if not isinstance(checkpoint_every, int) or checkpoint_every < 0:
+        raise ConfigError("checkpoint_every", checkpoint_every, "an integer >= 0 (0: by time)")
+    if not checkpoint_seconds >= 0:
+        raise ConfigError("checkpoint_seconds", checkpoint_seconds, ">= 0 s (0: none)")
     mesh_file = Path(require_file(mesh_file, "cemgran mesh / cemgran load"))
     if mesh_format is None:
         mesh_format = mesh_file_format(mesh_file)
@@ -353,8 +366,71 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         "damage_file": local_damage.name if local_damage else "",
         "remesh_h": float(remesh_h), "nbvx": nbvx, "solver": solver,
         "bond_size_factor": float(bond_size_factor),
+        "checkpoint_every": int(checkpoint_every),
+        "checkpoint_seconds": float(checkpoint_seconds),
     }
     return render("wave.edp.j2", work / "wave.edp", **context)
+
+
+def checkpoint_key(program_sha256: str, work: Path) -> str:
+    """What a checkpoint of ``work`` is valid for: the program and its copied inputs."""
+    h = hashlib.sha256(program_sha256.encode())
+    for name in ("state_mesh.msh", "state_damage.txt"):
+        f = work / name
+        h.update(f.read_bytes() if f.is_file() else b"none")
+    return h.hexdigest()
+
+
+def _checkpoint_step(path: Path) -> int | None:
+    """The step a complete checkpoint file holds, or None (missing, or cut short)."""
+    try:
+        with open(path, "rb") as fh:
+            first = fh.readline().split()
+            fh.seek(max(0, path.stat().st_size - 64))
+            last = fh.read().split()
+    except OSError:
+        return None
+    if len(first) != 1 or len(last) < 2 or last[-2] != b"end" or last[-1] != first[0]:
+        return None
+    return int(first[0])
+
+
+def resumable_checkpoint(work: str | Path, key: str) -> tuple[Path, int] | None:
+    """The checkpoint of an interrupted probe in ``work`` to go on from, if any.
+
+    The later of the two slots that is complete, when ``work`` holds the key of this
+    program and inputs (:func:`checkpoint_key`) and a trace record at least that long.
+    """
+    work = Path(work)
+    kfile = work / CHECKPOINT_KEY
+    if not kfile.is_file() or kfile.read_text().strip() != key:
+        return None
+    found = [(step, work / name) for name in CHECKPOINT_SLOTS
+             if (step := _checkpoint_step(work / name)) is not None]
+    traces = work / "traces.txt"
+    if not found or not traces.is_file():
+        return None
+    step, path = max(found)
+    with open(traces, "rb") as fh:
+        complete = sum(1 for line in fh if line.endswith(b"\n"))
+    return (path, step) if complete >= step + 1 else None
+
+
+def _cut_records(work: Path, step: int, dt: float, snapshot_steps: tuple) -> None:
+    """Cut a probe's records back to what they were at its checkpoint ``step``."""
+    traces = work / "traces.txt"
+    with open(traces, "rb") as fh:
+        lines = [next(fh) for _ in range(step + 1)]      # t = 0, dt, ..., step dt
+    traces.write_bytes(b"".join(lines))
+    energy = work / "energy.txt"
+    if energy.is_file():
+        kept = [ln for ln in energy.read_bytes().splitlines(keepends=True)
+                if ln.endswith(b"\n") and float(ln.split()[0]) <= (step + 0.5) * dt]
+        energy.write_bytes(b"".join(kept))
+    written = sum(1 for s in sorted({int(s) for s in snapshot_steps}) if 0 < s <= step)
+    for snap in work.glob("snap_*.txt"):
+        if int(snap.stem.split("_")[1]) >= written:
+            snap.unlink()
 
 
 def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMaterials,
@@ -366,8 +442,13 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
              solver: str = "MUMPS", timeout: float | None = None,
              progress: Progress | None = None, state: str = "custom",
              thickness_hint: float | None = None,
-             bond_size_factor: float = 1.0) -> WaveResult:
+             bond_size_factor: float = 1.0, checkpoint_every: int = 0,
+             checkpoint_seconds: float = CHECKPOINT_SECONDS) -> WaveResult:
     """Render and run ``wave.edp.j2`` on one mesh; read its outputs back.
+
+    A probe interrupted in its time loop (a kill, the end of a session) goes on from its
+    last checkpoint when it is run again with the same program and inputs; its traces are
+    those of an uninterrupted run.
 
     Parameters
     ----------
@@ -415,6 +496,11 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
     bond_size_factor : float
         With ``remesh_h``: element size in the bonds relative to ``remesh_h`` (1: the
         paper's uniform mesh; < 1 refines the thin bonds, graded back to ``remesh_h``).
+    checkpoint_every : int
+        Steps between checkpoints of the time loop (0: by time, ``checkpoint_seconds``).
+    checkpoint_seconds : float
+        With ``checkpoint_every`` 0: CPU seconds of the loop between checkpoints (0: none).
+        Checkpoints do not change the result.
 
     Returns
     -------
@@ -426,13 +512,31 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         n_receivers=n_receivers, amplitude_MPa=amplitude_MPa, mesh_format=mesh_format,
         damage_file=damage_file, remesh_h=remesh_h, energy_every=energy_every,
         snapshot_steps=snapshot_steps, solver=solver, state=state,
-        thickness_hint=thickness_hint, bond_size_factor=bond_size_factor)
+        thickness_hint=thickness_hint, bond_size_factor=bond_size_factor,
+        checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds)
     work = program.parent
-    for old in [*work.glob("snap_*.txt"), *(work / n for n in (
-            "traces.txt", "energy.txt", "summary.txt", "receivers.txt", "wave_mesh.msh"))]:
-        old.unlink(missing_ok=True)
-    run(program, timeout=timeout, progress=progress, log=work / "freefem.log")
+    key = checkpoint_key(sha, work)
+    resume = resumable_checkpoint(work, key)
+    summary = work / "summary.txt"
+    summary.unlink(missing_ok=True)
+    args: list[str] = []
+    if resume is None:
+        for old in [*work.glob("snap_*.txt"), *(work / n for n in (
+                "traces.txt", "energy.txt", "receivers.txt", "wave_mesh.msh",
+                *CHECKPOINT_SLOTS))]:
+            old.unlink(missing_ok=True)
+        (work / CHECKPOINT_KEY).write_text(key + "\n")
+    else:
+        path, step = resume
+        _cut_records(work, step, float(dt_us) if dt_us else auto_dt(frequency_MHz),
+                     tuple(snapshot_steps))
+        args = ["-restart-from", path.name]
+        print(f"{work.name}: going on from the checkpoint of step {step}",
+              file=sys.stderr, flush=True)
+    run(program, args=args, timeout=timeout, progress=progress, log=work / "freefem.log")
     res = read_wave_outputs(work, program_sha256=sha)
+    for done in (*CHECKPOINT_SLOTS, CHECKPOINT_KEY):
+        (work / done).unlink(missing_ok=True)
     for notice in (state_mesh_notice(res.summary),
                    wave_mesh_notice(res.summary, remesh_h, bond_size_factor)):
         if notice:

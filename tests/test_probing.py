@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cemgran import probing
 from cemgran.config import ConfigError, Material, preset, with_value
-from cemgran.freefem import run
+from cemgran.freefem import FreeFemError, run
 from cemgran.probing import (
     WaveMaterials,
     auto_dt,
@@ -240,6 +241,72 @@ def test_energy_is_constant_after_the_pulse(tmp_path):
     assert (after.max() - after.min()) / after.max() < 1e-6
     # during the pulse the source does work: the energy grows from 0
     assert E[t < 0.5 / f].max() < after.max()
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_an_interrupted_probe_goes_on_from_its_checkpoint(tmp_path):
+    # A probe stopped in its time loop (-stop-after: as a kill would, no summary) and run
+    # again goes on from its last complete checkpoint, and its records equal an
+    # uninterrupted probe's: the traces, the energy and the snapshots (to 1e-10 of their
+    # largest value: two uninterrupted probes of 550k dofs differ by 5e-12 of it,
+    # bench_probe_checkpoint.py; a wrong state would be off by the signal itself).
+    cfg, _, _ = _bond_and_glass()
+    mesh = freefem_mesh(tmp_path, "bead", BEAD_IN_MATRIX)
+    args = dict(materials=WaveMaterials.from_config(cfg), frequency_MHz=1.5, direction="y",
+                nsteps=120, energy_every=1, n_receivers=10, snapshot_steps=(30, 90),
+                checkpoint_every=20)
+    full = run_wave(tmp_path / "full", mesh, **args)
+    assert full.summary["resumed_from_step"] == 0
+    assert not list((tmp_path / "full").glob("checkpoint*"))    # removed once done
+
+    def interrupt(name, after, **more):
+        # the probe's own program, stopped after step `after`, its checkpoints left behind
+        work = tmp_path / name
+        sha = run_wave(work, mesh, **{**args, **more}).program_sha256
+        (work / probing.CHECKPOINT_KEY).write_text(probing.checkpoint_key(sha, work) + "\n")
+        with pytest.raises(FreeFemError):
+            run(work / "wave.edp", args=["-stop-after", str(after)])
+        return work
+
+    def same(a, b):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.abs(b).max())
+
+    work = interrupt("cut", 70)
+    assert sorted(probing._checkpoint_step(work / n) for n in probing.CHECKPOINT_SLOTS) == [40, 60]
+    assert len((work / "traces.txt").read_text().splitlines()) == 71
+    res = run_wave(work, mesh, **args)
+    assert res.summary["resumed_from_step"] == 60
+    same(res.traces, full.traces)
+    same(res.energy, full.energy)
+    assert len(res.snapshots) == 2
+    for (ta, va), (tb, vb) in zip(res.snapshots, full.snapshots):
+        assert ta == tb
+        same(va, vb)
+
+    # a checkpoint cut short by the kill is passed over for the slot before it
+    work = interrupt("torn", 70)
+    slot = next(n for n in probing.CHECKPOINT_SLOTS if probing._checkpoint_step(work / n) == 60)
+    text = (work / slot).read_bytes()
+    (work / slot).write_bytes(text[: len(text) // 2])
+    res = run_wave(work, mesh, **args)
+    assert res.summary["resumed_from_step"] == 40
+    same(res.traces, full.traces)
+
+    # by time (checkpoint_every 0): here after every step, so the last one is step 70's
+    timed = {"checkpoint_every": 0, "checkpoint_seconds": 1e-9}
+    work = interrupt("timed", 70, **timed)
+    assert sorted(probing._checkpoint_step(work / n) for n in probing.CHECKPOINT_SLOTS) == [69, 70]
+    res = run_wave(work, mesh, **{**args, **timed})
+    assert res.summary["resumed_from_step"] == 70
+    assert res.summary["checkpoints"] == 120 - 70 - 1     # none after the last step
+    same(res.traces, full.traces)
+
+    # another program (here a larger pulse) does not go on from this one's checkpoints
+    work = interrupt("other", 70)
+    res = run_wave(work, mesh, **{**args, "amplitude_MPa": 2.0})
+    assert res.summary["resumed_from_step"] == 0
+    np.testing.assert_allclose(res.traces, 2 * full.traces, rtol=1e-9, atol=1e-12)
 
 
 BEAD_IN_MATRIX = """
