@@ -14,6 +14,21 @@ recorded at ``probe.n_receivers`` points; the lateral walls are frictionless. Ti
 implicit Newmark (β = 1/4, γ = 1/2) with the matrix M + β dt² K factorised once
 (``templates/wave.edp.j2``, ``edp/newmark.idp``).
 
+Walls. Each wall is a plane at the state's wall position (:func:`state_walls`: the cell,
+with the moving wall where the loading's strain put it). Its contact segments are its
+original flats (mesh labels 1-4, held on the plane by the loading) and every free-surface
+edge (label 6) that touches the plane at that state: a bead or a bond the loading's
+penalty contact pressed onto the wall lies slightly past it (0.36 µm seen on a paper
+state), and one within :data:`WALL_CONTACT_TOL_MM` of it is taken as touching. An edge
+touches when both its ends are within the tolerance or past the plane, or one end is that
+is not the end of a flat (``templates/wave.edp.j2``, "wall contacts"). Contact segments of
+the emitting wall carry the source, those of the receiving wall are clamped and carry the
+receivers, those of the lateral walls are frictionless. A receiver over a contact segment
+sits on it, at the point whose projection on the plane is its position, so it records
+whatever the contact's penetration; one over a void records zero (region 0) and is left
+out of the summed trace. A probe whose receivers record no signal is an error
+(:class:`NoSignalError`, :func:`check_signal`), not a velocity.
+
 Sign convention: continuum mechanics, tension positive. The source is the applied normal
 stress σ_nn on the emitting wall; with A > 0 its first lobe is tensile, and the direct
 wave arrives on the rigid receiving wall with the same polarity and twice the amplitude.
@@ -54,6 +69,49 @@ TRANSITS = 3                   # auto duration = 3 transits at the slowest speed
 MAX_SNAPSHOTS = 20
 
 Progress = Callable[[dict], None]
+
+# A free surface within this distance of a wall's plane touches the wall, mm. 0.1 µm is
+# below anything the wave mesh resolves (1/800 of h_wave = 0.08 mm, 1/300 of the loading's
+# h_fine = 0.03 mm) and twice the loading's penalty penetration under a 100 MPa contact
+# pressure on the paper mesh (penalty E_beads / h_fine: 0.05 µm), so a gap this small
+# is one the loading itself cannot tell from a contact. Material past the plane (the
+# penalty's own penetration, whatever its depth) always touches.
+WALL_CONTACT_TOL_MM = 1e-4
+# Below this ratio of the energy of the mean receiver trace to the source's, ∫ m² dt /
+# ∫ σ² dt, a probe has recorded no signal. On a rigid wall a direct wave gives about 4
+# (twice the amplitude) per arrival; receivers that no elastic path from the source
+# reaches record exactly zero, or round-off (1e-30 and below).
+NO_SIGNAL_ENERGY_FRACTION = 1e-6
+WALL_NAMES = {1: "bottom", 2: "right", 3: "top", 4: "left"}
+
+
+class NoSignalError(RuntimeError):
+    """A probe whose receivers recorded no signal: no velocity can be measured from it."""
+
+
+@dataclass(frozen=True)
+class WallPlanes:
+    """Positions of the four walls of a state, mm: x = ``left``, ``right``; y = ``bottom``,
+    ``top``."""
+
+    left: float
+    right: float
+    bottom: float
+    top: float
+
+    @classmethod
+    def of_state(cls, cfg: RunConfig, strain: float) -> WallPlanes:
+        """The cell (0, width) × (0, height) with the moving wall (top for a loading along
+        y, right along x) moved by ``strain`` times the cell's length along the axis, as
+        the loading moves it."""
+        w, h = cfg.cell.width, cfg.cell.height
+        if cfg.loading.axis == "y":
+            return cls(0.0, w, 0.0, h * (1 - strain))
+        return cls(0.0, w * (1 - strain), 0.0, h)
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        """(left, right, bottom, top), the order of the wave program's ``walls``."""
+        return (self.left, self.right, self.bottom, self.top)
 
 
 # ----------------------------------------------------------------------------- numerics
@@ -132,6 +190,9 @@ class WaveResult:
         Coordinates of the receivers, mm.
     receiver_region : (n_receivers,) int array
         Region tag under each receiver (0 where it falls in a void).
+    receiver_offset : (n_receivers,) array
+        Distance of each receiver from the receiving wall's plane, mm (> 0 inside the
+        cell, < 0 on material past it; 0 over a void).
     summary : dict
         Sizes and timings written by the program (``ndof``, ``factor_s``, ``solve_s``,
         ``step_s``, ``thickness_mm``, ...).
@@ -154,6 +215,7 @@ class WaveResult:
     summary: dict
     energy: np.ndarray | None
     snapshots: list = field(default_factory=list)
+    receiver_offset: np.ndarray | None = None
     work_dir: Path | None = None
     program_sha256: str = ""
 
@@ -279,7 +341,9 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
                  solver: str = "MUMPS", state: str = "custom",
                  thickness_hint: float | None = None,
                  bond_size_factor: float = 1.0, checkpoint_every: int = 0,
-                 checkpoint_seconds: float = CHECKPOINT_SECONDS) -> tuple[Path, str]:
+                 checkpoint_seconds: float = CHECKPOINT_SECONDS,
+                 walls: tuple[float, float, float, float] | None = None,
+                 wall_tol_mm: float = WALL_CONTACT_TOL_MM) -> tuple[Path, str]:
     """Validate the inputs, copy them into ``work_dir`` and render ``wave.edp`` there.
 
     Parameters are those of :func:`run_wave` (without the run controls).
@@ -320,6 +384,14 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         raise ConfigError("checkpoint_every", checkpoint_every, "an integer >= 0 (0: by time)")
     if not checkpoint_seconds >= 0:
         raise ConfigError("checkpoint_seconds", checkpoint_seconds, ">= 0 s (0: none)")
+    if not (isinstance(wall_tol_mm, (int, float)) and 0 <= wall_tol_mm <= 0.01):
+        raise ConfigError("wall_tol_mm", wall_tol_mm, "0 to 0.01 mm")
+    if walls is not None:
+        walls = tuple(float(w) for w in walls)
+        if (len(walls) != 4 or not all(math.isfinite(w) for w in walls)
+                or not (walls[0] < walls[1] and walls[2] < walls[3])):
+            raise ConfigError("walls", walls, "(left, right, bottom, top) in mm, "
+                              "left < right and bottom < top")
     mesh_file = Path(require_file(mesh_file, "cemgran mesh / cemgran load"))
     if mesh_format is None:
         mesh_format = mesh_file_format(mesh_file)
@@ -368,6 +440,9 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         "bond_size_factor": float(bond_size_factor),
         "checkpoint_every": int(checkpoint_every),
         "checkpoint_seconds": float(checkpoint_seconds),
+        "walls_given": 0 if walls is None else 1,
+        "walls": [0.0, 0.0, 0.0, 0.0] if walls is None else list(walls),
+        "wall_tol_mm": float(wall_tol_mm),
     }
     return render("wave.edp.j2", work / "wave.edp", **context)
 
@@ -443,7 +518,9 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
              progress: Progress | None = None, state: str = "custom",
              thickness_hint: float | None = None,
              bond_size_factor: float = 1.0, checkpoint_every: int = 0,
-             checkpoint_seconds: float = CHECKPOINT_SECONDS) -> WaveResult:
+             checkpoint_seconds: float = CHECKPOINT_SECONDS,
+             walls: tuple[float, float, float, float] | None = None,
+             wall_tol_mm: float = WALL_CONTACT_TOL_MM) -> WaveResult:
     """Render and run ``wave.edp.j2`` on one mesh; read its outputs back.
 
     A probe interrupted in its time loop (a kill, the end of a session) goes on from its
@@ -501,6 +578,12 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
     checkpoint_seconds : float
         With ``checkpoint_every`` 0: CPU seconds of the loop between checkpoints (0: none).
         Checkpoints do not change the result.
+    walls : (left, right, bottom, top), optional
+        The wall planes of the state, mm (:meth:`WallPlanes.as_tuple`). Default: each
+        wall where its labelled flats lie, when they lie on one line to ``wall_tol_mm``,
+        else at the mesh's extent on that side.
+    wall_tol_mm : float
+        A free surface this near a wall's plane touches it (:data:`WALL_CONTACT_TOL_MM`).
 
     Returns
     -------
@@ -513,7 +596,8 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         damage_file=damage_file, remesh_h=remesh_h, energy_every=energy_every,
         snapshot_steps=snapshot_steps, solver=solver, state=state,
         thickness_hint=thickness_hint, bond_size_factor=bond_size_factor,
-        checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds)
+        checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
+        walls=walls, wall_tol_mm=wall_tol_mm)
     work = program.parent
     key = checkpoint_key(sha, work)
     resume = resumable_checkpoint(work, key)
@@ -523,6 +607,7 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
     if resume is None:
         for old in [*work.glob("snap_*.txt"), *(work / n for n in (
                 "traces.txt", "energy.txt", "receivers.txt", "wave_mesh.msh",
+                "state_contacts.msh",
                 *CHECKPOINT_SLOTS))]:
             old.unlink(missing_ok=True)
         (work / CHECKPOINT_KEY).write_text(key + "\n")
@@ -615,11 +700,13 @@ def read_wave_outputs(work: str | Path, program_sha256: str = "") -> WaveResult:
     region = np.rint(rec[:, 3]).astype(np.int64)
     inside = rec[:, 4] > 0.5
     region = np.where(inside, region, 0)
+    offset = rec[:, 5] if rec.shape[1] > 5 else np.zeros(len(rec))
     return WaveResult(time=data[:, 0], source=data[:, 1],
                       traces=np.ascontiguousarray(data[:, 2:].T),
                       receiver_position=rec[:, 0], receiver_xy=rec[:, 1:3],
                       receiver_region=region, summary=summary, energy=energy,
-                      snapshots=snaps, work_dir=work, program_sha256=program_sha256)
+                      snapshots=snaps, receiver_offset=offset, work_dir=work,
+                      program_sha256=program_sha256)
 
 
 # ----------------------------------------------------------------------------- stage
@@ -706,6 +793,107 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
                       require_file(sdir / "damage.txt", "cemgran load"), h)
 
 
+def state_walls(cfg: RunConfig, out_dir: str | Path | None, state: str) -> WallPlanes:
+    """The wall planes of a state: :meth:`WallPlanes.of_state` at the strain the loading
+    wrote in the state's ``fields.txt`` (17 digits: where it moved the wall), or, without
+    that file, at :func:`state_strain`."""
+    strain = None
+    if state != "initial" and out_dir is not None:
+        fields = Path(out_dir) / "loading" / "states" / state / "fields.txt"
+        if fields.is_file():
+            from .loading import state_file_strain
+
+            strain = state_file_strain(fields)
+    if strain is None:
+        strain = state_strain(cfg, state, out_dir)
+    return WallPlanes.of_state(cfg, strain)
+
+
+def check_signal(res: WaveResult, *, state: str, frequency_MHz: float, direction: str,
+                 fraction: float = NO_SIGNAL_ENERGY_FRACTION) -> float:
+    """Refuse a probe whose receivers recorded no signal.
+
+    The signal is the mean trace m(t) of the receivers on material; its energy ∫ m² dt
+    relative to the source's ∫ σ² dt must reach ``fraction``.
+
+    Returns
+    -------
+    float
+        That energy ratio.
+
+    Raises
+    ------
+    NoSignalError
+        Naming the state, frequency and direction, and the likely reason: no material
+        touches the receiving (or emitting) wall, the record ends before the wave can
+        arrive, or no elastic path joins the source to the receivers.
+    """
+    s = res.summary
+    what = f"probe of state {state} at {frequency_MHz:g} MHz along {direction}"
+    _, rec_lab, _ = DIRECTION_LABELS[direction]
+    src_lab = DIRECTION_LABELS[direction][0]
+    tol = float(s.get("wall_tol_mm", WALL_CONTACT_TOL_MM))
+
+    def wall(lab: int) -> str:
+        name = WALL_NAMES[lab]
+        coord = {1: "y", 2: "x", 3: "y", 4: "x"}[lab]
+        key = {1: "wall_y0", 2: "wall_x1", 3: "wall_y1", 4: "wall_x0"}[lab]
+        gap = s.get(f"material_gap_{name}_mm")
+        where = f"the {name} wall ({coord} = {float(s[key]):.9g} mm)" if key in s else name
+        near = (f"; the material nearest it is {float(gap):.3g} mm away" if gap is not None
+                else "")
+        return where + near
+
+    on = np.asarray(res.receiver_region) > 0
+    if not on.any():
+        raise NoSignalError(
+            f"{what}: none of the {len(on)} receivers lies on material touching "
+            f"{wall(rec_lab)}, beyond the wall-contact tolerance {tol:g} mm: the sample does "
+            "not touch the receiving wall at this state (its wall position or mesh are not "
+            "the loading's?)")
+    if float(s.get("source_length_mm", 1.0)) <= 0:
+        raise NoSignalError(
+            f"{what}: no material touches {wall(src_lab)}, so the source acts on nothing")
+    t = np.asarray(res.time, dtype=float)
+    mean = np.asarray(res.traces, dtype=float)[on].mean(axis=0)
+    src_energy = float(np.trapezoid(np.asarray(res.source, float) ** 2, t))
+    ratio = float(np.trapezoid(mean ** 2, t)) / src_energy if src_energy > 0 else 0.0
+    if not ratio >= fraction:
+        thickness = float(s.get("thickness_mm", float("nan")))
+        reason = (f"the record ends at {t[-1]:.4g} µs; the sample is {thickness:.4g} mm "
+                  "thick: is the record long enough for the wave to arrive? Else no elastic "
+                  "path joins the source to the receivers (a body on the receiving wall "
+                  "held by nothing else, a band of fully damaged cement)")
+        raise NoSignalError(
+            f"{what}: the {int(on.sum())} receivers on material record "
+            f"{'nothing' if ratio == 0 else f'{ratio:.3g} of the source energy'} (at least "
+            f"{fraction:g} is a signal): {reason}")
+    return ratio
+
+
+def check_walls(res: WaveResult, *, state: str, walls: WallPlanes) -> None:
+    """Refuse a state whose flats do not lie on the wall planes of its strain.
+
+    The loading holds the flats (labels 1-4) on the planes: a flat off its plane by more
+    than the wall-contact tolerance means the planes are not this state's, and the wall
+    contacts found against them would be wrong.
+
+    Raises
+    ------
+    ValueError
+        Naming the state, the offset and the planes.
+    """
+    s = res.summary
+    off = float(s.get("wall_flat_offset_mm", 0.0))
+    tol = float(s.get("wall_tol_mm", WALL_CONTACT_TOL_MM))
+    if off > tol:
+        raise ValueError(
+            f"state {state}: a wall flat lies {off:.3g} mm from its wall's plane (left "
+            f"{walls.left:g}, right {walls.right:.9g}, bottom {walls.bottom:g}, top "
+            f"{walls.top:.9g} mm), more than the wall-contact tolerance {tol:g} mm: the "
+            "state's mesh was not made at the strain its fields.txt (or name) gives")
+
+
 def probe_dir(out_dir: str | Path, state: str, frequency_MHz: float, direction: str) -> Path:
     """``DIR/probes/<state>-<f>-<dir>`` (f printed without trailing zeros, e.g. 0.15, 1.5)."""
     return Path(out_dir) / "probes" / f"{state}-{frequency_MHz:g}-{direction}"
@@ -750,6 +938,7 @@ def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, 
     hint = _thickness_hint(cfg, state_strain(cfg, state, run_dir), d)
     duration = cfg.probe.duration_us or auto_duration(hint, min(mats.cp_grain, mats.cp_bond), f)
     return {"mesh_file": si.mesh_file, "materials": mats, "frequency_MHz": float(f),
+            "walls": state_walls(cfg, run_dir, state).as_tuple(),
             "direction": d, "dt_us": dt, "nsteps": math.ceil(duration / dt - 1e-9),
             "n_receivers": cfg.probe.n_receivers, "amplitude_MPa": cfg.probe.amplitude_MPa,
             "mesh_format": si.mesh_format, "damage_file": si.damage_file,
@@ -833,6 +1022,14 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         ``receiver_bead`` (bead index or −1), ``receiver_region``, ``source`` (MPa),
         optional ``energy`` and ``snapshots/``; attributes ``frequency_MHz``,
         ``direction``, ``state``, ``strain``, ``thickness_mm``, sizes, timings, provenance.
+
+    Raises
+    ------
+    NoSignalError
+        When the receivers recorded no signal (:func:`check_signal`); no ``probe.h5`` is
+        written.
+    ValueError
+        When the state's flats are off the wall planes of its strain (:func:`check_walls`).
     """
     if direction not in DIRECTION_LABELS:
         raise ConfigError("direction", direction, '"x" or "y"')
@@ -870,6 +1067,8 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
                    timeout=cfg.probe.timeout_s, progress=_progress)
     wall = time.perf_counter() - t0
     peak_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0  # MiB (Linux: kB)
+    check_walls(res, state=state, walls=WallPlanes(*kwargs["walls"]))
+    check_signal(res, state=state, frequency_MHz=f, direction=direction)
     return write_probe(pdir / "probe.h5", res, cfg=cfg, state=state, strain=strain,
                        frequency_MHz=f, direction=direction, wall_s=wall, peak_rss_MiB=peak_rss,
                        mesh_source=mesh_source, state_mesh=str(kwargs["mesh_file"]),
@@ -896,6 +1095,9 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
         h["receiver_xy"] = res.receiver_xy
         h["receiver_bead"] = res.receiver_bead
         h["receiver_region"] = res.receiver_region
+        if res.receiver_offset is not None:
+            h["receiver_offset"] = res.receiver_offset
+            h["receiver_offset"].attrs["unit"] = "mm from the receiving wall's plane, > 0 inside"
         if res.energy is not None:
             h["energy"] = res.energy
             h["energy"].attrs["columns"] = "t_us, energy_MPa_mm2"

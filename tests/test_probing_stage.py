@@ -1,7 +1,8 @@
 """Wave probing as a stage: run directory in, ``probe.h5`` out (block preset).
 
 The loading states are emulated as the loading stage stores them: a FreeFEM ``savemesh``
-of the (here undeformed) loading mesh and the P1dc damage ``d[]`` written with ``<<``.
+of the loading mesh compressed as the loading's moving wall leaves it (the top wall at
+height (1 - strain) H) and the P1dc damage ``d[]`` written with ``<<``.
 """
 
 from __future__ import annotations
@@ -50,12 +51,15 @@ def velocity(path) -> float:
     return pr["attrs"]["thickness_mm"] / tof
 
 
-def make_state(run_dir, name: str, damage: str) -> None:
-    """A loading state: savemesh of mesh/loading.msh and a P1dc damage expression on it."""
+def make_state(run_dir, name: str, damage: str, strain: float, more: str = "") -> None:
+    """A loading state: savemesh of mesh/loading.msh compressed uniformly along y by
+    ``strain`` (then changed by the FreeFEM statements ``more``) and a P1dc damage
+    expression on it."""
     d = run_dir / "loading" / "states" / name
     d.mkdir(parents=True, exist_ok=True)
     (d / "make.edp").write_text(
         'load "gmsh"\nmesh Th = gmshload("../../../mesh/loading.msh");\n'
+        f'Th = movemesh(Th, [x, y * (1 - {strain!r})]);\n{more}\n'
         'savemesh(Th, "mesh.msh");\nfespace Dh(Th, P1dc);\n'
         f'Dh d = {damage};\n{{ ofstream f("damage.txt"); f << d[]; }}\n')
     run(d / "make.edp")
@@ -68,7 +72,7 @@ def block_run(tmp_path_factory):
     cfg = with_value(preset("block"), "probe.n_receivers", 50)
     out = tmp_path_factory.mktemp("block")
     mesh_stage(cfg, out)
-    make_state(out, "e0.0300", "0.36")
+    make_state(out, "e0.0300", "0.36", 0.03)
     return cfg, out
 
 
@@ -129,7 +133,7 @@ def test_damaged_state_is_remeshed_and_slower(block_run):
     assert a["strain"] == pytest.approx(0.03)
     # adaptmesh re-meshed the (coarse) loading mesh uniformly at mesh.h_wave
     assert a["fem_n_triangles"] > 2 * a["fem_n_triangles_state"]
-    assert a["fem_damage_integral_mm2"] == pytest.approx(0.36 * 2.0, rel=1e-6)
+    assert a["fem_damage_integral_mm2"] == pytest.approx(0.36 * 2.0 * 0.97, rel=1e-6)
     assert velocity(p) / v0 == pytest.approx(math.sqrt(1 - 0.36), rel=0.005)
 
 
