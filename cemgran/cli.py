@@ -8,34 +8,66 @@ is computed, and a bad value is reported with its key, value and allowed range.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from . import __version__
-from .config import PRESETS, ConfigError, RunConfig, load_config
+from .config import (
+    DEFAULT_PRESET,
+    PRESETS,
+    RUN_NAME_RE,
+    ConfigError,
+    RunConfig,
+    load_config,
+    validate,
+)
+from .rundir import RunDirError, RunLock, claim, require_run
+from .store import atomic_write_text
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=PRESETS, default=None,
-                   help="starting preset (default: paper, or the run directory's config.toml)")
+                   help=f"starting preset (default: the run directory's config.toml, else "
+                   f"{DEFAULT_PRESET}; paper and paper-x take hours and run only when named)")
     p.add_argument("--config", metavar="FILE", help="TOML file (any subset of keys)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    dest="overrides", help="override one key, e.g. packing.seed=3 (repeatable)")
 
 
-def _out_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
+def _out_arg(p: argparse.ArgumentParser, required: bool = True, creates: bool = True) -> None:
     p.add_argument("--out", metavar="DIR", required=required, type=Path,
-                   help="run directory (created)")
+                   help="run directory (created)" if creates else
+                   "run directory (an existing run: made by cemgran run, pack or mesh)")
+
+
+def _force_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="where --out holds a run of another configuration, move its files "
+                   "aside (to DIR.superseded-<time>) and start this one; nothing is deleted")
+
+
+def _jobs(text: str) -> int:
+    """``--jobs``: the number of FreeFEM processes run side by side, 1 to 64."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= n <= 64:
+        raise argparse.ArgumentTypeError(f"{n} is out of range: 1 to 64 processes")
+    return n
 
 
 def build_config(args: argparse.Namespace, run_dir: Path | None = None) -> RunConfig:
     """The validated configuration of a command's arguments.
 
     Without ``--preset`` and ``--config``, a run directory's own ``config.toml`` (written
-    by an earlier command) is the starting point, so stage commands on one directory agree.
-    That directory is ``run_dir`` if given, else ``--out``.
+    by an earlier command) is the starting point, so stage commands on one directory agree;
+    without one either, the ``small`` preset. That directory is ``run_dir`` if given, else
+    ``--out``.
     """
     path = args.config
     out = run_dir if run_dir is not None else getattr(args, "out", None)
@@ -45,11 +77,24 @@ def build_config(args: argparse.Namespace, run_dir: Path | None = None) -> RunCo
     return load_config(args.preset, path, args.overrides)
 
 
-def _save_config(cfg: RunConfig, out: Path) -> None:
-    from .store import atomic_write_text
+@contextlib.contextmanager
+def writing(args: argparse.Namespace, creates: bool) -> Iterator[RunConfig]:
+    """Hold the run directory ``--out`` for a command that writes it; yields the config.
 
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.toml", cfg.to_toml())
+    A command that needs an existing run (``creates`` false) refuses a directory that is
+    not one, and creates nothing. The directory is locked (:class:`RunLock`: a second
+    writer is refused at once), and a configuration other than the directory's is refused
+    unless ``--force`` (:func:`claim`).
+    """
+    out = args.out
+    if not creates:
+        require_run(out)
+    cfg = build_config(args)
+    with RunLock(out):
+        claim(out, cfg, force=getattr(args, "force", False))
+        if not (out / "config.toml").is_file():
+            atomic_write_text(out / "config.toml", cfg.to_toml())
+        yield cfg
 
 
 def _reporter(out: Path):
@@ -70,9 +115,8 @@ def cmd_config(args) -> int:
 def cmd_pack(args) -> int:
     from .packing import pack_stage
 
-    cfg = build_config(args)
-    _save_config(cfg, args.out)
-    path = pack_stage(cfg, args.out)
+    with writing(args, creates=True) as cfg:
+        path = pack_stage(cfg, args.out)
     print(f"packing written to {path}")
     return 0
 
@@ -80,9 +124,8 @@ def cmd_pack(args) -> int:
 def cmd_mesh(args) -> int:
     from .meshing import mesh_stage
 
-    cfg = build_config(args)
-    _save_config(cfg, args.out)
-    mesh_stage(cfg, args.out)
+    with writing(args, creates=True) as cfg:
+        mesh_stage(cfg, args.out)
     print(f"meshes written to {args.out / 'mesh'} (report: {args.out / 'mesh' / 'report.json'})")
     return 0
 
@@ -90,41 +133,44 @@ def cmd_mesh(args) -> int:
 def cmd_load(args) -> int:
     from .loading import LoadingIncomplete, load_stage
 
-    cfg = build_config(args)
-    _save_config(cfg, args.out)
-    rep = _reporter(args.out)
-    try:
-        path = load_stage(cfg, args.out, resume=args.resume,
-                          progress=rep.callback("load", "strain", cfg.loading.final_strain))
-    except LoadingIncomplete as exc:
-        print(f"cemgran: {exc}", file=sys.stderr)
-        return 3
+    with writing(args, creates=False) as cfg:
+        rep = _reporter(args.out)
+        try:
+            path = load_stage(cfg, args.out, resume=args.resume,
+                              progress=rep.callback("load", "strain", cfg.loading.final_strain))
+        except LoadingIncomplete as exc:
+            print(f"cemgran: {exc}", file=sys.stderr)
+            return 3
     print(f"loading written to {path}")
     return 0
 
 
 def cmd_probe(args) -> int:
+    import dataclasses
+
     from .probing import probe_all, probe_stage
 
-    cfg = build_config(args)
-    _save_config(cfg, args.out)
-    rep = _reporter(args.out)
-    if args.state == "all" or args.frequency is None or args.direction is None:
-        import dataclasses
-
-        probe = cfg.probe
-        if args.frequency is not None:
-            probe = dataclasses.replace(probe, frequencies_MHz=(args.frequency,))
-        if args.direction is not None:
-            probe = dataclasses.replace(probe, directions=(args.direction,))
-        if args.state not in (None, "all"):
-            probe = dataclasses.replace(probe, states=(args.state,))
-        cfg = dataclasses.replace(cfg, probe=probe)
-        paths = probe_all(cfg, args.out, jobs=args.jobs,
-                          progress=rep.callback("probe", "step", "nt"))
-    else:
-        paths = [probe_stage(cfg, args.out, args.state, args.frequency, args.direction,
-                             progress=rep.callback("probe", "step", "nt"))]
+    if args.state not in (None, "all") and not RUN_NAME_RE.fullmatch(args.state):
+        raise ConfigError("--state", args.state, "a state name such as initial or e0.0051")
+    with writing(args, creates=False) as cfg:
+        rep = _reporter(args.out)
+        if args.state == "all" or args.frequency is None or args.direction is None:
+            probe = cfg.probe
+            if args.frequency is not None:
+                probe = dataclasses.replace(probe, frequencies_MHz=(args.frequency,))
+            if args.direction is not None:
+                probe = dataclasses.replace(probe, directions=(args.direction,))
+            if args.state not in (None, "all"):
+                probe = dataclasses.replace(probe, states=(args.state,))
+            # the options are checked as the config's own keys would be
+            cfg = validate(dataclasses.replace(cfg, probe=probe))
+            paths = probe_all(cfg, args.out, jobs=args.jobs,
+                              progress=rep.callback("probe", "step", "nt"))
+        else:
+            validate(dataclasses.replace(cfg, probe=dataclasses.replace(
+                cfg.probe, frequencies_MHz=(args.frequency,), directions=(args.direction,))))
+            paths = [probe_stage(cfg, args.out, args.state, args.frequency, args.direction,
+                                 progress=rep.callback("probe", "step", "nt"))]
     for p in paths:
         print(f"probe written to {p}")
     return 0
@@ -163,6 +209,8 @@ def cmd_dvv(args) -> int:
 
 def cmd_render(args) -> int:
     name = Path(args.template).name
+    if not RUN_NAME_RE.fullmatch(args.state):
+        raise ConfigError("--state", args.state, "a state name such as initial or e0.0051")
     if args.out.is_dir():
         raise ConfigError("--out", str(args.out),
                           f"the program's file, e.g. {args.out / name.removesuffix('.j2')}")
@@ -186,9 +234,9 @@ def cmd_render(args) -> int:
 def cmd_run(args) -> int:
     from .pipeline import run_pipeline
 
-    cfg = build_config(args)
-    status = run_pipeline(cfg, args.out, jobs=args.jobs, resume=args.resume,
-                          reporter=_reporter(args.out))
+    with writing(args, creates=True) as cfg:
+        status = run_pipeline(cfg, args.out, jobs=args.jobs, resume=args.resume,
+                              reporter=_reporter(args.out))
     print("stages: " + ", ".join(f"{k} {v}" for k, v in status.items()))
     print(f"report: {args.out / 'report' / 'summary.md'}")
     return 0
@@ -197,9 +245,9 @@ def cmd_run(args) -> int:
 def cmd_report(args) -> int:
     from .pipeline import run_pipeline
 
-    cfg = build_config(args)
-    run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=_reporter(args.out),
-                 force=("measure", "report"))
+    with writing(args, creates=False) as cfg:
+        run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=_reporter(args.out),
+                     force=("measure", "report"))
     print(f"report: {args.out / 'report' / 'summary.md'}")
     return 0
 
@@ -222,26 +270,28 @@ def make_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pack", help="generate the bead packing and its bonds (packing.h5)")
     _config_args(p)
     _out_arg(p)
+    _force_arg(p)
     p.set_defaults(func=cmd_pack)
 
     p = sub.add_parser("mesh", help="mesh beads and bonds with gmsh (mesh/*.msh)")
     _config_args(p)
     _out_arg(p)
+    _force_arg(p)
     p.set_defaults(func=cmd_mesh)
 
     p = sub.add_parser("load", help="quasi-static edometric loading in FreeFEM (loading.h5)")
     _config_args(p)
-    _out_arg(p)
+    _out_arg(p, creates=False)
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.set_defaults(func=cmd_load)
 
     p = sub.add_parser("probe", help="elastic wave probing of stored states in FreeFEM")
     _config_args(p)
-    _out_arg(p)
+    _out_arg(p, creates=False)
     p.add_argument("--state", default="all", help="state name (initial, e0.0051, ...) or all")
     p.add_argument("--frequency", type=float, metavar="MHZ", help="pulse frequency, MHz")
     p.add_argument("--direction", choices=("x", "y"), help="probing axis")
-    p.add_argument("--jobs", type=int, default=1, help="probes run side by side")
+    p.add_argument("--jobs", type=_jobs, default=1, help="probes run side by side")
     p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("dvv", help="dv/v between two traces (probe.h5, cemgran exports, or "
@@ -281,14 +331,15 @@ def make_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the whole pipeline: pack, mesh, load, probe, measure, report")
     _config_args(p)
     _out_arg(p)
-    p.add_argument("--jobs", type=int, default=1, help="probes run side by side")
+    _force_arg(p)
+    p.add_argument("--jobs", type=_jobs, default=1, help="probes run side by side")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from its last checkpoint")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("report", help="(re)make the measurements and the report of a run")
     _config_args(p)
-    _out_arg(p)
+    _out_arg(p, creates=False)
     p.set_defaults(func=cmd_report)
     return parser
 
@@ -308,12 +359,13 @@ def terminate_on_sigterm() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit code (2 for a bad configuration, 1 for a failure)."""
+    """Entry point; returns the exit code (2 for a bad configuration or a run directory that
+    cannot be used as asked, 1 for a failure)."""
     terminate_on_sigterm()
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, RunDirError) as exc:
         print(f"cemgran: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 import tomllib
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -553,6 +555,9 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
 }
 
 PRESETS = tuple(PRESET_OVERRIDES)
+# The preset of a command that names none (nor a config file, nor a run directory): the
+# one that runs in minutes. ``paper`` and ``paper-x`` take hours and are asked for by name.
+DEFAULT_PRESET = "small"
 
 
 def preset(name: str) -> RunConfig:
@@ -578,35 +583,35 @@ def to_dict(obj: Any) -> Any:
 
 
 def _coerce(key: str, hint: Any, value: Any) -> Any:
-    """Convert a TOML / command-line value to the field's declared type."""
+    """Check a TOML / command-line value against the field's declared type.
+
+    Strict: a boolean is ``true`` or ``false`` (never 1 or ``[0]``), an integer is an
+    integer (never ``true`` or 3.5), a real is an integer or a real, a string is a string.
+    A tuple field takes a list, or one value standing for a list of one.
+    """
     origin = getattr(hint, "__origin__", None)
-    try:
-        if origin is tuple:
-            (inner, *_rest) = hint.__args__
-            if isinstance(value, (str, int, float)) and not isinstance(value, bool):
-                value = [value]
-            return tuple(_coerce(key, inner, v) for v in value)
-        if hint is bool:
-            if isinstance(value, str):
-                if value.lower() in ("true", "1", "yes"):
-                    return True
-                if value.lower() in ("false", "0", "no"):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if hint is int:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
-            return int(value)
-        if hint is float:
-            if isinstance(value, bool):
-                raise ValueError(value)
-            return float(value)
-        if hint is str:
-            return str(value)
-    except (TypeError, ValueError):
-        raise ConfigError(key, value,
-                          f"a value of type {getattr(hint, '__name__', hint)}") from None
+    name = getattr(hint, "__name__", str(hint))
+    if origin is tuple:
+        (inner, *_rest) = hint.__args__
+        if not isinstance(value, (list, tuple)):
+            value = [value]
+        return tuple(_coerce(key, inner, v) for v in value)
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+    elif hint is str:
+        ok = isinstance(value, str)
+    else:
+        ok = True
+    if not ok:
+        shown = {"bool": "a boolean (true or false)", "int": "an integer",
+                 "float": "a number", "str": "a string"}.get(name, f"a value of type {name}")
+        raise ConfigError(key, value, shown)
     return value
 
 
@@ -701,14 +706,196 @@ def _validate_material(m: Material, key: str) -> None:
 MAX_PACKING_FRACTION = 0.85
 
 
+# A run's name is written into file names and into its programs' comments: a safe alphabet.
+RUN_NAME_RE = re.compile(r"[A-Za-z0-9._-]{1,64}")
+# The largest integer any key takes (HDF5 attributes and FreeFEM's integers are 64-bit).
+MAX_INT = 2**63 - 1
+# Memory per P2 degree of freedom of a FreeFEM program, bytes: the paper loading's largest
+# process, 2.22 GiB at 511k dofs (benchmarks/time_budget.py's resources), rounded up.
+BYTES_PER_DOF = 5000.0
+# Triangles per unit area of a mesh of size h: 1 / (area of an equilateral triangle).
+TRIANGLES_PER_H2 = 4 / math.sqrt(3)
+# P2 vector degrees of freedom per triangle: 2 components × (vertices + edges) ≈ 2 × 2.
+DOFS_PER_TRIANGLE = 4.0
+# Share of the cell refined to the bond size in the wave mesh (the bonds and the grading
+# around them): the paper mesh's 121k triangles at h_wave = 0.12 mm and factor 0.3.
+WAVE_REFINED_SHARE = 0.136
+# Largest share of this machine's memory a run may plan to use.
+MEMORY_SHARE = 0.8
+# A week, s: the longest a single FreeFEM program may be allowed to run.
+MAX_TIMEOUT_S = 7 * 24 * 3600.0
+
+
+def machine_memory_bytes() -> float:
+    """Physical memory of this machine, bytes (what the size checks compare with)."""
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 16 * 2.0**30
+
+
+def _leaves(obj: Any, prefix: str = ""):
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if is_dataclass(value):
+            yield from _leaves(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", value
+
+
+def _check_values(cfg: RunConfig) -> None:
+    """Every real finite, every integer within 64 bits, every string printable ASCII."""
+    for key, value in _leaves(cfg):
+        for v in (value if isinstance(value, tuple) else (value,)):
+            if isinstance(v, float):
+                _check(math.isfinite(v), key, value, "a finite number")
+            elif isinstance(v, int) and not isinstance(v, bool):
+                _check(-MAX_INT <= v <= MAX_INT, key, value, f"an integer of magnitude "
+                       f"<= {MAX_INT}")
+            elif isinstance(v, str):
+                _check(v.isascii() and v.isprintable(), key, value,
+                       "printable ASCII characters")
+    _check(bool(RUN_NAME_RE.fullmatch(cfg.name)), "name", cfg.name,
+           "1 to 64 characters among A-Z a-z 0-9 . _ - (it names files and is written into "
+           "the programs)")
+
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2.0**30:.3g} GiB"
+
+
+def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
+    """Rough sizes of a run, from the configuration alone (before any mesh exists).
+
+    Returns
+    -------
+    dict
+        ``loading_dofs``, ``wave_dofs`` (P2 vector), ``wave_steps`` (time steps of the
+        longest probe), ``trace_bytes`` (one probe's records), ``snapshot_bytes``, and
+        ``loading_bytes`` / ``wave_bytes``: the memory of the largest FreeFEM process of
+        each stage (:data:`BYTES_PER_DOF`).
+    """
+    c, m, p = cfg.cell, cfg.mesh, cfg.packing
+    area = c.width * c.height
+    if p.kind == "block":
+        tri_load = TRIANGLES_PER_H2 * area / m.h_fine**2
+    else:
+        bond_area = p.packing_fraction * p.bond_bead_area_ratio * area
+        r_mean = 0.5 * (p.r_min + p.r_max)
+        periphery = min(area, p.n_beads * 2 * math.pi * r_mean * m.grading_distance)
+        tri_load = TRIANGLES_PER_H2 * (bond_area / m.h_fine**2
+                                       + periphery / (m.periphery_factor * m.h_fine)**2
+                                       + area / m.h_coarse**2)
+    tri_wave = TRIANGLES_PER_H2 * area / m.h_wave**2 * (
+        1 + WAVE_REFINED_SHARE / m.wave_bond_factor**2)
+    pr = cfg.probe
+    fmin, fmax = min(pr.frequencies_MHz), max(pr.frequencies_MHz)
+    dt = pr.dt_us or 1 / (40 * fmax)
+    duration = pr.duration_us or (3 * max(c.width, c.height) / cfg.bonds.cp + 2 / fmin)
+    steps = duration / dt
+    wave_dofs = DOFS_PER_TRIANGLE * tri_wave
+    return {
+        "loading_dofs": DOFS_PER_TRIANGLE * tri_load,
+        "wave_dofs": wave_dofs,
+        "wave_steps": steps,
+        "trace_bytes": 8.0 * 2 * pr.n_receivers * steps,
+        "snapshot_bytes": 8.0 * wave_dofs * len(pr.snapshots_us),
+        "loading_bytes": BYTES_PER_DOF * DOFS_PER_TRIANGLE * tri_load,
+        "wave_bytes": BYTES_PER_DOF * wave_dofs,
+    }
+
+
+def _check_sizes(cfg: RunConfig) -> None:
+    """Refuse a configuration whose estimated memory exceeds this machine's."""
+    budget = MEMORY_SHARE * machine_memory_bytes()
+    est = estimated_sizes(cfg)
+    m = cfg.mesh
+    have = f"{MEMORY_SHARE:.0%} of this machine's {_gib(machine_memory_bytes())}"
+    _check(est["loading_bytes"] <= budget, "mesh.h_fine", m.h_fine,
+           f"a loading mesh that fits in memory: about {est['loading_dofs']:.3g} P2 dofs, "
+           f"{_gib(est['loading_bytes'])} at {BYTES_PER_DOF:.0f} B a dof, against {have} "
+           "(coarser mesh.h_fine / h_coarse, or a smaller cell)")
+    _check(est["wave_bytes"] + est["trace_bytes"] + est["snapshot_bytes"] <= budget,
+           "mesh.h_wave" if est["wave_bytes"] > est["trace_bytes"] else "probe.n_receivers",
+           m.h_wave if est["wave_bytes"] > est["trace_bytes"] else cfg.probe.n_receivers,
+           f"a probe that fits in memory: about {est['wave_dofs']:.3g} P2 dofs "
+           f"({_gib(est['wave_bytes'])}), {est['wave_steps']:.3g} time steps of "
+           f"{cfg.probe.n_receivers} receivers ({_gib(est['trace_bytes'])} of records) and "
+           f"{len(cfg.probe.snapshots_us)} snapshots ({_gib(est['snapshot_bytes'])}), "
+           f"against {have}")
+
+
+def _check_bounds(cfg: RunConfig) -> None:
+    """The upper (and lower) bounds of the keys the section checks leave open."""
+    for key, mat in (("beads", cfg.beads), ("bonds", cfg.bonds)):
+        _check(mat.rho <= 1e5, f"{key}.rho", mat.rho, "<= 1e5 kg/m³ (osmium is 22600)")
+        _check(mat.E_GPa <= 1e4, f"{key}.E_GPa", mat.E_GPa, "<= 1e4 GPa (diamond is 1.2e3)")
+    b = cfg.bonds
+    _check(b.yield_MPa <= b.E, "bonds.yield_MPa", b.yield_MPa,
+           f"<= the bonds' Young's modulus, {b.E:g} MPa (a yield strain below 1)")
+    _check(b.eps_p_max <= 10, "bonds.eps_p_max", b.eps_p_max, "<= 10")
+    p = cfg.packing
+    _check(0 <= p.seed <= MAX_INT, "packing.seed", p.seed, f"0 to {MAX_INT}")
+    _check(0 <= p.n_beads <= 100_000, "packing.n_beads", p.n_beads, "0 to 100000")
+    _check(0 <= p.n_bonds <= 300_000, "packing.n_bonds", p.n_bonds, "0 to 300000")
+    _check(p.wall_contact_gap <= p.r_max, "packing.wall_contact_gap", p.wall_contact_gap,
+           f"<= packing.r_max = {p.r_max} mm")
+    side = min(cfg.cell.width, cfg.cell.height)
+    m = cfg.mesh
+    for key in ("h_wave", "grading_distance"):
+        _check(getattr(m, key) <= side / 4, f"mesh.{key}", getattr(m, key),
+               f"<= a quarter of the smaller cell side ({side / 4} mm)")
+    for key in ("periphery_factor", "wave_grading"):
+        _check(getattr(m, key) <= 100, f"mesh.{key}", getattr(m, key), "<= 100")
+    ld = cfg.loading
+    _check(ld.n_steps <= 100_000, "loading.n_steps", ld.n_steps,
+           "<= 100000 (at the paper's median 20 CPU-s a step, 23 CPU-days)")
+    _check(ld.viscosity_MPa <= 1e4, "loading.viscosity_MPa", ld.viscosity_MPa, "<= 1e4 MPa")
+    _check(ld.adapt_every <= ld.n_steps, "loading.adapt_every", ld.adapt_every,
+           f"<= loading.n_steps = {ld.n_steps}")
+    _check(ld.max_iterations <= 10_000, "loading.max_iterations", ld.max_iterations,
+           "<= 10000")
+    _check(ld.stall_iterations <= ld.max_iterations, "loading.stall_iterations",
+           ld.stall_iterations, f"<= loading.max_iterations = {ld.max_iterations}")
+    _check(ld.checkpoint_every <= ld.n_steps, "loading.checkpoint_every",
+           ld.checkpoint_every, f"<= loading.n_steps = {ld.n_steps}")
+    for key, sec in (("loading", ld), ("probe", cfg.probe)):
+        _check(sec.timeout_s <= MAX_TIMEOUT_S, f"{key}.timeout_s", sec.timeout_s,
+               f"<= {MAX_TIMEOUT_S:.0f} s (a week)")
+    pr = cfg.probe
+    _check(pr.n_receivers <= 1_000_000, "probe.n_receivers", pr.n_receivers, "<= 1000000")
+    _check(pr.amplitude_MPa <= 1e4, "probe.amplitude_MPa", pr.amplitude_MPa,
+           "<= 1e4 MPa (the problem is linear: the amplitude only scales the records)")
+    _check(pr.duration_us <= 1e5, "probe.duration_us", pr.duration_us, "<= 1e5 µs")
+    _check(len(pr.snapshots_us) <= 100, "probe.snapshots_us", list(pr.snapshots_us),
+           "at most 100 times")
+    for t in pr.snapshots_us:
+        _check(t <= 1e5, "probe.snapshots_us", list(pr.snapshots_us), "times <= 1e5 µs")
+    d = cfg.dvv
+    _check(d.mwcs_window_us <= 1e5, "dvv.mwcs_window_us", d.mwcs_window_us, "<= 1e5 µs")
+    _check(d.mwcs_step_us <= d.mwcs_window_us, "dvv.mwcs_step_us", d.mwcs_step_us,
+           f"<= dvv.mwcs_window_us = {d.mwcs_window_us}")
+    _check(d.mwcs_fmax_MHz <= 1e3, "dvv.mwcs_fmax_MHz", d.mwcs_fmax_MHz, "<= 1e3 MHz")
+    _check(0 <= d.mwcs_smoothing <= 1000, "dvv.mwcs_smoothing", d.mwcs_smoothing,
+           "0 to 1000 bins")
+    _check(0 <= d.tmin_us <= 1e5, "dvv.tmin_us", d.tmin_us, "0 to 1e5 µs")
+    _check(d.tmax_us == 0 or d.tmin_us < d.tmax_us <= 1e5, "dvv.tmax_us", d.tmax_us,
+           f"0 (the end of the record), or dvv.tmin_us = {d.tmin_us} < value <= 1e5 µs")
+    _check(d.stretching_n <= 1_000_000, "dvv.stretching_n", d.stretching_n, "<= 1000000")
+
+
 def validate(cfg: RunConfig) -> RunConfig:
     """Reject every invalid value before any computation; return ``cfg`` unchanged.
+
+    Every real must be finite, every integer within 64 bits, every key within its range,
+    and the run's estimated memory (:func:`estimated_sizes`) within this machine's.
 
     Raises
     ------
     ConfigError
         Naming the first invalid key, its value and the allowed range.
     """
+    _check_values(cfg)
     c, p, b = cfg.cell, cfg.packing, cfg.bonds
     _check(c.width > 0, "cell.width", c.width, "> 0 mm")
     _check(c.height > 0, "cell.height", c.height, "> 0 mm")
@@ -839,23 +1026,26 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(0 < d.tof_threshold <= 1, "dvv.tof_threshold", d.tof_threshold, "0 < value <= 1")
     _check(0 < d.tof_half_window <= 0.25, "dvv.tof_half_window", d.tof_half_window,
            "0 < value <= 0.25 periods")
+    _check_bounds(cfg)
+    _check_sizes(cfg)
     return cfg
 
 
-def load_config(preset_name: str | None = "paper", path: str | Path | None = None,
+def load_config(preset_name: str | None = None, path: str | Path | None = None,
                 overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
     """Preset, then a TOML file, then ``key=value`` overrides; validated.
 
     Parameters
     ----------
     preset_name : str or None
-        Starting preset (``paper`` when None and no file is given).
+        Starting preset; None is :data:`DEFAULT_PRESET` (``small``: the paper-scale
+        presets take hours, and are only ever run when asked for by name).
     path : path-like, optional
         A TOML file written by ``cemgran config`` (or by hand, any subset of keys).
     overrides : sequence of str
         ``dotted.key=value`` strings, applied in order.
     """
-    cfg = preset(preset_name or "paper")
+    cfg = preset(preset_name or DEFAULT_PRESET)
     if path is not None:
         path = Path(path)
         if not path.is_file():
@@ -865,7 +1055,7 @@ def load_config(preset_name: str | None = "paper", path: str | Path | None = Non
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("--config", str(path), f"valid TOML ({exc})") from None
         base = to_dict(cfg)
-        _merge(base, data)
+        merge_tables(base, data)
         cfg = from_dict(RunConfig, base)
     for text in overrides:
         key, value = parse_override(text)
@@ -873,10 +1063,11 @@ def load_config(preset_name: str | None = "paper", path: str | Path | None = Non
     return validate(cfg)
 
 
-def _merge(base: dict, new: dict) -> None:
+def merge_tables(base: dict, new: dict) -> None:
+    """Merge nested dict ``new`` into ``base`` in place (``new``'s values win)."""
     for k, v in new.items():
         if isinstance(v, dict) and isinstance(base.get(k), dict):
-            _merge(base[k], v)
+            merge_tables(base[k], v)
         else:
             base[k] = v
 

@@ -141,19 +141,48 @@ def write_pref(directory: str | Path) -> Path:
     return atomic_write_text(Path(directory) / "freefem++.pref", PREF_TEXT)
 
 
+# What a string rendered into a program may hold: printable ASCII. A newline would end a
+# comment and start code; FreeFEM's string literals have no escape for a quote or a
+# backslash, so a literal holds neither (edp_literal).
+_PRINTABLE = re.compile(r"[ -~]*")
+_LITERAL_SAFE = re.compile(r"[ !#-\[\]-~]*")
+
+
+class UnsafeTextError(ValueError):
+    """A string that cannot be written into a FreeFEM program as it is."""
+
+
+def _safe_output(value):
+    """Jinja's finalize: every ``{{ ... }}`` of a template goes through here."""
+    if isinstance(value, str) and not _PRINTABLE.fullmatch(value):
+        raise UnsafeTextError(f"{value!r} cannot be written into a FreeFEM program: only "
+                              "printable ASCII characters can (no newline, no control or "
+                              "non-ASCII character)")
+    return value
+
+
 def environment() -> jinja2.Environment:
-    """The Jinja2 environment: templates/ and edp/ on the search path, strict variables."""
+    """The Jinja2 environment: templates/ and edp/ on the search path, strict variables,
+    and every rendered value checked by :func:`_safe_output`."""
     return jinja2.Environment(
         loader=jinja2.FileSystemLoader([str(TEMPLATE_DIR), str(EDP_DIR)]),
         undefined=jinja2.StrictUndefined,
         keep_trailing_newline=True,
         trim_blocks=True,
         lstrip_blocks=True,
+        finalize=_safe_output,
     )
 
 
 def edp_literal(value) -> str:
-    """A Python value as a FreeFEM literal (reals keep full precision)."""
+    """A Python value as a FreeFEM literal (reals keep full precision).
+
+    Raises
+    ------
+    UnsafeTextError
+        For a string with a quote, a backslash, or a character that is not printable
+        ASCII: FreeFEM's literals cannot escape them, so none is ever written.
+    """
     if isinstance(value, jinja2.Undefined):
         value._fail_with_undefined_error()  # a missing template variable is an error
     if isinstance(value, bool):
@@ -163,7 +192,10 @@ def edp_literal(value) -> str:
     if isinstance(value, float):
         return repr(value)
     if isinstance(value, str):
-        return '"' + value.replace('"', '\\"') + '"'
+        if not _LITERAL_SAFE.fullmatch(value):
+            raise UnsafeTextError(f"{value!r} cannot be a FreeFEM string literal: only "
+                                  "printable ASCII without quotes or backslashes can")
+        return '"' + value + '"'
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(edp_literal(v) for v in value) + "]"
     if hasattr(value, "item"):  # numpy scalars

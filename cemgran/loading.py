@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -38,6 +39,8 @@ from .store import atomic_h5, atomic_write_text, provenance, require_file
 BOND_TAG0 = 100001
 TEMPLATE = "quasistatic.edp.j2"
 PROGRAM = "quasistatic.edp"
+# The initial mesh beside the program (a hard link to DIR/mesh/loading.msh).
+INPUT_MESH = "initial_mesh.msh"
 
 # Columns of the curve rows the FreeFEM program appends to loading/curve.txt.
 CURVE_COLUMNS = ("step", "strain", "stress", "d_ave", "packing_fraction", "n_plastic_bonds",
@@ -347,8 +350,10 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     labels = _labels(run_dir)
     return dict(
         run_name=cfg.name,
-        work_dir=str(run_dir / "loading"),
-        mesh_file=str(run_dir / "mesh" / "loading.msh"),
+        # The program runs in its own directory and reads and writes there: no path of the
+        # user's is written into it (render_program puts the mesh beside it).
+        work_dir=".",
+        mesh_file=INPUT_MESH,
         width=float(cfg.cell.width), height=float(cfg.cell.height),
         axis_y=1 if ld.axis == "y" else 0,
         final_strain=float(ld.final_strain), n_steps=int(ld.n_steps),
@@ -403,7 +408,28 @@ def render_program(cfg: RunConfig, run_dir: str | Path, out: str | Path | None =
 
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / "loading" / PROGRAM
-    return render(TEMPLATE, out, **template_context(cfg, run_dir, **options))
+    context = template_context(cfg, run_dir, **options)
+    result = render(TEMPLATE, out, **context)
+    place_input(run_dir / "mesh" / "loading.msh", out.parent / INPUT_MESH)
+    for sub in ("states", "ckpt"):   # the program makes its state and checkpoint folders in these
+        (out.parent / sub).mkdir(parents=True, exist_ok=True)
+    return result
+
+
+def place_input(src: Path, dest: Path) -> None:
+    """Put file ``src`` at ``dest`` (a hard link where possible, else a copy), replacing
+    what was there; nothing when ``src`` is missing (a program rendered before its mesh)."""
+    if not src.is_file():
+        return
+    if dest.exists() and os.path.samefile(src, dest):
+        return
+    tmp = dest.with_name(f".{dest.name}.{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dest)
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -854,8 +880,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         remove_stop_states(cfg, work)       # with their probes, and stop_state
         for sub in ("ckpt", "states"):
             shutil.rmtree(work / sub, ignore_errors=True)
+            (work / sub).mkdir(parents=True)
         (work / "curve.txt").unlink(missing_ok=True)
-        (work / "ckpt").mkdir(parents=True, exist_ok=True)
         atomic_write_text(stamp, sha + "\n")
         args: tuple[str, ...] = ()
     else:

@@ -11,8 +11,10 @@ loading stage continue from its last checkpoint.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
+import shlex
 import time
 import traceback
 from collections.abc import Callable
@@ -23,6 +25,7 @@ from . import __version__
 from .config import RunConfig
 from .progress import Reporter, format_duration
 from .resources import ResourceMeter, StageResources, format_mib, kernel_peak_process_mib
+from .rundir import RunLock, config_differences, read_run_config
 from .store import atomic_write_text, digest
 
 
@@ -38,18 +41,22 @@ class Stage:
         Config sections the stage reads (its cache key).
     outputs : tuple of str
         Files (relative to the run directory) that must exist for the stage to count as done.
+    output_globs : tuple of str
+        Patterns of further files the stage writes, whose number varies (the probes): those
+        found when it finishes are checked like ``outputs`` afterwards.
     """
 
     name: str
     sections: tuple[str, ...]
     outputs: tuple[str, ...]
+    output_globs: tuple[str, ...] = ()
 
 
 STAGES = (
     Stage("pack", ("cell", "packing"), ("packing.h5",)),
     Stage("mesh", ("mesh",), ("mesh/loading.msh", "mesh/wave.msh", "mesh/labels.json")),
     Stage("load", ("beads", "bonds", "loading"), ("loading.h5",)),
-    Stage("probe", ("probe",), ()),
+    Stage("probe", ("probe",), (), ("probes/*/probe.h5",)),
     Stage("measure", ("dvv",), ("analysis.json",)),
     Stage("report", (), ("report/summary.json", "report/summary.md")),
 )
@@ -118,12 +125,54 @@ def _read_json(path: Path) -> dict:
         return {}
 
 
-def _read_done(out: Path) -> dict[str, str]:
-    return _read_json(out / "stages.json")
+def file_fingerprint(path: Path) -> dict:
+    """Size (bytes) and sha256 of a file: what :func:`run_pipeline` checks an output by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"size": path.stat().st_size, "sha256": h.hexdigest()}
 
 
-def _record_done(out: Path, done: dict[str, str]) -> None:
+def _read_done(out: Path) -> dict[str, dict]:
+    """``DIR/stages.json``: stage -> ``{"key": ..., "outputs": {file: fingerprint}}``."""
+    table = _read_json(out / "stages.json")
+    # a table written before outputs were fingerprinted holds the key alone
+    return {k: ({"key": v, "outputs": None} if isinstance(v, str) else v)
+            for k, v in table.items() if isinstance(v, (str, dict))}
+
+
+def _record_done(out: Path, done: dict[str, dict]) -> None:
     atomic_write_text(out / "stages.json", json.dumps(done, indent=2) + "\n")
+
+
+def _stage_outputs(stage: Stage, out: Path) -> list[str]:
+    """The files of ``stage`` to fingerprint, relative to ``out``."""
+    found = [o for o in stage.outputs if (out / o).is_file()]
+    for pattern in stage.output_globs:
+        found += sorted(str(p.relative_to(out)) for p in out.glob(pattern) if p.is_file())
+    return found
+
+
+def outputs_changed(stage: Stage, out: Path, record: dict) -> str | None:
+    """Why ``stage``'s outputs no longer are those it finished with; None if they are.
+
+    A missing output, or one whose size or sha256 differs from ``record["outputs"]`` (a
+    truncated or overwritten file), makes the stage run again.
+    """
+    for o in stage.outputs:
+        if not (out / o).exists():
+            return f"{o} is missing"
+    for name, fp in (record.get("outputs") or {}).items():
+        path = out / name
+        if not path.is_file():
+            return f"{name} is missing"
+        if path.stat().st_size != fp.get("size"):
+            return f"{name} has changed size ({path.stat().st_size} bytes, {fp.get('size')} " \
+                   "when the stage finished)"
+        if file_fingerprint(path)["sha256"] != fp.get("sha256"):
+            return f"{name} has changed content since the stage finished"
+    return None
 
 
 def _stage_function(name: str) -> Callable:
@@ -167,11 +216,30 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
     -------
     dict
         Stage name → ``"ran"`` or ``"cached"`` (or ``"skipped"`` for pack on a block).
+
+    Raises
+    ------
+    RunDirError
+        At once, when another process is writing ``out`` (:class:`cemgran.rundir.RunLock`).
+
+    Notes
+    -----
+    ``cfg`` becomes the directory's ``config.toml`` (rewritten only when it differs); the
+    stages it changes run again. The ``cemgran`` commands refuse another configuration's
+    directory before they get here (:func:`cemgran.rundir.claim`).
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with RunLock(out):
+        return _run_locked(cfg, out, jobs, resume, stages, reporter, force)
+
+
+def _run_locked(cfg: RunConfig, out: Path, jobs: int, resume: bool,
+                stages: tuple[str, ...] | None, reporter: Reporter | None,
+                force: tuple[str, ...]) -> dict[str, str]:
     rep = reporter or Reporter(out / "run.log")
-    atomic_write_text(out / "config.toml", cfg.to_toml())
+    current = read_run_config(out)
+    if current is None or config_differences(current, cfg):
+        atomic_write_text(out / "config.toml", cfg.to_toml())
     _report_blas(rep)
     keys = stage_keys(cfg)
     done = _read_done(out)
@@ -185,12 +253,15 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
         if stage.name == "pack" and cfg.packing.kind == "block":
             status[stage.name] = "skipped"
             continue
-        outputs_ok = all((out / o).exists() for o in stage.outputs)
-        if (not upstream_ran and stage.name not in force
-                and done.get(stage.name) == keys[stage.name] and outputs_ok):
-            status[stage.name] = "cached"
-            rep.info(f"{stage.name}: up to date (key {keys[stage.name]}), skipped")
-            continue
+        record = done.get(stage.name)
+        if (not upstream_ran and stage.name not in force and record is not None
+                and record.get("key") == keys[stage.name]):
+            changed = outputs_changed(stage, out, record)
+            if changed is None:
+                status[stage.name] = "cached"
+                rep.info(f"{stage.name}: up to date (key {keys[stage.name]}), skipped")
+                continue
+            rep.info(f"{stage.name}: {changed}; it runs again")
         rep.info(f"{stage.name}: running")
         rep.start(stage.name)
         # A stage that re-runs invalidates every later one, whatever its key says.
@@ -218,9 +289,10 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
             raise StageError(
                 f"stage '{stage.name}' failed: {exc}\n"
                 f"The run directory {out} is kept (log: {out / 'run.log'}). After fixing the "
-                f"cause, resume with: cemgran run --config {out / 'config.toml'} --out {out} "
-                f"--resume") from exc
-        done[stage.name] = keys[stage.name]
+                f"cause, resume with: cemgran run --out {shlex.quote(str(out))} --resume") from exc
+        done[stage.name] = {"key": keys[stage.name],
+                            "outputs": {o: file_fingerprint(out / o)
+                                        for o in _stage_outputs(stage, out)}}
         _record_done(out, done)
         r, attempts = _record_resources(out, stage.name, meter.result, resumed=resume)
         status[stage.name] = "ran"
