@@ -43,6 +43,7 @@ centre, when the coda decays inside it (``time_reference="centre"`` restores the
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Mapping, Sequence
@@ -56,14 +57,21 @@ import scipy.signal
 import scipy.sparse as sps
 
 __all__ = [
+    "DEFINITIONS",
+    "LOW_CC",
+    "MWCS_PERIODS",
     "DvvResult",
+    "bandpass",
+    "convert_dvv",
     "doublet_series",
     "dt_over_t_to_dvv",
     "dt_regression",
     "first_peak_times",
+    "default_units",
     "measure_pair",
     "mwcs",
     "mwcs_batch",
+    "mwcs_defaults",
     "stretching",
     "stretching_batch",
     "time_of_flight",
@@ -93,6 +101,71 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+DEFINITIONS = {
+    "ratio": "v_cur/v_ref - 1 = d/(1-d) (cemgran, exact)",
+    "log": "ln(v_cur/v_ref) = -ln(1-d) (SeisMIC's stretching)",
+    "dt_over_t": "-dt/t = d (MSNoise's -dt/t, the reference's lapse time)",
+    "dt_over_t_mid": "-dt/t = 2d/(2-d) with t midway between the two arrivals "
+                     "(MSNoise's window centres)",
+}
+"""The dv/v definitions :func:`convert_dvv` converts between, exactly. ``d = 1 -
+t_cur/t_ref`` is the relative shortening of the arrival times (a homogeneous change scales
+every lapse time by ``v_ref/v_cur``). They agree to first order and differ by about
+``d²/2`` (5e-5 at 1 %)."""
+
+
+def convert_dvv(value: Any, definition: str, error: Any = None,
+                source: str = "ratio") -> tuple[Any, Any]:
+    """A dv/v (and its one-sigma error) in another definition of :data:`DEFINITIONS`.
+
+    Parameters
+    ----------
+    value : float or array
+        dv/v in the ``source`` definition (fraction).
+    definition : str
+        Target definition.
+    error : float or array, optional
+        One-sigma error of ``value``; propagated with the derivative of the conversion.
+    source : str
+        Definition of ``value`` (default cemgran's ``"ratio"``).
+
+    Returns
+    -------
+    (value, error)
+        ``error`` is None when not given.
+    """
+    for name, d in (("definition", definition), ("source", source)):
+        if d not in DEFINITIONS:
+            raise ValueError(f"{name} = {d!r} is invalid; allowed: "
+                             + ", ".join(repr(k) for k in DEFINITIONS))
+    x = np.asarray(value, float)
+    # to the velocity ratio r = v_cur/v_ref (and dr/dx)
+    if source == "ratio":
+        r, drdx = 1 + x, np.ones_like(x)
+    elif source == "log":
+        r = np.exp(x)
+        drdx = r
+    elif source == "dt_over_t":
+        r = 1 / (1 - x)
+        drdx = r * r
+    else:
+        r = (2 + x) / (2 - x)
+        drdx = 4 / (2 - x) ** 2
+    if definition == "ratio":
+        y, dydr = r - 1, np.ones_like(r)
+    elif definition == "log":
+        y, dydr = np.log(r), 1 / r
+    elif definition == "dt_over_t":
+        y, dydr = 1 - 1 / r, 1 / (r * r)
+    else:
+        y, dydr = 2 * (r - 1) / (r + 1), 4 / (r + 1) ** 2
+    e = None if error is None else np.abs(dydr * drdx) * np.asarray(error, float)
+    if np.ndim(value) == 0:
+        y = float(y)
+        e = None if e is None else float(e)
+    return y, e
+
+
 @dataclass
 class DvvResult:
     """One dv/v measurement with its provenance.
@@ -115,6 +188,11 @@ class DvvResult:
     details : dict
         Method-specific arrays: stretching ``eps_grid``, ``cc_grid``; MWCS ``times``,
         ``dt``, ``dt_error``, ``window_coherence``, ``used``, ``dt_over_t``.
+    definition : str
+        The definition of ``dvv`` (a key of :data:`DEFINITIONS`; ``"ratio"``, cemgran's).
+    at_bound : bool or None
+        Stretching: the optimum lies on the search bound ``±max_stretch`` (the true
+        change may be beyond it).
     """
 
     dvv: float
@@ -124,14 +202,26 @@ class DvvResult:
     coherence: float | None = None
     params: dict = field(default_factory=dict)
     details: dict = field(default_factory=dict)
+    definition: str = "ratio"
+    at_bound: bool | None = None
+
+    def converted(self, definition: str) -> DvvResult:
+        """The same measurement in another definition (:func:`convert_dvv`, exact)."""
+        v, e = convert_dvv(self.dvv, definition, self.error, source=self.definition)
+        return dataclasses.replace(self, dvv=v, error=e, definition=definition,
+                                   params=dict(self.params))
 
     def to_dict(self, details: bool = True) -> dict:
         """A JSON-ready dict (numpy → Python, non-finite → None)."""
-        d = {"dvv": self.dvv, "error": self.error, "method": self.method}
+        d = {"dvv": self.dvv, "error": self.error, "method": self.method,
+             "definition": self.definition,
+             "definition_formula": DEFINITIONS.get(self.definition)}
         if self.cc is not None:
             d["cc"] = self.cc
         if self.coherence is not None:
             d["coherence"] = self.coherence
+        if self.at_bound is not None:
+            d["at_bound"] = self.at_bound
         d["params"] = self.params
         if details:
             d["details"] = self.details
@@ -465,35 +555,40 @@ def _keys_gather(y: np.ndarray, p: np.ndarray) -> np.ndarray:
 class _Spline3:
     """Cubic B-spline interpolants of many rows, evaluated with derivatives.
 
-    Coefficients from ``scipy.ndimage.spline_filter1d`` (mirror boundaries), padded by
-    two mirrored samples so that evaluation inside the record needs no index checks.
+    Coefficients from ``scipy.ndimage.spline_filter1d`` (mirror boundaries), turned once
+    into the power-basis cubic of every sample interval, stored as 4 contiguous numbers:
+    an evaluation is one gather and a Horner scheme. ``shared=True`` (a single row) serves
+    positions of any number of rows (one reference against many current traces).
     """
 
-    PAD = 2
-
-    def __init__(self, Y: np.ndarray):
+    def __init__(self, Y: np.ndarray, shared: bool = False):
         coef = ndi.spline_filter1d(Y, order=3, axis=1, mode="mirror")
-        self.c = np.pad(coef, ((0, 0), (self.PAD, self.PAD)), mode="reflect").ravel()
+        c = np.pad(coef, ((0, 0), (1, 2)), mode="reflect")        # taps i-1 .. i+2
+        c0, c1, c2, c3 = (c[:, k:k + Y.shape[1]] for k in range(4))
+        self.p = np.stack([(c0 + 4 * c1 + c2) / 6, (c2 - c0) / 2, (c0 - 2 * c1 + c2) / 2,
+                           (-c0 + 3 * c1 - 3 * c2 + c3) / 6], axis=2).reshape(-1, 4)
         self.n = Y.shape[1]
-        self.stride = Y.shape[1] + 2 * self.PAD
+        self.shared = bool(shared)
 
-    def __call__(self, x: np.ndarray, deriv: int = 0) -> list[np.ndarray]:
-        """Values (and first/second derivatives, per sample) at positions x (rows, ...)."""
+    def __call__(self, x: np.ndarray, deriv: int = 0,
+                 rows: np.ndarray | None = None) -> list[np.ndarray]:
+        """Values (and first/second derivatives, per sample) at positions x (rows, ...).
+
+        ``rows`` selects the interpolants of x's rows (default: row k for x[k]).
+        """
         x = np.clip(x, 0.0, self.n - 1.0)
-        i = np.minimum(np.floor(x).astype(np.int64), self.n - 2)
+        i = np.minimum(x.astype(np.int64), self.n - 2)
         f = x - i
-        base = (i + self.PAD - 1) + (np.arange(x.shape[0]) * self.stride).reshape(
-            (-1,) + (1,) * (x.ndim - 1))
-        c = [self.c[base + d] for d in range(4)]
-        g = 1 - f
-        f2 = f * f
-        out = [(g * g * g * c[0] + (3 * f2 * f - 6 * f2 + 4) * c[1]
-                + (-3 * f2 * f + 3 * f2 + 3 * f + 1) * c[2] + f2 * f * c[3]) / 6]
+        if not self.shared:
+            r = np.arange(x.shape[0]) if rows is None else np.asarray(rows)
+            i += (r * self.n).reshape((-1,) + (1,) * (x.ndim - 1))
+        a = np.take(self.p, i, axis=0)                               # (..., 4)
+        a0, a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+        out = [a0 + f * (a1 + f * (a2 + f * a3))]
         if deriv >= 1:
-            out.append((-g * g * c[0] + (3 * f2 - 4 * f) * c[1]
-                        + (-3 * f2 + 2 * f + 1) * c[2] + f2 * c[3]) / 2)
+            out.append(a1 + f * (2 * a2 + 3 * f * a3))
         if deriv >= 2:
-            out.append(g * c[0] + (3 * f - 2) * c[1] + (1 - 3 * f) * c[2] + f * c[3])
+            out.append(2 * a2 + 6 * f * a3)
         return out
 
 
@@ -535,20 +630,73 @@ def _spectral_centroid(W: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray
     return fc, np.sqrt(2) * np.pi * np.sqrt(var)
 
 
+LOW_CC = 0.5
+"""Smallest correlation coefficient after stretching accepted by :func:`stretching` and
+:func:`measure_pair` (``allow_low_cc`` lifts it). Two records of one coda with independent
+noise of the coda's power correlate at 0.5; below that the noise dominates the match, a
+secondary maximum (a stretch one period off) can win, and Weaver's error, derived for a
+small perturbation, no longer describes the scatter."""
+
+
+def bandpass(x: Any, fs: float, fmin: float, fmax: float, corners: int = 4,
+             zerophase: bool = True) -> np.ndarray:
+    """Butterworth band-pass of each row, as obspy's ``Trace.filter("bandpass", ...)``.
+
+    The same filter as obspy's (``corners`` poles per band edge, second-order sections),
+    run forward then backward when ``zerophase`` (no phase shift, twice the attenuation;
+    no padding, as obspy). ``fmin = 0`` gives a low-pass and ``fmax`` at the Nyquist
+    frequency a high-pass, as obspy does.
+
+    Parameters
+    ----------
+    x : array (nt,) or (n, nt)
+    fs : float
+        Sampling rate (1/time unit).
+    fmin, fmax : float
+        Band edges (frequency unit = 1/time unit), ``0 <= fmin < fmax <= fs/2``.
+    corners : int
+        Filter order per edge (>= 1).
+    zerophase : bool
+        Forward-backward filtering.
+    """
+    fs = _positive("fs", fs)
+    fmin, fmax = _check_band(fmin, fmax, fs, required=True)
+    corners = int(corners)
+    if corners < 1:
+        raise ValueError(f"corners = {corners} is invalid; allowed: integer >= 1")
+    nyq = fs / 2
+    if fmax >= nyq * (1 - 1e-9):
+        if fmin <= 0:
+            return np.array(x, dtype=float)
+        sos = scipy.signal.butter(corners, fmin, "highpass", fs=fs, output="sos")
+    elif fmin <= 0:
+        sos = scipy.signal.butter(corners, fmax, "lowpass", fs=fs, output="sos")
+    else:
+        sos = scipy.signal.butter(corners, [fmin, fmax], "bandpass", fs=fs, output="sos")
+    y = scipy.signal.sosfilt(sos, np.asarray(x, dtype=float), axis=-1)
+    if zerophase:
+        y = scipy.signal.sosfilt(sos, y[..., ::-1], axis=-1)[..., ::-1]
+    return np.ascontiguousarray(y)
+
+
 def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
                      tmax: float | None = None, max_stretch: float = 0.05,
                      n_stretch: int = 1001, fmin: float | None = None,
                      fmax: float | None = None, t0: float = 0.0, refine: bool = True,
                      oversample: float = 1.0, log_ratio: float = 16.0,
-                     chunk: int = 256) -> dict:
+                     chunk: int = 256, prefilter: bool = True, corners: int = 4,
+                     min_cc: float = LOW_CC) -> dict:
     """Stretching on many trace pairs at once (vectorised across traces).
 
-    Model ``cur(t) = ref(t (1 + eps))``; ``dvv = eps``. For every pair the normalised
-    correlation coefficient (Pearson, over the lapse-time window ``[tmin, tmax]`` of the
-    current trace) is evaluated at ``n_stretch`` trial values evenly spaced in
-    ``[-max_stretch, max_stretch]``; the best trial is then refined to a continuous
-    maximum by two Newton steps on the correlation of the current trace with the
-    reference evaluated by cubic B-spline interpolation (analytic derivatives).
+    Model ``cur(t) = ref(t (1 + eps))``; ``dvv = eps``. With a band (``fmin``, ``fmax``)
+    both records are first band-passed, zero phase (:func:`bandpass`, as obspy's
+    ``filter("bandpass", zerophase=True)``), unless ``prefilter=False``. For every pair the
+    normalised correlation coefficient (Pearson, over the lapse-time window ``[tmin, tmax]``
+    of the current trace) is evaluated at ``n_stretch`` trial values evenly spaced in
+    ``[-max_stretch, max_stretch]``; the best trial is then refined to the continuous
+    maximum by Newton steps on the correlation of the current trace with the reference
+    evaluated by cubic B-spline interpolation (analytic derivatives), iterated until the
+    step is below 1e-9 (quadratic convergence: two or three steps).
 
     Grid stage: in log time ``u = ln t`` a stretch is a shift, so the correlation at all
     trial stretches is a cross-correlation computed by FFT for every trace at once
@@ -557,7 +705,8 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     carry the Jacobian ``dt = e^u du``; the grid correlation, sampled at steps ``du``,
     is interpolated (Catmull-Rom) to the trial values. The grid stage starts the window
     at ``max(tmin, tmax/log_ratio)`` (early lapse times barely constrain a stretch);
-    the refinement and the reported ``cc`` use the full window.
+    the refinement and the reported ``cc`` use the full window. A single reference
+    against many current traces is resampled, transformed and interpolated once.
 
     Parameters
     ----------
@@ -573,8 +722,10 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     n_stretch : int
         Number of trial stretches (>= 3).
     fmin, fmax : float, optional
-        Band used by the Weaver error (``fc = (fmin+fmax)/2``, ``T = 1/(fmax-fmin)``);
-        default: centroid and width of each reference's power spectrum in the window.
+        Band (frequency unit = 1/time unit): the band-pass, and the Weaver error
+        (``fc = (fmin+fmax)/2``, ``T = 1/(fmax-fmin)``); without a band, nothing is
+        filtered and the error uses the centroid and width of each reference's power
+        spectrum in the window.
     t0 : float
         Lapse time of the first sample.
     refine : bool
@@ -586,14 +737,25 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
         The grid stage uses ``[max(tmin, tmax/log_ratio), tmax]``.
     chunk : int
         Traces processed together (memory bound).
+    prefilter : bool
+        Band-pass the records when a band is given (default); False keeps them as they
+        are (already filtered data, or to reproduce a tool that does not filter).
+    corners : int
+        Order of the Butterworth band-pass per band edge (obspy's default, 4).
+    min_cc : float
+        Rows whose ``cc`` after stretching is below it are flagged in ``low_cc``
+        (default :data:`LOW_CC`).
 
     Returns
     -------
     dict
         ``dvv``, ``error``, ``cc`` (after stretching), ``cc0`` (before), ``at_bound``
-        (grid maximum on the edge of the search range), ``fc``, ``bandwidth``,
-        ``eps_grid``, ``cc_grid`` (n × n_stretch), ``params``.
+        (the grid maximum on the edge of the search range, or the refined optimum on
+        the bound), ``low_cc``, ``fc``, ``bandwidth``, ``eps_grid``, ``cc_grid``
+        (n × n_stretch), ``n_newton`` (steps taken), ``params``.
     """
+    single = np.ndim(ref) == 1 or (np.ndim(ref) == 2 and np.shape(ref)[0] == 1
+                                   and np.ndim(cur) == 2 and np.shape(cur)[0] > 1)
     R, C = _as_pair(ref, cur)
     fs = _positive("fs", fs)
     ntr, n = C.shape
@@ -603,6 +765,8 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     n_stretch = int(n_stretch)
     if n_stretch < 3:
         raise ValueError(f"n_stretch = {n_stretch} is invalid; allowed: >= 3")
+    if not (0 <= float(min_cc) <= 1):
+        raise ValueError(f"min_cc = {min_cc} is invalid; allowed: 0 <= min_cc <= 1")
     fmin, fmax = _check_band(fmin, fmax, fs, required=False)
     t0 = float(t0)
     t_last = t0 + (n - 1) / fs
@@ -623,6 +787,12 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
                          f"from {tmin * (1 - max_stretch)} but the record starts at {t0}; "
                          f"allowed: tmin >= {t0 / (1 - max_stretch)}")
     i0, i1 = _window_indices(tmin, tmax, t0, fs, n)
+    filtered = bool(prefilter) and fmin is not None
+    if filtered:
+        R = bandpass(R[:1] if single else R, fs, fmin, fmax, corners)
+        C = bandpass(C, fs, fmin, fmax, corners)
+    elif single:
+        R = R[:1]
     tw = t0 + np.arange(i0, i1 + 1) / fs
     eps_grid = np.linspace(-max_stretch, max_stretch, n_stretch)
 
@@ -666,72 +836,111 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
                          f"(zero variance) in the window [{tmin}, {tmax}]; drop them")
     cc0 = (Rc0 * Cc).sum(axis=1) / (rnorm0 * cnorm)
 
+    def ref_terms(Rrows: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The reference on the u grid: its spectrum and its windowed sums per shift."""
+        Rt = np.zeros((Rrows.shape[0], nfft))           # zero-padded to the FFT length
+        Rt[:, :L] = (M @ Rrows.T).T
+        Fr = sfft.rfft(Rt, axis=1)
+        Sr = sfft.irfft(Fq * Fr, nfft, axis=1)[:, sidx]
+        Srr = sfft.irfft(Fq * sfft.rfft(Rt * Rt, axis=1), nfft, axis=1)[:, sidx]
+        return Fr, Sr, np.maximum(Srr - Sr * Sr / Q, 1e-300)
+
+    if single:
+        shared_terms = ref_terms(R)
+        spl_shared = _Spline3(R, shared=True) if refine else None
+    # Newton steps are bounded by the u step (in eps): the grid maximum, interpolated
+    # between u samples, lies within half a step of the true one
+    step_max = max(eps_grid[1] - eps_grid[0], du)
     cc_grid = np.empty((ntr, n_stretch))
     eps = np.empty(ntr)
     cc = np.empty(ntr)
+    n_newton = np.zeros(ntr, dtype=np.int64)
     for a in range(0, ntr, chunk):
         b = min(ntr, a + chunk)
-        Rt = np.zeros((b - a, nfft))                    # reference on the u grid,
-        Rt[:, :L] = (M @ R[a:b].T).T                    # zero-padded to the FFT length
+        Fr, Sr, var_r = shared_terms if single else ref_terms(R[a:b])
         Ac = np.zeros((b - a, nfft))
         Ct = (Mw @ C[a:b].T).T
         Ac[:, jw] = Ct * q[jw]
         Sc = Ac.sum(axis=1)
         Scc = (Ac[:, jw] * Ct).sum(axis=1)
-        Fr = sfft.rfft(Rt, axis=1)
-        Fr2 = sfft.rfft(Rt * Rt, axis=1)
         Scr = sfft.irfft(np.conj(sfft.rfft(Ac, axis=1)) * Fr, nfft, axis=1)[:, sidx]
-        Sr = sfft.irfft(Fq * Fr, nfft, axis=1)[:, sidx]
-        Srr = sfft.irfft(Fq * Fr2, nfft, axis=1)[:, sidx]
         cov = Scr - Sc[:, None] * Sr / Q
-        var_r = np.maximum(Srr - Sr * Sr / Q, 1e-300)
         var_c = np.maximum(Scc - Sc * Sc / Q, 1e-300)
         ccs = cov / np.sqrt(var_r * var_c[:, None])
         cg = _keys_gather(ccs, np.broadcast_to(pos, (b - a, n_stretch)))
         cc_grid[a:b] = cg
         k = np.argmax(cg, axis=1)
         e = eps_grid[k]
+        c_out = cg[np.arange(b - a), k]
         if refine:
-            # Newton steps on the exact correlation with analytic derivatives of the
-            # B-spline interpolant (quadratic convergence from the grid maximum)
-            spl = _Spline3(R[a:b])
-            h = eps_grid[1] - eps_grid[0]
-            for _ in range(2):
-                c0, c1, c2 = _direct_cc(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs, deriv=2)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    d = np.where(c2 < 0, -c1 / c2, 0.0)
-                d = np.clip(d, -h, h)
-                e = np.clip(e + d, -max_stretch, max_stretch)
-            # cc at the final stretch from the last step's quadratic model (the step is
-            # tiny after two Newton iterations: exact to far below the noise)
-            cc[a:b] = c0 + c1 * d + 0.5 * c2 * d * d
-        else:
-            cc[a:b] = cg[np.arange(b - a), k]
+            spl = spl_shared if single else _Spline3(R[a:b])
+            e, c_out, n_newton[a:b] = _newton_refine(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs,
+                                                     step_max, max_stretch)
+        cc[a:b] = c_out
         eps[a:b] = e
     kbest = np.argmax(cc_grid, axis=1)
-    at_bound = (kbest == 0) | (kbest == n_stretch - 1)
+    at_bound = (kbest == 0) | (kbest == n_stretch - 1) | (np.abs(eps) >= max_stretch
+                                                        * (1 - 1e-9))
     if fmin is not None:
         fc = np.full(ntr, 0.5 * (fmin + fmax))
         bw = np.full(ntr, fmax - fmin)
     else:
         fc, bw = _spectral_centroid(Rw0, fs)
+        fc, bw = np.broadcast_to(fc, (ntr,)).copy(), np.broadcast_to(bw, (ntr,)).copy()
     err = weaver_error(cc, tmin, tmax, fc, bw)
     params = {"method": "stretching", "fs": fs, "tmin": tmin, "tmax": tmax,
               "max_stretch": max_stretch, "n_stretch": n_stretch, "fmin": fmin, "fmax": fmax,
               "t0": t0, "refine": bool(refine), "oversample": float(oversample),
-              "log_ratio": float(log_ratio), "model": "cur(t) = ref(t(1+eps)), dvv = eps",
+              "log_ratio": float(log_ratio), "filter": filtered,
+              "filter_kind": (f"Butterworth band-pass, {int(corners)} corners, zero phase"
+                              if filtered else None),
+              "min_cc": float(min_cc), "model": "cur(t) = ref(t(1+eps)), dvv = eps",
               "error": "Weaver et al. (2011)"}
     return {"dvv": eps, "error": err, "cc": cc, "cc0": cc0, "at_bound": at_bound,
-            "fc": fc, "bandwidth": bw, "eps_grid": eps_grid, "cc_grid": cc_grid,
-            "params": params}
+            "low_cc": cc < float(min_cc), "fc": fc, "bandwidth": bw, "eps_grid": eps_grid,
+            "cc_grid": cc_grid, "n_newton": n_newton, "params": params}
+
+
+def _newton_refine(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
+                   e: np.ndarray, t0: float, fs: float, step_max: float, bound: float,
+                   tol: float = 1e-9, max_steps: int = 8
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Newton iterations to the continuous maximum of the direct correlation.
+
+    Each step is bounded by ``step_max`` (a concave-down guard: where the curvature is
+    not negative the step goes uphill by ``step_max``); rows stop once their step is
+    below ``tol``. Returns the stretches, the correlation there (from the last step's
+    quadratic model, exact to far below the noise once converged) and the steps taken.
+    """
+    e = e.copy()
+    cc = np.empty(len(e))
+    steps = np.zeros(len(e), dtype=np.int64)
+    act = np.arange(len(e))
+    for _ in range(max_steps):
+        c0, c1, c2 = _direct_cc(spl, Cc[act], cnorm[act], tw, e[act], t0, fs, deriv=2,
+                                rows=act)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.where(c2 < 0, -c1 / c2, np.sign(c1) * step_max)
+        d = np.clip(d, -step_max, step_max)
+        new = np.clip(e[act] + d, -bound, bound)
+        d = new - e[act]
+        e[act] = new
+        cc[act] = c0 + c1 * d + 0.5 * c2 * d * d
+        steps[act] += 1
+        act = act[np.abs(d) > tol]
+        if act.size == 0:
+            break
+    return e, cc, steps
 
 
 def _direct_cc(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
-               eps: np.ndarray, t0: float, fs: float, deriv: int = 0) -> list[np.ndarray]:
+               eps: np.ndarray, t0: float, fs: float, deriv: int = 0,
+               rows: np.ndarray | None = None) -> list[np.ndarray]:
     """Pearson correlation of centred current windows with ref(t(1+eps)), eps (n,),
-    and its first and second derivatives with respect to eps when ``deriv = 2``."""
+    and its first and second derivatives with respect to eps when ``deriv = 2``;
+    ``rows`` picks the interpolants of ``spl`` (default: one per row, in order)."""
     x = ((tw[None, :] * (1 + eps[:, None])) - t0) * fs
-    vals = spl(x, deriv=deriv)
+    vals = spl(x, deriv=deriv, rows=rows)
     r = vals[0] - vals[0].mean(axis=1, keepdims=True)
     N = (r * Cc).sum(axis=1)
     E = (r * r).sum(axis=1)
@@ -755,29 +964,43 @@ def _direct_cc(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
 def stretching(ref: Any, cur: Any, fs: float, tmin: float | None = None,
                tmax: float | None = None, max_stretch: float = 0.05, n_stretch: int = 1001,
                fmin: float | None = None, fmax: float | None = None, t0: float = 0.0,
-               **kwargs: Any) -> DvvResult:
+               allow_low_cc: bool = False, **kwargs: Any) -> DvvResult:
     """Stretching on one pair of traces; see :func:`stretching_batch` for the parameters.
+
+    ``allow_low_cc``: return a result whose cc after stretching is below ``min_cc``
+    (default :data:`LOW_CC`) instead of raising ValueError.
 
     Returns
     -------
     DvvResult
         ``dvv = eps`` (``cur(t) = ref(t(1+eps))``), ``error`` (Weaver et al. 2011),
-        ``cc`` after stretching; details ``eps_grid``, ``cc_grid``, ``cc0``, ``fc``,
-        ``bandwidth``, ``at_bound``. Warns when the maximum is on the search bound.
+        ``cc`` after stretching, ``at_bound``; details ``eps_grid``, ``cc_grid``, ``cc0``,
+        ``fc``, ``bandwidth``, ``at_bound``, ``n_newton``. Warns when the maximum is on
+        the search bound.
     """
     if np.ndim(ref) != 1 or np.ndim(cur) != 1:
         raise ValueError("stretching: ref and cur must be 1-D (use stretching_batch for 2-D)")
     out = stretching_batch(ref, cur, fs, tmin, tmax, max_stretch, n_stretch, fmin, fmax, t0,
                            **kwargs)
+    if out["low_cc"][0] and not allow_low_cc:
+        bound = " (on the search bound: the change may exceed it)" if out["at_bound"][0] \
+            else ""
+        raise ValueError(f"stretching: cc = {float(out['cc'][0]):.3f} after stretching by "
+                         f"{float(out['dvv'][0]):+.5f}{bound} is below min_cc = "
+                         f"{out['params']['min_cc']:g}: the records do not match (noise, "
+                         "another medium, or a change beyond max_stretch = "
+                         f"{max_stretch:g}); widen max_stretch, check the band, or accept "
+                         "it with allow_low_cc=True (--allow-low-cc)")
     if out["at_bound"][0]:
         warnings.warn(f"stretching: correlation maximum on the search bound ±{max_stretch}; "
                       "increase max_stretch", RuntimeWarning, stacklevel=2)
     return DvvResult(
         dvv=float(out["dvv"][0]), error=float(out["error"][0]), method="stretching",
-        cc=float(out["cc"][0]), params=out["params"],
+        cc=float(out["cc"][0]), params=out["params"], at_bound=bool(out["at_bound"][0]),
         details={"eps_grid": out["eps_grid"], "cc_grid": out["cc_grid"][0],
                  "cc0": float(out["cc0"][0]), "fc": float(out["fc"][0]),
-                 "bandwidth": float(out["bandwidth"][0]), "at_bound": bool(out["at_bound"][0])})
+                 "bandwidth": float(out["bandwidth"][0]), "at_bound": bool(out["at_bound"][0]),
+                 "n_newton": int(out["n_newton"][0])})
 
 
 # ----------------------------------------------------------------------------- MWCS
@@ -809,10 +1032,15 @@ def _hann_kernel(h: int) -> np.ndarray:
 def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs: float,
                   fmin: float, fmax: float, smoothing: int, taper: float, pad: int,
                   search: float, times: np.ndarray, track: bool = True,
-                  min_coherence: float = 0.5, intercept: bool = False
+                  min_coherence: float = 0.5, intercept: bool = False,
+                  shift: np.ndarray | None = None, a_centre: np.ndarray | None = None
                   ) -> tuple[np.ndarray, ...]:
     """δt, its error, the mean coherence and the lapse-time offset (samples) of every
-    window of every trace."""
+    window of every trace.
+
+    ``shift`` (n, K) moves each current window by that many samples (the delay is then
+    measured about ``shift/fs``, the returned δt is the residual) and ``a_centre`` (n,)
+    centres the tracking line's slope search (both from a global guide)."""
     nfft = sfft.next_fast_len(pad * nw)
     f = np.arange(nfft // 2 + 1) * fs / nfft
     band = np.nonzero((f >= fmin - 1e-12 * fs) & (f <= fmax + 1e-12 * fs))[0]
@@ -835,7 +1063,10 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     buf = np.zeros(R.shape[:1] + idx.shape[:1] + (nfft,))   # zero-padded once (faster
     basis = np.stack([np.full(nw, 1.0 / nw), xc / (xc * xc).sum()], axis=1)
     for X in (R, C):                                          # than rfft(n=nfft) padding)
-        S = X[:, idx]
+        if X is C and shift is not None:
+            S = X[np.arange(X.shape[0])[:, None, None], idx[None] + shift[:, :, None]]
+        else:
+            S = X[:, idx]
         cf = np.einsum("ijk,kl->ijl", S, basis, optimize=False)   # mean and slope
         S -= cf[:, :, :1] + cf[:, :, 1:] * xc
         np.multiply(S, tap, out=buf[:, :, :nw])
@@ -903,7 +1134,8 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     J = np.einsum("ij,jk->ik", y, E, optimize=False).real.reshape(w.shape[:2] + (tau.size,))
     if track:
         m = _track_cycles(J, tau, times, mcoh, min_coherence,
-                          0.5 / (0.5 * (fmin + fmax)), intercept)
+                          0.5 / (0.5 * (fmin + fmax)), intercept,
+                          None if shift is None else shift / fs, a_centre)
     else:
         m = tau[np.argmax(J, axis=2)]
     # refinement: weighted fit through the origin of the phase residual wrapped about
@@ -1013,7 +1245,8 @@ def _overlap_inflation(nw: int, starts: np.ndarray, taper: float) -> float:
 
 def _track_cycles(J: np.ndarray, tau: np.ndarray, times: np.ndarray,
                   mcoh: np.ndarray, min_coherence: float, half: float,
-                  intercept: bool) -> np.ndarray:
+                  intercept: bool, offset: np.ndarray | None = None,
+                  a_centre: np.ndarray | None = None) -> np.ndarray:
     """Coarse delays guided by a global fit: each window's delay is picked within ±half a
     period of ``a0 t (+ b0)``, where ``(a0, b0)`` maximise ``Σ_k J_k(a t_k + b)`` over
     the coherent windows (a grid search; all windows at once, so no window's error
@@ -1022,6 +1255,10 @@ def _track_cycles(J: np.ndarray, tau: np.ndarray, times: np.ndarray,
     The per-window maximum of J jumps a cycle once δt nears half a period, and the phase
     fit then looks good (a small error on a wrong delay); the delays of all windows lie on
     one line, which the sum of their correlations finds without ambiguity.
+
+    With shifted current windows, J of window k is about ``offset[:, k]`` (n, K) and the
+    slopes searched are ``a_centre ± span/t_max`` (n,); the picks are residuals about
+    the offsets.
     """
     n, K, nt = J.shape
     t = np.asarray(times, float)
@@ -1036,30 +1273,64 @@ def _track_cycles(J: np.ndarray, tau: np.ndarray, times: np.ndarray,
     best = np.full(n, -np.inf)
     a0 = np.zeros(n)
     b0 = np.zeros(n)
+    rows = np.arange(n)
+    kk = np.arange(K)[None, :]
     for bb in bgrid:
-        pos = ((a[:, None] * t[None, :] + bb) - tau[0]) / dtau          # (na, K)
+        if offset is None:
+            pos = ((a[:, None] * t[None, :] + bb) - tau[0]) / dtau      # (na, K)
+            ix = (slice(None), kk)
+        else:                                                           # (n, na, K)
+            ac = a[None, :] + (0.0 if a_centre is None else a_centre[:, None])
+            pos = ((ac[:, :, None] * t[None, None, :] + bb - offset[:, None, :])
+                   - tau[0]) / dtau
+            ix = (rows[:, None, None], kk[None])
         inside = (pos >= 0) & (pos <= nt - 1)
         i = np.clip(np.floor(pos).astype(np.int64), 0, nt - 2)
         fr = np.clip(pos - i, 0.0, 1.0)
-        kk = np.arange(K)[None, :]
-        tot = (((1 - fr) * Jc[:, kk, i] + fr * Jc[:, kk, i + 1]) * inside).sum(axis=2)
+        tot = (((1 - fr) * Jc[ix + (i,)] + fr * Jc[ix + (i + 1,)]) * inside).sum(axis=2)
         k = np.argmax(tot, axis=1)
-        val = tot[np.arange(n), k]
+        val = tot[rows, k]
         better = val > best
         best = np.where(better, val, best)
-        a0 = np.where(better, a[k], a0)
+        a_k = a[k] + (0.0 if a_centre is None or offset is None else a_centre)
+        a0 = np.where(better, a_k, a0)
         b0 = np.where(better, bb, b0)
     pred = a0[:, None] * t[None, :] + b0[:, None]                       # (n, K)
+    if offset is not None:
+        pred = pred - offset
     Jm = np.where(np.abs(tau[None, None, :] - pred[:, :, None]) <= half, J, -np.inf)
     return tau[np.argmax(Jm, axis=2)]
 
 
-def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float,
-               fmax: float, smoothing: int = 5, min_coherence: float = 0.5,
+MWCS_PERIODS = 3.0
+"""Default MWCS window length in periods of ``fmin`` (``window = 3/fmin``, steps of half a
+window, as MSNoise practice). Three periods keep about ``12·(fmax-fmin)/fmin`` spectral bins
+of the 4× padded window in the band (24 for 0.75-2.25 MHz, where the window is 4 µs) and
+a largest shift of a quarter window, 0.75 period of ``fmin``."""
+
+
+def mwcs_defaults(fmin: float, fmax: float, window: float | None = None,
+                  step: float | None = None) -> tuple[float, float]:
+    """Window and step of MWCS from the band when not given (any time unit, 1/frequency).
+
+    ``window = MWCS_PERIODS / fmin``, ``step = window / 2``. Raises ValueError when
+    ``fmin = 0`` and no window is given (no period to count).
+    """
+    if window is None:
+        if fmin is None or not float(fmin) > 0:
+            raise ValueError(f"MWCS window: fmin = {fmin!r} gives no default (the window is "
+                             f"{MWCS_PERIODS:g} periods of fmin); give a window or fmin > 0")
+        window = MWCS_PERIODS / float(fmin)
+    window = _positive("window", window)
+    return window, (window / 2 if step is None else _positive("step", step))
+
+
+def mwcs_batch(ref: Any, cur: Any, fs: float, window: float | None, step: float | None,
+               fmin: float, fmax: float, smoothing: int = 5, min_coherence: float = 0.5,
                tmin: float | None = None, tmax: float | None = None, t0: float = 0.0,
                taper: float = 0.85, pad: int = 4, max_dt: float | None = None,
                intercept: bool = False, time_reference: str = "energy", track: bool = True,
-               chunk: int = 8) -> dict:
+               chunk: int = 8, on_max_shift: str = "widen", max_dvv: float = 0.05) -> dict:
     """Moving-window cross-spectrum (doublet) on many trace pairs at once.
 
     Per window (length ``window``, advanced by ``step``; centres from the actual sample
@@ -1078,13 +1349,25 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     ``|δt| <= max_dt``); the error of ``a`` propagates the window errors and is inflated
     by ``sqrt(χ²/dof)`` when the scatter exceeds them (never deflated).
 
+    Delays beyond the search. A window cannot measure a delay beyond ``max_dt``: its
+    maximum within the search is then a wrong cycle, and the regression can even change
+    sign. So a global guide is taken first: the stretch maximising the correlation of the
+    whole band-passed records (:func:`stretching_batch`, grid only, ``|eps| <= max_dvv``).
+    Where its line ``a t`` brings a window's delay within half a period (of the band
+    centre) of ``max_dt``, ``on_max_shift="widen"`` moves those current windows by the
+    predicted delay (whole samples) and measures the residual, so any delay is measured
+    with the same search; ``"error"`` raises instead. The fitted line is checked the same
+    way (a second pass, or an error). The result never silently comes from windows whose
+    delay was out of reach.
+
     Parameters
     ----------
     ref, cur : array (nt,) or (n, nt)
     fs : float
         Sampling rate (1/time unit).
-    window, step : float
-        Window length and step (time unit).
+    window, step : float or None
+        Window length and step (time unit); None: :func:`mwcs_defaults` (3 periods of
+        ``fmin``, half-window steps).
     fmin, fmax : float
         Band of the phase fit (frequency unit = 1/time unit), ``0 <= fmin < fmax <= fs/2``.
     smoothing : int
@@ -1101,21 +1384,28 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     pad : int
         Zero padding factor (>= 1).
     max_dt : float, optional
-        Largest |δt| searched in a window (default: window/4); windows whose δt is at
-        that bound are left out of the regression.
+        Largest |δt| searched in a window, time unit (default: window/4, beyond which
+        the overlap of the two windows' content, hence the coherence, drops); windows
+        whose δt is at that bound are left out of the regression.
     intercept : bool
         Fit ``δt = a t + b`` instead of ``a t``.
-    track : bool
-        Pick each window's delay within ±half a period (of the band centre) of the line
-        ``a0 t (+ b0)`` that maximises the summed correlation of the coherent windows
-        (cycle-skip protection for large δt; off: each window's maximum within
-        ``max_dt``).
     time_reference : {"energy", "centre"}
         Lapse time assigned to a window's δt: the centroid of its tapered derivative
         energy (default; unbiased when the coda decays inside the window) or the
         geometric centre (as MSNoise).
+    track : bool
+        Pick each window's delay within ±half a period (of the band centre) of the line
+        ``a0 t (+ b0)`` that maximises the summed correlation of the coherent windows
+        (cycle-skip protection for large δt; off: each window's maximum within
+        ``max_dt``, and delays out of reach are an error, never widened).
     chunk : int
         Traces processed together (memory bound).
+    on_max_shift : {"widen", "error"}
+        What a delay out of reach of ``max_dt`` does (see above).
+    max_dvv : float
+        Largest |dv/v| of the global guide (fraction, in (0, 0.5)); a guide maximum on
+        that bound with a correlation >= :data:`LOW_CC` is an error (the change may be
+        larger). 0 disables the guide (then only the fitted line is checked).
 
     Returns
     -------
@@ -1123,13 +1413,14 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
         ``dvv``, ``error``, ``dt_over_t`` (a), ``dt_over_t_error``, ``intercept`` (b),
         ``coherence`` (mean over used windows), ``n_used``, ``times`` (K,, window
         centres), ``lapse`` (n × K, the lapse times used in the fit), ``dt``,
-        ``dt_error``, ``window_coherence``, ``used`` (n × K), ``params``.
+        ``dt_error``, ``window_coherence``, ``used`` (n × K), ``shift`` (n × K, the
+        current windows' offsets, time unit), ``widened`` (n,), ``guide_dvv`` (n,, NaN
+        without a guide), ``params``.
     """
     R, C = _as_pair(ref, cur)
     fs = _positive("fs", fs)
-    window = _positive("window", window)
-    step = _positive("step", step)
     fmin, fmax = _check_band(fmin, fmax, fs, required=True)
+    window, step = mwcs_defaults(fmin, fmax, window, step)
     smoothing = int(smoothing)
     if smoothing < 0:
         raise ValueError(f"smoothing = {smoothing} is invalid; allowed: integer >= 0")
@@ -1137,6 +1428,12 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
         raise ValueError(f"min_coherence = {min_coherence} is invalid; allowed: [0, 1]")
     if not (0 <= taper <= 1):
         raise ValueError(f"taper = {taper} is invalid; allowed: [0, 1]")
+    if on_max_shift not in ("widen", "error"):
+        raise ValueError(f"on_max_shift = {on_max_shift!r} is invalid; allowed: 'widen', "
+                         "'error'")
+    max_dvv = float(max_dvv)
+    if not (0 <= max_dvv < 0.5):
+        raise ValueError(f"max_dvv = {max_dvv} is invalid; allowed: 0 <= max_dvv < 0.5")
     pad = int(pad)
     if pad < 1:
         raise ValueError(f"pad = {pad} is invalid; allowed: integer >= 1")
@@ -1148,9 +1445,11 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     i0, i1 = _window_indices(tmin, tmax, t0, fs, n)
     nw = round(window * fs)
     if nw < 8:
-        raise ValueError(f"window = {window} is {nw} samples at fs = {fs}; allowed: >= 8 samples")
+        raise ValueError(f"window = {window:.6g} is {nw} samples at fs = {fs:.6g}; allowed: "
+                         f">= 8 samples (window >= {8 / fs:.3g}; check the units of the "
+                         "window and the band)")
     search = float(max_dt) if max_dt is not None else window / 4
-    if search <= 0:
+    if not search > 0:
         raise ValueError(f"max_dt = {max_dt} is invalid; allowed: > 0")
     if nw > i1 - i0 + 1:
         raise ValueError(f"empty window list: window = {window} is longer than [tmin, tmax] = "
@@ -1160,6 +1459,115 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     starts = starts[starts + nw - 1 <= i1]
     times = t0 + (starts + (nw - 1) / 2) / fs
     K = len(starts)
+    fc = 0.5 * (fmin + fmax)
+    # a delay is out of reach once its tracking interval (± half a period) passes max_dt
+    reach = max(search - 0.5 / fc, 0.5 * search)
+    widen = on_max_shift == "widen" and track
+    guide = np.full(ntr, np.nan)
+    shift = np.zeros((ntr, K), dtype=np.int64)
+    outside = np.zeros((ntr, K), dtype=bool)          # shifted beyond the record's end
+    a_c = np.zeros(ntr)
+    if max_dvv > 0:
+        g = _mwcs_guide(R, C, fs, fmin, fmax, tmin, tmax, t0, t_last, max_dvv)
+        if g is not None:
+            ok = ~g["low_cc"]
+            hit = ok & g["at_bound"]
+            if hit.any():
+                raise ValueError(f"mwcs: the global stretch of trace(s) "
+                                 f"{np.flatnonzero(hit)[:10].tolist()} is at the bound "
+                                 f"±max_dvv = {max_dvv} (cc {float(g['cc'][hit][0]):.2f}): "
+                                 "the change may be larger; raise max_dvv")
+            guide = np.where(ok, g["dvv"], np.nan)
+            a_g = np.where(ok, -2 * g["dvv"] / (2 + g["dvv"]), 0.0)
+            _reach_check(a_g, times, np.zeros((ntr, K)), reach, search, widen, shift,
+                         outside, a_c, fs, starts, nw, n, "the global stretch guide")
+    for attempt in range(2):
+        out = _mwcs_pass(R, C, fs, fmin, fmax, smoothing, taper, pad, search, times, track,
+                         min_coherence, intercept, chunk, starts, nw, t0, time_reference,
+                         shift if shift.any() else None, a_c, outside)
+        resid = out["dt_over_t"][:, None] * out["lapse"] + out["intercept"][:, None] \
+            - shift / fs
+        fitted = np.isfinite(out["dt_over_t"])
+        if not np.any(fitted[:, None] & ~outside & (np.abs(resid) > reach)):
+            break
+        if attempt == 1:
+            raise ValueError("mwcs: after widening, the fitted delays still pass the largest "
+                             f"shift max_dt = {search:.4g} (the fit is not a line through "
+                             "the windows' delays); check the band and the records")
+        _reach_check(np.where(fitted, out["dt_over_t"], 0.0), times,
+                     np.where(fitted, out["intercept"], 0.0)[:, None] - shift / fs, reach,
+                     search, widen, shift, outside, a_c, fs, starts, nw, n, "the fitted line")
+    a_, ea = out["dt_over_t"], out["dt_over_t_error"]
+    dvv = dt_over_t_to_dvv(a_)
+    err = ea * 4 / (2 + a_) ** 2                     # |d dvv / d a|
+    params = {"method": "mwcs", "fs": fs, "window": window, "step": step, "fmin": fmin,
+              "fmax": fmax, "smoothing": smoothing, "min_coherence": float(min_coherence),
+              "tmin": tmin, "tmax": tmax, "t0": t0, "taper": float(taper), "pad": pad,
+              "max_dt": search, "intercept": bool(intercept), "search": search,
+              "track": bool(track), "time_reference": time_reference,
+              "window_samples": nw, "on_max_shift": on_max_shift, "max_dvv": max_dvv,
+              "model": "dt = t_cur - t_ref = a t (+ b); dvv = -2a/(2+a)"}
+    out.update({"dvv": dvv, "error": err, "shift": shift / fs, "widened": shift.any(axis=1),
+                "guide_dvv": guide, "params": params})
+    return out
+
+
+def _mwcs_guide(R: np.ndarray, C: np.ndarray, fs: float, fmin: float, fmax: float,
+                tmin: float, tmax: float, t0: float, t_last: float,
+                max_dvv: float) -> dict | None:
+    """Grid stretching of the band-passed records over the MWCS range (None when the
+    record is too short for it)."""
+    g_tmax = min(tmax, (t_last - 2 / fs) / (1 + max_dvv))
+    g_tmin = max(tmin, max(t0, 0.0) / (1 - max_dvv), 0.0)
+    # trial spacing: a delay error of at most 1/20 period at fmax at the end of the window
+    ng = int(np.clip(math.ceil(2 * max_dvv * g_tmax * fmax / 0.05) + 1, 101, 4001))
+    single = R.shape[0] == 1 or (R.strides[0] == 0)
+    try:
+        return stretching_batch(R[:1] if single else R, C, fs, tmin=g_tmin, tmax=g_tmax,
+                                max_stretch=max_dvv, n_stretch=ng, fmin=fmin, fmax=fmax,
+                                t0=t0, refine=False)
+    except ValueError:
+        return None
+
+
+def _reach_check(a: np.ndarray, times: np.ndarray, b: np.ndarray, reach: float,
+                 search: float, widen: bool, shift: np.ndarray, outside: np.ndarray,
+                 a_c: np.ndarray, fs: float, starts: np.ndarray, nw: int, n: int,
+                 what: str) -> None:
+    """Shift (in place) the current windows of the rows whose predicted residual delay
+    ``a t + b`` passes ``reach``, or raise when widening is off. Windows whose shifted
+    position would leave the record are marked in ``outside`` (left out of the fit)."""
+    pred = a[:, None] * times[None, :] + b
+    far = (np.abs(pred) > reach) & ~outside
+    rows = np.flatnonzero(far.any(axis=1))
+    if rows.size == 0:
+        return
+    r0 = rows[0]
+    k0 = int(np.argmax(far[r0]))
+    if not widen:
+        raise ValueError(f"mwcs: {what} puts the delay of trace {int(r0)} at "
+                         f"{float(pred[r0, k0] + shift[r0, k0] / fs):+.4g} at lapse time "
+                         f"{float(times[k0]):.4g}, beyond the reach of the largest shift "
+                         f"max_dt = {search:.4g} (less half a period); a window there would "
+                         "measure a wrong cycle. Raise max_dt (the window >= 4 max_dt) or "
+                         "let the windows follow the delay (on_max_shift='widen')")
+    total = pred[rows] + shift[rows] / fs
+    need = np.rint(total * fs).astype(np.int64)
+    # the shifted window must stay inside the record
+    s = np.clip(need, -starts[None, :], (n - nw) - starts[None, :])
+    shift[rows] = s
+    outside[rows] = s != need
+    a_c[rows] = a[rows]
+
+
+def _mwcs_pass(R: np.ndarray, C: np.ndarray, fs: float, fmin: float, fmax: float,
+               smoothing: int, taper: float, pad: int, search: float, times: np.ndarray,
+               track: bool, min_coherence: float, intercept: bool, chunk: int,
+               starts: np.ndarray, nw: int, t0: float, time_reference: str,
+               shift: np.ndarray | None, a_c: np.ndarray, outside: np.ndarray) -> dict:
+    """One measurement of every window and the δt(t) regression."""
+    ntr = C.shape[0]
+    K = len(starts)
     dt = np.empty((ntr, K))
     dterr = np.empty((ntr, K))
     wcoh = np.empty((ntr, K))
@@ -1168,19 +1576,22 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
         b = min(ntr, a + chunk)
         dt[a:b], dterr[a:b], wcoh[a:b], toff[a:b] = _mwcs_windows(
             R[a:b], C[a:b], starts, nw, fs, fmin, fmax, smoothing, taper, pad, search,
-            times, track, min_coherence, intercept)
+            times, track, min_coherence, intercept,
+            None if shift is None else shift[a:b], None if shift is None else a_c[a:b])
+    used = (wcoh >= min_coherence) & np.isfinite(dt)
+    used &= (np.abs(dt) < search * (1 - 1e-9)) & ~outside
+    half_shift = 0.0 if shift is None else 0.5 * shift      # midpoint of the two windows
     if time_reference == "energy":
-        T = t0 + (starts[None, :] + toff) / fs
+        T = t0 + (starts[None, :] + toff + half_shift) / fs
     elif time_reference == "centre":
-        T = np.broadcast_to(times, dt.shape)
+        T = np.broadcast_to(times, dt.shape) + half_shift / fs
     else:
         raise ValueError(f"time_reference = {time_reference!r} is invalid; allowed: "
                          "'energy', 'centre'")
+    if shift is not None:
+        dt = dt + shift / fs
     # floor the errors (noise-free data) so that the weights stay finite
-    floor = 1e-9 / fs
-    sig = np.maximum(dterr, floor)
-    used = (wcoh >= min_coherence) & np.isfinite(dt)
-    used &= np.abs(dt) < search * (1 - 1e-9)
+    sig = np.maximum(dterr, 1e-9 / fs)
     if np.any(T[used] <= 0) and not intercept:
         raise ValueError("window centres at lapse time <= 0 cannot enter a regression "
                          "through the origin; set tmin > t0 or intercept=True")
@@ -1190,21 +1601,13 @@ def mwcs_batch(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: 
     with np.errstate(invalid="ignore", divide="ignore"):
         coh_used = np.where(n_used > 0, (wcoh * used).sum(axis=1) / np.maximum(n_used, 1),
                             np.nan)
-    dvv = dt_over_t_to_dvv(a_)
-    err = ea * 4 / (2 + a_) ** 2                     # |d dvv / d a|
-    params = {"method": "mwcs", "fs": fs, "window": window, "step": step, "fmin": fmin,
-              "fmax": fmax, "smoothing": smoothing, "min_coherence": float(min_coherence),
-              "tmin": tmin, "tmax": tmax, "t0": t0, "taper": float(taper), "pad": pad,
-              "max_dt": None if max_dt is None else float(max_dt), "intercept": bool(intercept),
-              "search": search, "track": bool(track), "time_reference": time_reference,
-              "window_samples": nw,
-              "model": "dt = t_cur - t_ref = a t (+ b); dvv = -2a/(2+a)"}
-    return {"dvv": dvv, "error": err, "dt_over_t": a_, "dt_over_t_error": ea, "intercept": b_,
-            "coherence": coh_used, "n_used": n_used, "times": times, "lapse": T, "dt": dt,
-            "dt_error": dterr, "window_coherence": wcoh, "used": used, "params": params}
+    return {"dt_over_t": a_, "dt_over_t_error": ea, "intercept": b_, "coherence": coh_used,
+            "n_used": n_used, "times": times, "lapse": T, "dt": dt, "dt_error": dterr,
+            "window_coherence": wcoh, "used": used}
 
 
-def mwcs(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float, fmax: float,
+def mwcs(ref: Any, cur: Any, fs: float, window: float | None, step: float | None,
+         fmin: float, fmax: float,
          smoothing: int = 5, min_coherence: float = 0.5, tmin: float | None = None,
          tmax: float | None = None, t0: float = 0.0, **kwargs: Any) -> DvvResult:
     """MWCS on one pair of traces; see :func:`mwcs_batch` for the parameters.
@@ -1228,7 +1631,9 @@ def mwcs(ref: Any, cur: Any, fs: float, window: float, step: float, fmin: float,
                  "window_coherence": out["window_coherence"][0], "used": out["used"][0],
                  "dt_over_t": float(out["dt_over_t"][0]),
                  "dt_over_t_error": float(out["dt_over_t_error"][0]),
-                 "intercept": float(out["intercept"][0]), "n_used": int(out["n_used"][0])})
+                 "intercept": float(out["intercept"][0]), "n_used": int(out["n_used"][0]),
+                 "shift": out["shift"][0], "widened": bool(out["widened"][0]),
+                 "guide_dvv": float(out["guide_dvv"][0])})
 
 
 # ----------------------------------------------------------------------------- obspy wrappers
@@ -1257,66 +1662,155 @@ def trace_t0(trace: Any, origin: Any = None) -> float:
     return d
 
 
+def _common_span(ref_trace: Any, cur_trace: Any, t0r: float, t0c: float, fs: float,
+                 trim: bool) -> tuple[slice, slice, dict | None]:
+    """Sample ranges of the two traces over their common lapse-time span."""
+    nr, nc = ref_trace.stats.npts, cur_trace.stats.npts
+    off = (t0c - t0r) * fs                             # cur's first sample, in ref samples
+    k = round(off)
+    if abs(off - k) > 1e-3:
+        raise ValueError(f"the records' samples are not on one time grid: cur starts "
+                         f"{off:.4f} ref samples after ref; allowed: a whole number of "
+                         "samples (resample one first)")
+    if k == 0 and nr == nc:
+        return slice(0, nr), slice(0, nc), None
+    if not trim:
+        raise ValueError(f"different spans: ref {nr} samples, cur {nc} samples starting "
+                         f"{k} samples later; allowed: equal spans (or trim=True, the "
+                         "default: the common span is used)")
+    r0, c0 = max(0, k), max(0, -k)
+    n = min(nr - r0, nc - c0)
+    if n < 8:
+        raise ValueError(f"the records overlap on {max(n, 0)} samples (ref {nr}, cur {nc}, "
+                         f"offset {k}); allowed: >= 8")
+    info = {"ref": [r0, r0 + n], "cur": [c0, c0 + n], "samples": n,
+            "ref_npts": nr, "cur_npts": nc,
+            "note": "both records cut to their common lapse-time span (sample ranges "
+                    "[first, last+1) of each record)"}
+    return slice(r0, r0 + n), slice(c0, c0 + n), info
+
+
+def _band_from_traces(*trs: Any) -> float | None:
+    """The probe frequency (MHz) the traces of a cemgran probe carry, if they agree."""
+    fq = set()
+    for tr in trs:
+        cg = tr.stats.get("cemgran", None)
+        f = None if cg is None else cg.get("frequency_MHz", None)
+        if f is None or not np.isfinite(float(f)) or float(f) <= 0:
+            return None
+        fq.add(float(f))
+    return fq.pop() if len(fq) == 1 else None
+
+
+def default_units(*trs: Any) -> str:
+    """``"us"`` for cemgran traces (``stats.cemgran``: probe files and their exports,
+    simulated in µs and MHz), else ``"s"``."""
+    return "us" if all(tr.stats.get("cemgran", None) is not None for tr in trs) else "s"
+
+
+_STRETCHING_ONLY = ("max_stretch", "n_stretch", "refine", "oversample", "log_ratio",
+                    "prefilter", "corners", "min_cc")
+_MWCS_ONLY = ("window", "step", "smoothing", "min_coherence", "taper", "pad", "max_dt",
+              "intercept", "time_reference", "track", "on_max_shift", "max_dvv")
+
+
 def measure_pair(ref_trace: Any, cur_trace: Any, method: str = "stretching",
-                 units: str = "s", origin: Any = None, **params: Any) -> DvvResult:
+                 units: str | None = None, origin: Any = None, trim: bool = True,
+                 definition: str = "ratio", allow_low_cc: bool = False,
+                 **params: Any) -> DvvResult:
     """dv/v between two obspy Traces.
 
     Parameters
     ----------
     ref_trace, cur_trace : obspy.Trace
-        Same sampling rate, length and start time.
+        Same sampling rate, samples on one time grid.
     method : {"stretching", "mwcs"}
-    units : {"s", "us"}
+    units : {"s", "us"}, optional
         Unit of the time parameters (``tmin``, ``tmax``, ``window``, ``step``,
-        ``max_dt``; frequencies in Hz or MHz accordingly).
+        ``max_dt``; frequencies in Hz or MHz accordingly). Default
+        :func:`default_units`: µs for cemgran traces (probe files), else s.
     origin : UTCDateTime, optional
         Time of the excitation (lapse time 0); see :func:`trace_t0`.
+    trim : bool
+        Cut both records to their common lapse-time span (records of different states
+        differ in length as the sample thins); reported in ``params["trimmed"]``.
+        False: different spans are an error.
+    definition : str
+        Definition of the returned dv/v (:data:`DEFINITIONS`; default cemgran's exact
+        velocity ratio).
+    allow_low_cc : bool
+        Stretching: accept a cc after stretching below ``min_cc`` (:data:`LOW_CC`).
     **params
         Passed to :func:`stretching` or :func:`mwcs` (None values are dropped; ``tmax = 0``
-        means the end of the record, as in ``DvvConfig``). MWCS parameters not given take
-        the ``DvvConfig`` defaults (window 4 µs, step 1 µs, band 0.75-2.25 MHz, smoothing
-        5 bins, min_coherence 0.5), converted to ``units``.
+        means the end of the record, as in ``DvvConfig``); a parameter of the other
+        method is refused. MWCS: without ``fmin``/``fmax`` the band of a cemgran probe is
+        ``[0.5, 1.5] × its frequency``; without ``window``/``step``,
+        :func:`mwcs_defaults` (3 periods of fmin, half-window steps); smoothing 5 bins and
+        min_coherence 0.5 as ``DvvConfig``.
 
     Returns
     -------
     DvvResult
-        ``params`` also records both trace ids, their processing history and ``units``.
+        ``params`` also records both trace ids, their processing history, ``units``,
+        ``trimmed`` and the origin of every default (``defaults``).
     """
     if method not in ("stretching", "mwcs"):
         raise ValueError(f"method = {method!r} is invalid; allowed: 'stretching', 'mwcs'")
+    if units is None:
+        units = default_units(ref_trace, cur_trace)
     if units not in ("s", "us"):
         raise ValueError(f"units = {units!r} is invalid; allowed: 's', 'us'")
+    if definition not in DEFINITIONS:
+        raise ValueError(f"definition = {definition!r} is invalid; allowed: "
+                         + ", ".join(repr(k) for k in DEFINITIONS))
+    params = {k: v for k, v in params.items() if v is not None}
+    wrong = [k for k in params if k in (_MWCS_ONLY if method == "stretching"
+                                        else _STRETCHING_ONLY)]
+    if wrong:
+        raise ValueError(f"{', '.join(wrong)} do(es) not apply to {method}")
     sr, sc = ref_trace.stats, cur_trace.stats
     if abs(sr.sampling_rate - sc.sampling_rate) > 1e-9 * sr.sampling_rate:
         raise ValueError(f"different sampling rates: ref {sr.sampling_rate} Hz, cur "
                          f"{sc.sampling_rate} Hz; allowed: equal (resample one first)")
-    if sr.npts != sc.npts:
-        raise ValueError(f"different lengths: ref {sr.npts}, cur {sc.npts} samples; "
-                         "allowed: equal (trim first)")
     t0r, t0c = trace_t0(ref_trace, origin), trace_t0(cur_trace, origin)
-    if abs(t0r - t0c) > 0.5 / sr.sampling_rate:
-        raise ValueError(f"different start times: ref {t0r} s, cur {t0c} s after the origin; "
-                         "allowed: aligned traces")
+    jr, jc, trimmed = _common_span(ref_trace, cur_trace, t0r, t0c, sr.sampling_rate, trim)
     scale = 1e6 if units == "us" else 1.0
     fs = sr.sampling_rate / scale
-    t0 = t0r * scale
-    ref = np.asarray(ref_trace.data, float)
-    cur = np.asarray(cur_trace.data, float)
-    params = {k: v for k, v in params.items() if v is not None}
+    t0 = (t0r + jr.start / sr.sampling_rate) * scale
+    ref = np.asarray(ref_trace.data, float)[jr]
+    cur = np.asarray(cur_trace.data, float)[jc]
     if params.get("tmax") == 0:                        # DvvConfig: 0 = end of the record
         params.pop("tmax")
+    defaults = {}
     if method == "stretching":
-        res = stretching(ref, cur, fs, t0=t0, **params)
+        res = stretching(ref, cur, fs, t0=t0, allow_low_cc=allow_low_cc, **params)
+        if res.at_bound:
+            raise ValueError(f"stretching: the optimum {res.dvv:+.5f} (cc {res.cc:.3f}) is "
+                             f"on the search bound ±{res.params['max_stretch']:g}: the change "
+                             "may be beyond it; widen max_stretch (--max-stretch)")
     else:
         from .config import DvvConfig
 
         d = DvvConfig()
-        tsc = 1.0 if units == "us" else 1e-6             # config values are µs and MHz
-        for key, val in (("window", d.mwcs_window_us * tsc), ("step", d.mwcs_step_us * tsc),
-                         ("fmin", d.mwcs_fmin_MHz / tsc), ("fmax", d.mwcs_fmax_MHz / tsc),
-                         ("smoothing", d.mwcs_smoothing),
-                         ("min_coherence", d.mwcs_min_coherence)):
-            params.setdefault(key, val)
+        if "fmin" not in params and "fmax" not in params:
+            f = _band_from_traces(ref_trace, cur_trace)
+            if f is None:
+                raise ValueError("MWCS needs a frequency band: give fmin and fmax (--fmin, "
+                                 "--fmax) in " + ("MHz" if units == "us" else "Hz"))
+            fsc = 1.0 if units == "us" else 1e6          # MHz → the unit system's frequency
+            params["fmin"], params["fmax"] = 0.5 * f * fsc, 1.5 * f * fsc
+            defaults["band"] = f"[0.5, 1.5] × the probe frequency {f:g} MHz"
+        elif "fmin" not in params or "fmax" not in params:
+            raise ValueError(f"MWCS band: give both fmin and fmax (got only "
+                             f"{'fmin' if 'fmin' in params else 'fmax'})")
+        if "window" not in params:
+            defaults["window"] = f"{MWCS_PERIODS:g} periods of fmin"
+        if "step" not in params:
+            defaults["step"] = "half the window"
+        params["window"], params["step"] = mwcs_defaults(
+            params["fmin"], params["fmax"], params.get("window"), params.get("step"))
+        params.setdefault("smoothing", d.mwcs_smoothing)
+        params.setdefault("min_coherence", d.mwcs_min_coherence)
         res = mwcs(ref, cur, fs, t0=t0, **params)
     res.params.update({
         "units": {"time": "s" if units == "s" else "us",
@@ -1324,8 +1818,9 @@ def measure_pair(ref_trace: Any, cur_trace: Any, method: str = "stretching",
         "ref_id": ref_trace.id, "cur_id": cur_trace.id,
         "ref_processing": list(sr.get("processing", [])),
         "cur_processing": list(sc.get("processing", [])),
+        "trimmed": trimmed, "defaults": defaults,
     })
-    return res
+    return res.converted(definition) if definition != "ratio" else res
 
 
 # ----------------------------------------------------------------------------- doublet series

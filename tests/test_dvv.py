@@ -247,10 +247,14 @@ def test_sign_convention_both_ways(eps):
                           max_stretch=0.02, n_stretch=201)
     assert r2.dvv == pytest.approx(s.dvv, abs=1e-9)
     assert r2.params["units"] == {"time": "s", "frequency": "Hz"}
-    # MWCS defaults from DvvConfig (4 µs windows, 0.75-2.25 MHz), in either unit system
-    d_us = dvv.measure_pair(tr_r, tr_c, "mwcs", units="us", tmin=2, tmax=40)
-    d_s = dvv.measure_pair(tr_r, tr_c, "mwcs", units="s", tmin=2e-6, tmax=40e-6)
-    assert d_us.params["window"] == 4.0 and d_s.params["window"] == pytest.approx(4e-6)
+    # MWCS window and step from the band (3 periods of fmin, half-window steps), in
+    # either unit system
+    d_us = dvv.measure_pair(tr_r, tr_c, "mwcs", units="us", tmin=2, tmax=40, fmin=0.75,
+                            fmax=2.25)
+    d_s = dvv.measure_pair(tr_r, tr_c, "mwcs", units="s", tmin=2e-6, tmax=40e-6,
+                           fmin=0.75e6, fmax=2.25e6)
+    assert d_us.params["window"] == pytest.approx(4.0) and d_us.params["step"] == 2.0
+    assert d_s.params["window"] == pytest.approx(4e-6)
     assert d_s.dvv == pytest.approx(d_us.dvv, abs=1e-9)
 
 
@@ -388,9 +392,24 @@ def test_bug_regression_error_not_zero_on_noise_free_data():
 def test_stretching_flags_the_search_bound():
     f, ph = modes(1, 150, seed=51)
     ref, cur = coda(T50, f, ph)[0], coda(T50, f, ph, 0.03)[0]
+    # a change beyond the search range correlates badly: an error by default
+    with pytest.raises(ValueError, match=r"cc = 0\.\d+ .*on the search bound.*min_cc = 0\.5"):
+        dvv.stretching(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.01, n_stretch=101)
     with pytest.warns(RuntimeWarning, match="bound"):
-        r = dvv.stretching(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.01, n_stretch=101)
-    assert r.details["at_bound"]
+        r = dvv.stretching(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.01, n_stretch=101,
+                           allow_low_cc=True)
+    assert r.details["at_bound"] and r.at_bound and r.cc < dvv.LOW_CC
+    assert r.dvv == pytest.approx(0.01)
+    # the JSON says so without --details, and so it does when the optimum is inside
+    assert r.to_dict(details=False)["at_bound"] is True
+    inside = dvv.stretching(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.05, n_stretch=101)
+    assert inside.to_dict(details=False)["at_bound"] is False
+    tr_r = Trace(ref, header={"sampling_rate": FS * 1e6})
+    tr_c = Trace(cur, header={"sampling_rate": FS * 1e6})
+    with pytest.raises(ValueError, match="search bound"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        dvv.measure_pair(tr_r, tr_c, "stretching", units="us", tmin=2, tmax=40,
+                         max_stretch=0.01, n_stretch=101, allow_low_cc=True)
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -427,8 +446,12 @@ def test_bad_input_is_rejected_with_a_named_error():
     with pytest.raises(ValueError, match="sampling rates"):
         dvv.measure_pair(tr_r, tr_c, "stretching")
     tr_c = Trace(cur[:-1], header={"sampling_rate": 25e6})
-    with pytest.raises(ValueError, match="lengths"):
-        dvv.measure_pair(tr_r, tr_c, "mwcs", window=4e-6, step=1e-6, fmin=0.75e6, fmax=2.25e6)
+    with pytest.raises(ValueError, match="different spans.*trim=True"):
+        dvv.measure_pair(tr_r, tr_c, "mwcs", window=4e-6, step=1e-6, fmin=0.75e6, fmax=2.25e6,
+                         trim=False)
+    tr_c = Trace(cur, header={"sampling_rate": 25e6, "starttime": UTCDateTime(0) + 0.3e-7})
+    with pytest.raises(ValueError, match="not on one time grid"):
+        dvv.measure_pair(tr_r, tr_c, "stretching")
     with pytest.raises(ValueError, match="method"):
         dvv.measure_pair(tr_r, tr_r, "wavelet")
 
@@ -443,7 +466,9 @@ def test_result_to_dict_is_json_ready():
     assert len(d["details"]["dt"]) == len(d["details"]["times"])
     s = dvv.stretching(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.01, n_stretch=101)
     d = json.loads(json.dumps(s.to_dict(details=False)))
-    assert set(d) == {"dvv", "error", "cc", "method", "params"}
+    assert set(d) == {"dvv", "error", "cc", "method", "params", "definition",
+                      "definition_formula", "at_bound"}
+    assert d["definition"] == "ratio" and d["at_bound"] is False
     assert d["params"]["max_stretch"] == 0.01
 
 

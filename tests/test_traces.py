@@ -167,10 +167,10 @@ def test_measure_pair_on_probe_streams(tmp_path):
     assert m.dvv == pytest.approx(eps, abs=5e-5)
     assert m.params["ref_id"] == "CG.R0000..SYY" and m.params["t0"] == pytest.approx(DT)
     assert "probe_to_stream" in m.params["cur_processing"][0]
-    # a trace shifted by one sample is rejected (not aligned)
+    # a trace shifted by half a sample is rejected (not on the same time grid)
     c = b.copy()
-    c.stats.cemgran.t0_us += DT
-    with pytest.raises(ValueError, match="start times"):
+    c.stats.cemgran.t0_us += DT / 2
+    with pytest.raises(ValueError, match="not on one time grid"):
         dvv.measure_pair(a, c, "stretching", units="us")
 
 
