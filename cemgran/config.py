@@ -1,6 +1,6 @@
 """Typed run configuration: dataclasses, TOML in and out, presets, validation.
 
-Units follow the FreeFEM programs (see DESIGN.md): lengths in mm, times in µs,
+Units are those of the FreeFEM programs: lengths in mm, times in µs,
 stresses and moduli in MPa unless a name says otherwise (``E_GPa``), densities
 in kg/m³, frequencies in MHz. Strains are fractions (0.0158, not 1.58 %).
 
@@ -214,6 +214,13 @@ class MeshConfig:
 class LoadingConfig:
     """Quasi-static edometric compression.
 
+    The ``paper-x`` figures quoted for the step-control settings were measured on the
+    sample of the reference results (``docs/results.md``): a whole loading with the
+    setting changed (``--set loading.<name>=<value>``), or the loading program restarted
+    from one of its checkpoints with the setting changed on its command line
+    (``FreeFem++ -nw quasistatic.edp -restart <step> -<option> <value>`` in a copy of the
+    run's ``loading/``, where the step is named).
+
     Attributes
     ----------
     axis : str
@@ -249,48 +256,54 @@ class LoadingConfig:
         other; what is left of it on each side kept, the beads then in contact there) as
         long as no body is set free: the kept mesh in no more pieces, joined by edges,
         than before (``edp/erosion.idp``, ``erodeCutBridges``). False, the default: such
-        an erosion is refused and the run stops there (px32 at 1.911 %, bond 100610, in
-        session 19); ``paper-x`` sets it since session 20.
+        an erosion is refused and the run stops there, naming the bond. ``paper-x`` sets
+        it: without it its loading stopped at 1.911 %, on a crushed triangle whose
+        erosion would break bond 100610 through.
     sliver_quality : float
         A bond triangle whose quality ``2 A / P²`` (equilateral 0.096) is below this is
         eroded, within the same cap: at the start of every load step, and when the ALE
         motion of an increment would turn it over (instead of the increment being halved
         step after step). 0 (the default): erosion only as the last resort. ``paper-x``
-        sets 1e-3: from px20's checkpoints its step 36 then passes without a re-mesh
-        (511k dofs kept instead of 693k) and steps 58-61 take 14, 13, 6, 6 Newton
-        iterations instead of 18, 22, 28, 38 (see also ``slivers_before``). On the
+        sets 1e-3: its loading program restarted from the same checkpoints with
+        ``-sliver-quality 1e-3`` instead of 0 passes step 36 without a re-mesh (511k dofs
+        kept instead of 693k) and takes 14, 13, 6, 6 Newton iterations for steps 58-61
+        instead of 18, 22, 28, 38 (see also ``slivers_before``). On the
         two-bead squeezed bond of the tests it stops the loading at 2.4-2.6 % instead of
         reaching 3 %.
     stall_iterations : int
         An increment is cut when this many Newton iterations have not brought its
         residual 10 % below its best while it is above 1e-3, whatever the iteration
         matrix (0, the default: only the elastic fallback's own rule, 20 iterations).
-        8 made ``paper-x``'s steps 35-36 from px23's checkpoint 30 take 68 and 117
-        iterations instead of 119 and 153 (the same states); ``paper-x`` sets 8 since
-        session 17, with ``sliver_flips`` (px28, the README).
+        ``paper-x`` sets 8: its loading restarted from the checkpoint of step 30 then
+        takes 68 and 117 iterations for steps 35-36 instead of 119 and 153, to the same
+        states.
     slivers_before : bool
         Also erode the bond slivers below ``sliver_quality`` at the start of every load
         step (False, the default: only those an ALE motion would turn over). On
-        ``paper-x`` it made step 36 take 7 iterations instead of 153 (px23's checkpoint
-        30), but the full run px24 stopped at 1.37 % after a balance that failed
-        following such an erosion, and its 0.8 % state's probes crashed (session 15).
+        ``paper-x`` restarted from the checkpoint of step 30 it makes step 36 take 7
+        iterations instead of 153, but a whole ``paper-x`` loading with it stopped at
+        1.37 %, on a balance that failed after such an erosion: no preset sets it.
     sliver_flips : bool
         Repair a bond sliver below ``sliver_quality`` by flipping its longest edge with
         the neighbouring triangle of the same bond (``edp/flip.idp``) before any erosion
         of it, at the start of a step (with ``slivers_before``) and when an ALE motion
-        would turn it over; the slivers a flip cannot mend are eroded as before. An eroded
-        sliver leaves a void the material then goes through (px24: 2.5e-4 mm2 folded over
-        after the 1.6e-6 mm2 eroded from bond 100366). False, the default; ``paper-x``
-        sets it (without ``slivers_before``): px28 flipped 38 slivers and eroded none to
-        1.59 %, past the 1.37-1.39 % where the runs with ``slivers_before`` stopped.
+        would turn it over; the slivers a flip cannot mend are eroded. An eroded
+        sliver leaves a void the material then goes through (on ``paper-x`` with
+        ``slivers_before``, 2.5e-4 mm² folded over after 1.6e-6 mm² had been eroded from
+        bond 100366). False, the default; ``paper-x`` sets it, without
+        ``slivers_before``: its loadings that eroded slivers stopped at 1.37-1.39 %, and
+        with the flips (and the contact and last-resort settings below off) it flipped 38
+        slivers and eroded none up to 1.59 %.
     contact_geometric : int
         The body-to-body contact pairs' tangent (``edp/contact.idp``): 0 (the default) the
         frozen one, ``kPen l_s c cᵀ``, the pair's normal and projection held within an
         iteration; 1 the full one, differentiated by central differences of a pair's
         force; 2 the frozen one until the relative residual is below 1e-2, then the full
-        one. 2 passed ``paper-x``'s step 94 from px28's checkpoint 90 in 106 iterations
-        and 2 cuts, where px28 (0) stopped after 7 cuts (session 18, the README); 1 made
-        step 35 worse (session 13).
+        one. On ``paper-x`` without ``contact_skip_junction``, restarted from the
+        checkpoint of step 90, 2 passes step 94 in 106 iterations and 2 cuts where 0 stops
+        after 7 cuts; 1 takes more iterations than 0 in step 35. With
+        ``contact_skip_junction`` the frozen tangent, which needs no differencing, passes
+        there.
     contact_lock : bool
         Where the active body-contact pairs change from one Newton iteration to the next
         and back and the increment stalls, solve it for the set of pairs active then,
@@ -303,9 +316,9 @@ class LoadingConfig:
         ``contactSkipJunction``): as the cement is squeezed out along the bead the two
         surfaces leave the junction at a closing angle, and such a node is within the
         clearance of the other segment by geometry alone. False, the default; ``paper-x``
-        sets it since session 19: from px28's state at step 94, step 95 then passed in 54
-        iterations without a cut (11 active pairs instead of 24), where it had failed with
-        every variant of the lock and of the pairs' tangent.
+        sets it: restarted from the same state at step 94, its step 95 passes in 54
+        iterations without a cut (11 active pairs instead of 24), where it fails without
+        it with every variant of ``contact_lock`` and ``contact_geometric``.
     unbalanced_residual : float
         The last resort before the loading stops on an increment halved ``max_cuts``
         times: when its attempt at the smallest increment does not converge either, the
@@ -320,16 +333,17 @@ class LoadingConfig:
         larger increment), the halvings are not helping: the kept attempt is committed
         then, if balanced below ``unbalanced_residual``, rather than after ``max_cuts``
         halvings (counted as ``program_unbalanced_stagnant``). 0, the default: off.
-        ``paper-x`` sets 0.95 since session 21: px37's step 95 was halved six times at
-        best residuals 0.00864, 0.00852, 0.00846, 0.00843, 0.00841, 0.00840, and then
-        every 1/64 of the step was committed unbalanced at 0.0084 apart.
+        ``paper-x`` sets 0.95: without it, its step 95 was halved six times at best
+        residuals 0.00864, 0.00852, 0.00846, 0.00843, 0.00841, 0.00840, and then every
+        1/64 of the step was committed unbalanced, at 0.0084, one after the other.
     unbalanced_stagnation_floor : float
         With ``unbalanced_stagnation``: halvings count as not helping only while the kept
         attempt's residual is at least this; below it the increment is halved on, as
-        without the rule. 0, the default: no floor. ``paper-x`` sets 2.5e-3 since session
-        23: px40's step 36 was committed after one halving at 1.33e-3, where px37 (no
-        rule) had converged after five cuts, and its path then stopped at 1.732 %; the
-        commits on px37's path that took it to 2.17 % (steps 95-108) were at 0.0049-0.0092.
+        without the rule. 0, the default: no floor. ``paper-x`` sets 2.5e-3: with the
+        rule and no floor its step 36 was committed after one halving at 1.33e-3, where
+        without the rule it converges after five cuts, and the loading then stopped at
+        1.732 %; the commits that take it to 2.17 % (steps 95-108) are at 0.0049-0.0092,
+        above the floor.
     max_iterations : int
         Newton iterations per step before the step is cut.
     tolerance : float
@@ -487,27 +501,27 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
         "loading.sliver_quality": 1e-3,
-        # px28 (session 17) went past where px24, px25 and px27 (with slivers_before)
-        # stopped, 1.37-1.39 %, flipping 38 slivers and eroding none (README)
+        # slivers mended by flips (eroding one leaves a void the material goes through)
+        # and stalled increments cut early: see LoadingConfig for the measured effect
         "loading.stall_iterations": 8,
         "loading.sliver_flips": True,
-        # session 19: px28's step 95 passed once the pairs next to bond-bead junctions were
-        # left out; a step whose every halving still fails is committed at its best
-        # attempt if that is balanced to 1e-2 (counted), rather than stopping the run
+        # step 95 passes only with the pairs next to bond-bead junctions left out; a step
+        # whose every halving still fails is committed at its best attempt if that is
+        # balanced to 1e-2 (counted), rather than stopping the run
         "loading.contact_skip_junction": True,
         "loading.unbalanced_residual": 1e-2,
-        # session 21: px37's step 95 stayed at a residual of 0.0084 through six halvings
-        # (README, "Paper-scale results"): committed once halving stops helping
+        # step 95 stays at a residual of 0.0084 through six halvings: committed once
+        # halving stops helping
         "loading.unbalanced_stagnation": 0.95,
-        # session 23: but not below 2.5e-3, where px40's step 36 was committed (1.33e-3)
-        # and px37's path converged
+        # but not below 2.5e-3: step 36, at 1.33e-3 after one halving, converges when
+        # halved on, and committing it there leads the loading to stop at 1.732 %
         "loading.unbalanced_stagnation_floor": 2.5e-3,
-        # session 20: px32 stopped at 1.911 % on a crushed triangle whose erosion would
-        # have broken bond 100610 through; a bond may be so if no body is set free
+        # at 1.911 % the erosion of a crushed triangle breaks bond 100610 through; a bond
+        # may be so if no body is set free
         "loading.erosion_cut_bridges": True,
-        # session 22: px39e's steps 96-109 alone took 6455 CPU-s (steps 98, 106 and 108
-        # 1405, 1086 and 1432); with px37's 9744 to step 97 the loading passes the default
-        # 4-hour limit on this 2-core machine
+        # the loading takes 2 h 36 min wall on an otherwise quiet 2-core machine
+        # (docs/performance.md), longer beside other jobs: the default 4-hour limit
+        # leaves too little margin
         "loading.timeout_s": 12 * 3600.0,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
@@ -526,7 +540,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.n_steps": 40,
         "loading.states": (0.0, 0.002, 0.004, 0.008, 0.012, 0.0158),
         # Re-mesh only a distorted mesh: the stress transfer of adaptmesh leaves the
-        # packing out of equilibrium and the next steps stop converging (see README).
+        # packing out of equilibrium and the next steps stop converging.
         "loading.adapt_every": 0,
         "loading.checkpoint_every": 5,
         "probe.n_receivers": 200,
