@@ -246,3 +246,83 @@ def test_a_reference_that_fails_is_left_out_with_a_warning(block_run, monkeypatc
     assert [p.parent.name for p in again] == ["initial-1.5-x", "e0.0300-1.5-x"]
     assert not stale.exists()
     assert "no reference for a uniform re-mesh at 1.5 MHz along x" in capsys.readouterr().err
+
+
+# One bottom vertex of the state (the one nearest x = 1) pushed 0.5 µm past the bottom
+# wall, its two edges free surface: a wall contact as the loading's penalty leaves it.
+PUSH_ONE_BOTTOM_VERTEX = """
+int iv = -1;
+for (int i = 0; i < Th.nv; i++)
+    if (abs(Th(i).y) < 1e-12 && (iv < 0 || abs(Th(i).x - 1) < abs(Th(iv).x - 1))) iv = i;
+real[int] mids(2);
+int nm = 0;
+for (int k = 0; k < Th.nbe; k++)
+    if (Th.be(k)[0] == iv || Th.be(k)[1] == iv)
+        mids[nm++] = 0.5 * (Th(Th.be(k)[0]).x + Th(Th.be(k)[1]).x);
+Th = change(Th, flabel = (label == 1 && (abs(x - mids[0]) < 1e-9 || abs(x - mids[1]) < 1e-9))
+                         ? 6 : label);
+fespace P1h(Th, P1);
+P1h push = 0;
+push[][iv] = -5e-4;
+Th = movemesh(Th, [x, y + push]);
+"""
+
+
+def test_a_state_past_the_receiving_wall_is_probed_like_the_undisturbed_one(block_run):
+    # The issue's state: a node 0.5 µm past the receiving wall made the mesh's lowest y
+    # -0.5 µm. The stage finds the wall planes from the state's strain, not from that.
+    cfg, out = block_run
+    make_state(out, "e0.0100", "0", 0.01)
+    ref = probe_stage(cfg, out, "e0.0100", 1.5, "y", tag="-undisturbed")
+    make_state(out, "e0.0100", "0", 0.01, more=PUSH_ONE_BOTTOM_VERTEX)
+    path = probe_stage(cfg, out, "e0.0100", 1.5, "y")
+    pr = read_probe(path)
+    a = pr["attrs"]
+    assert a["fem_contact_edges_bottom"] == 2
+    assert a["fem_material_gap_bottom_mm"] == pytest.approx(-5e-4, rel=1e-9)
+    assert a["fem_wall_y0"] == 0 and a["fem_wall_y1"] == pytest.approx(0.99, rel=1e-12)
+    assert a["thickness_mm"] == pytest.approx(0.99, rel=1e-12)
+    assert np.all(pr["receiver_region"] == 100001)
+    assert pr["receiver_offset"].min() < -2.5e-4
+    # a node moved by 0.5 µm moves the arrival by at most 0.5 µm / c: 0.05 % of the transit
+    assert velocity(path) == pytest.approx(velocity(ref), rel=5e-4)
+
+
+def test_a_probe_that_records_nothing_is_an_error(block_run):
+    # The sample lifted 5 µm off the receiving wall, its bottom now free surface: nothing
+    # touches that wall, and the probe is an error, not a velocity.
+    from cemgran.probing import NoSignalError
+
+    cfg, out = block_run
+    lift = "Th = movemesh(Th, [x, 0.005 + y * (1 - 0.005 / 0.995)]);\n" \
+           "int[int] free = [1, 6];\nTh = change(Th, label = free);"
+    make_state(out, "e0.0050", "0", 0.005, more=lift)
+    with pytest.raises(NoSignalError, match=r"state e0\.0050 at 1\.5 MHz along y: none of the "
+                                            r"50 receivers .*bottom wall \(y = 0 mm\).*0\.005 mm"):
+        probe_stage(cfg, out, "e0.0050", 1.5, "y")
+    assert not (out / "probes" / "e0.0050-1.5-y" / "probe.h5").exists()
+
+
+def test_a_state_whose_flats_are_off_its_walls_is_refused(block_run):
+    # A mesh compressed by 1 % stored as the 2 % state: its top flat lies 0.01 mm above
+    # the piston's plane, and wall contacts found against that plane would be wrong.
+    cfg, out = block_run
+    make_state(out, "e0.0200", "0", 0.01)
+    with pytest.raises(ValueError, match=r"state e0\.0200: a wall flat lies 0\.01 mm"):
+        probe_stage(cfg, out, "e0.0200", 1.5, "y")
+
+
+def test_state_walls_take_the_strain_the_loading_wrote(tmp_path):
+    from cemgran.probing import WallPlanes, state_walls
+
+    cfg = preset("paper")
+    assert state_walls(cfg, tmp_path, "initial") == WallPlanes(0.0, 30.0, 0.0, 10.0)
+    d = tmp_path / "loading" / "states" / "e0.0051"
+    d.mkdir(parents=True)
+    assert state_walls(cfg, tmp_path, "e0.0051").top == pytest.approx(10 * (1 - 0.0051))
+    # the strain of the step the loading stored the state at, not the state's name
+    (d / "fields.txt").write_text("strain 0.0051234567890123456 d_int 0\n")
+    assert state_walls(cfg, tmp_path, "e0.0051").top == 10 * (1 - 0.0051234567890123456)
+    x = with_value(cfg, "loading.axis", "x")
+    assert state_walls(x, tmp_path, "e0.0051") == WallPlanes(0.0, 30 * (1 - 0.0051234567890123456),
+                                                             0.0, 10.0)
