@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import filecmp
 import os
 import re
 import shutil
@@ -31,13 +32,37 @@ import jinja2
 
 from .store import atomic_write_text, digest
 
-ROOT = Path(__file__).resolve().parent.parent
-TEMPLATE_DIR = ROOT / "templates"
-EDP_DIR = ROOT / "edp"
-# The project's own FreeFEM plugins: C++ sources in edp/plugin/, built on first use into
-# build/freefem/ and copied beside every program that loads them.
+PACKAGE_DIR = Path(__file__).resolve().parent
+ROOT = PACKAGE_DIR.parent
+
+
+def _source_dir(name: str) -> Path:
+    """``templates/`` or ``edp/``: inside the installed package (a wheel carries them as
+    ``cemgran/templates``, ``cemgran/edp``), else the checkout's top-level folder."""
+    installed = PACKAGE_DIR / name
+    return installed if installed.is_dir() else ROOT / name
+
+
+TEMPLATE_DIR = _source_dir("templates")
+EDP_DIR = _source_dir("edp")
+# The project's own FreeFEM plugins: C++ sources in edp/plugin/, built on first use and
+# copied beside every program that loads them.
 PLUGIN_SOURCE_DIR = EDP_DIR / "plugin"
-PLUGIN_BUILD_DIR = ROOT / "build" / "freefem"
+
+
+def _plugin_build_dir() -> Path:
+    """Where plugins are built: ``$CEMGRAN_BUILD_DIR``, else ``build/freefem`` in a checkout,
+    else ``$XDG_CACHE_HOME/cemgran/freefem`` (``~/.cache``) for an installed package.
+    Builds are named by their source's hash, so checkouts of other versions can share it."""
+    if os.environ.get("CEMGRAN_BUILD_DIR"):
+        return Path(os.environ["CEMGRAN_BUILD_DIR"])
+    if (ROOT / "pyproject.toml").is_file() and os.access(ROOT, os.W_OK):
+        return ROOT / "build" / "freefem"
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "cemgran" / "freefem"
+
+
+PLUGIN_BUILD_DIR = _plugin_build_dir()
 
 # freefem++.pref accepts no comments: Debian's /etc/freefem++.pref points to a
 # directory that does not exist (/usr/lib/ff++/4.9), these two lines fix it.
@@ -308,7 +333,7 @@ def build_plugin(name: str) -> Path:
     Returns
     -------
     Path
-        ``build/freefem/<name>.so``.
+        :func:`plugin_library`: ``<build dir>/<name>-<source hash>.so``.
 
     Raises
     ------
@@ -317,8 +342,8 @@ def build_plugin(name: str) -> Path:
         installs it) or the compilation fails; the message holds the compiler's output.
     """
     src = PLUGIN_SOURCE_DIR / f"{name}.cpp"
-    lib = PLUGIN_BUILD_DIR / f"{name}.so"
-    if lib.is_file() and lib.stat().st_mtime >= src.stat().st_mtime:
+    lib = plugin_library(name)
+    if lib.is_file():
         return lib
     compiler = shutil.which("ff-c++")
     if compiler is None:
@@ -329,7 +354,7 @@ def build_plugin(name: str) -> Path:
     PLUGIN_BUILD_DIR.mkdir(parents=True, exist_ok=True)
     with open(PLUGIN_BUILD_DIR / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if lib.is_file() and lib.stat().st_mtime >= src.stat().st_mtime:
+        if lib.is_file():
             return lib
         work = PLUGIN_BUILD_DIR / f".{name}.{os.getpid()}"
         shutil.rmtree(work, ignore_errors=True)
@@ -348,6 +373,13 @@ def build_plugin(name: str) -> Path:
     return lib
 
 
+def plugin_library(name: str) -> Path:
+    """The build of plugin ``name`` for its present source:
+    ``<build dir>/<name>-<sha256 of the source, 16 digits>.so``."""
+    src = PLUGIN_SOURCE_DIR / f"{name}.cpp"
+    return PLUGIN_BUILD_DIR / f"{name}-{digest(src.read_bytes())[:16]}.so"
+
+
 def build_all_plugins() -> list[Path]:
     """Build every plugin of ``edp/plugin/`` (what ``make install`` runs)."""
     return [build_plugin(src.stem) for src in sorted(PLUGIN_SOURCE_DIR.glob("*.cpp"))]
@@ -356,8 +388,8 @@ def build_all_plugins() -> list[Path]:
 def install_plugin(name: str, directory: str | Path) -> Path:
     """Put the up-to-date build of plugin ``name`` in ``directory`` (FreeFEM loads ``./``)."""
     lib = build_plugin(name)
-    dest = Path(directory) / lib.name
-    if not dest.is_file() or dest.stat().st_mtime < lib.stat().st_mtime:
+    dest = Path(directory) / f"{name}.so"
+    if not dest.is_file() or not filecmp.cmp(lib, dest, shallow=False):
         tmp = dest.with_name(f".{dest.name}.{os.getpid()}")
         shutil.copy2(lib, tmp)
         os.replace(tmp, dest)

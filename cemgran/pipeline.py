@@ -77,9 +77,9 @@ class StageError(RuntimeError):
 
 # The source files whose text makes each stage's result, relative to the project root:
 # a change to any of them (a fix of the loading's Newton iteration, of the wave program,
-# of a figure) makes the stage and the ones after it run again. Before session 13 the
-# keys held the configuration only, and a run made with older code was taken as up to
-# date, a loading that had stopped short included.
+# of a figure) makes the stage and the ones after it run again. Keys of the configuration
+# alone would take a run made with older code as up to date, a loading that had stopped
+# short included.
 STAGE_SOURCES = {
     "pack": ("cemgran/packing.py",),
     "mesh": ("cemgran/meshing.py",),
@@ -95,10 +95,16 @@ STAGE_SOURCES = {
 
 def source_digest(stage: str) -> str:
     """A digest of the text of the source files stage ``stage`` depends on."""
-    from .freefem import ROOT
+    from .freefem import EDP_DIR, PACKAGE_DIR, TEMPLATE_DIR
 
-    files = sorted({f for pattern in STAGE_SOURCES[stage] for f in ROOT.glob(pattern)})
-    return digest({str(f.relative_to(ROOT)): f.read_text() for f in files})
+    # a checkout's top-level folders, or the installed package's own copies of them
+    where = {"cemgran": PACKAGE_DIR, "templates": TEMPLATE_DIR, "edp": EDP_DIR}
+    texts = {}
+    for pattern in STAGE_SOURCES[stage]:
+        top, rest = pattern.split("/", 1)
+        for f in where[top].glob(rest):
+            texts[f"{top}/{f.relative_to(where[top])}"] = f.read_text()
+    return digest(dict(sorted(texts.items())))
 
 
 def stage_keys(cfg: RunConfig) -> dict[str, str]:

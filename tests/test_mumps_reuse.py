@@ -106,7 +106,9 @@ def test_a_stale_build_is_rebuilt_and_a_compile_error_is_reported(tmp_path, monk
     n = len(calls)
     assert freefem.build_plugin("broken") == lib and len(calls) == n   # up to date: kept
     os.utime(src_dir / "broken.cpp", (lib.stat().st_mtime + 10,) * 2)
-    freefem.build_plugin("broken")
-    assert len(calls) == n + 1                                         # stale: rebuilt
+    assert freefem.build_plugin("broken") == lib and len(calls) == n   # same source: kept
+    (src_dir / "broken.cpp").write_text("// ok\n// cemgran-build: -DX\n// changed\n")
+    assert freefem.build_plugin("broken") != lib
+    assert len(calls) == n + 1                                         # new source: rebuilt
     dest = freefem.install_plugin("broken", tmp_path)
     assert dest.read_text() == "built"
