@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 BOND_CLASSES = ("x", "y", "other")
-_BOND_TAG0 = 100001                                      # FreeFEM region of bond 0 (COMMON.md)
+_BOND_TAG0 = 100001         # FreeFEM region of bond 0; bond j is 100001 + j (cemgran.meshing)
 
 
 def d_macro(v: Any, v0: float, strain: Any) -> np.ndarray | float:

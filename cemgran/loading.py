@@ -205,24 +205,26 @@ def _labels(run_dir: Path) -> dict:
 
 
 # The rounding of the contact force near the clearance (mm, edp/contact.idp's contactBand).
-# 0: with 0.25 um the paper run's step 71 took 20 Newton iterations instead of 77, but its
-# step 60 (the re-mesh at 1.2 %) no longer converged (the balancing solve stalled at a
-# residual of 0.0085, then every halving at 0.96-0.02), where the unrounded law passed
-# (benchmarks/bench_contact_band.py on the same checkpoints, session 6; a session-7 restart
-# of the current program from that checkpoint did not pass it either: see the README).
+# 0: with 0.25 um the paper preset's step 71, whose pairs switch on and off, took 20 Newton
+# iterations instead of 77, but its step 60 (the re-mesh at 1.2 %) did not converge (the
+# balancing solve stalled at a residual of 0.0085, then every halving at 0.96-0.02), where
+# the unrounded law passed (benchmarks/bench_contact_band.py from the run's checkpoints,
+# --bands 0,2.5e-4).
 CONTACT_BAND_MM = 0.0
 # How deep, mm, a Newton correction may drive a contact node into another body before it is
 # scaled down (edp/contact.idp's contactMaxDepth; 0: no limit).
 CONTACT_MAX_DEPTH_MM = 0.0
 # How many times a Newton correction is solved again with the contact pairs it would close
-# (edp/contact.idp's contactPredictPasses; 0: never). On paper-x from px16's checkpoint 40,
-# steps 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
+# (edp/contact.idp's contactPredictPasses; 0: never). On paper-x restarted from the
+# checkpoint of step 40 (the loading program's -restart 40, -contact-predict 4 or 0), steps
+# 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
 CONTACT_PREDICT_PASSES = 4
 # The contact pairs' tangent (edp/contact.idp's contactGeometric): 0 the frozen one, kPen
 # l_s c c^T; 1 the full one, by central differences of a pair's force; 2 the frozen one
-# until the residual is below 1e-2, then the full one. On paper-x step 36 (px19's
-# checkpoint 35) an attempt with 3 active pairs took 31 iterations frozen, 15 with 2 (the
-# residual falling by 0.14 an iteration below 1e-2 instead of 0.7); 1 made step 35 worse.
+# until the residual is below 1e-2, then the full one. On paper-x restarted from the
+# checkpoint of step 35, an attempt of step 36 with 3 active pairs took 31 iterations
+# frozen, 15 with 2 (the residual falling by 0.14 an iteration below 1e-2 instead of 0.7);
+# 1 took more iterations than 0 in step 35.
 # The configuration's loading.contact_geometric sets it; an argument overrides that.
 
 
@@ -302,12 +304,15 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         mesh motion; 0: erosion only as the last resort).
     fail_after_crush : bool
         Testing: every attempt of a step after one whose converged move would crush the
-        mesh fails to converge, as px37's halvings of step 98 did; the last resort then
-        erodes what that move crushes (``quasistatic.edp.j2``, ``crushLevel``).
+        mesh fails to converge, as the halvings of a hard ``paper-x`` step can (its step 98
+        converged whole but inverted a bond triangle, then no halving converged); the
+        last resort then erodes what that move crushes (``quasistatic.edp.j2``,
+        ``crushLevel``).
     tangent_plugin : bool
         The tangent refilled in place by the project's plugin while the mesh topology
         stays (``edp/tangent.idp``), True, the default; False: FreeFEM's varf assembles
-        it every time, as before session 23 (for comparisons).
+        it every time, equal to round-off and 1.86 times slower on the ``small`` loading
+        (``benchmarks/bench_loading.py --modes consistent,varf``), for comparisons.
     """
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "

@@ -268,7 +268,9 @@ def erosion_record(f: h5py.File) -> dict:
 
 
 def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
-    """``summary.json``: the issue's keys plus the comparison with the paper."""
+    """``summary.json``: the run's measured values (M0, the first plastic and damage
+    strains, the states, the doublet, the anisotropy of an ``x`` loading) and the
+    comparison with the paper."""
     info = analysis.get("loading", {})
     values = run_values(cfg, out, analysis)
     return {

@@ -328,7 +328,7 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
         assert f[f"states/{name}"].attrs["strain"] == pytest.approx(error_strain, rel=1e-5)
         assert f["curve/strain"][-1] == pytest.approx(error_strain, rel=1e-5)
     # measured: the stop came in step 9 after 3/64 of it were committed; that partial
-    # step has its row, at the state's strain (the ERROR line no longer counts it twice)
+    # step has its row, at the state's strain, once (the ERROR line adds no second one)
     curve = read_curve(tmp_path / "loading" / "curve.txt")
     assert int(curve["step"][-1]) == int(error.group(1))
     assert curve["strain"][-2] < error_strain < curve["strain"][-2] + 0.001
@@ -475,9 +475,10 @@ def test_halvings_that_stop_helping_commit_the_larger_increment_at_once(tmp_path
 def test_halvings_below_the_stagnation_floor_go_on_to_the_last_cut(tmp_path):
     """With ``loading.unbalanced_stagnation_floor`` above every residual the case reaches,
     halvings never count as not helping: each increment goes through all ``max_cuts``
-    halvings, as without the rule, before the last resort commits it (px40's step 36
-    was committed after one halving at 1.33e-3, where five cuts converged on px37's
-    path). The same case as the test above, where every increment stops after one."""
+    halvings, as without the rule, before the last resort commits it (the floor is there
+    because ``paper-x``'s step 36, committed after one halving at 1.33e-3 with no floor,
+    converges after five cuts). The same case as the test above, where every increment
+    stops after one."""
     d = tmp_path / "floor"
     over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
             "loading.unbalanced_stagnation": 1e-30,
@@ -507,9 +508,10 @@ def test_halvings_below_the_stagnation_floor_go_on_to_the_last_cut(tmp_path):
 def test_an_unbalanced_attempt_that_would_crush_the_mesh_is_not_committed_again(tmp_path):
     """The last resort commits the kept attempt; when its move would distort the mesh the
     increment is halved and tried again. The kept attempt must not come back at the end
-    of those halvings: from level 0 it did, for ever (px37's step 98, session 21). Here
-    every move counts as distorting (a distortion ratio of 1 - 1e-6): the loading stops
-    on the cuts, no kept attempt committed twice."""
+    of those halvings: kept, it would come back after the halvings of every retry, for
+    ever (``paper-x``'s step 98 with ``-unbalanced-residual 0.03``). Here every move
+    counts as distorting (a distortion ratio of 1 - 1e-6): the loading stops on the
+    cuts, no kept attempt committed twice."""
     from cemgran.freefem import FreeFemError
 
     d = tmp_path / "crush"
@@ -528,13 +530,13 @@ def test_an_unbalanced_attempt_that_would_crush_the_mesh_is_not_committed_again(
 
 
 def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(tmp_path):
-    """px37's step 98: the whole increment converged but its move inverted a bond
-    triangle, and every halving, started afresh, failed to converge; the loading stopped.
-    The last resort now erodes what the converged move would crush and tries that
-    increment again. Here the halvings are made to fail (``fail_after_crush``) on the
-    squeezed bond: without the rule the loading stops at the first crush (step 8, 0.8 %);
-    with it (measured) the crushed corner, 4 triangles, is eroded and the loading goes on
-    to step 13, where the next erosion would pass the cap."""
+    """As in ``paper-x``'s step 98, the whole increment converges but its move inverts a
+    bond triangle, and every halving, started afresh, fails to converge. The last resort
+    erodes what the converged move would crush and tries that increment again. Here the
+    halvings are made to fail (``fail_after_crush``) on the squeezed bond: without the
+    rule the loading stops at the first crush (step 8, 0.8 %); with it (measured) the
+    crushed corner, 4 triangles, is eroded and the loading goes on to step 13, where the
+    next erosion would pass the cap."""
     from cemgran.loading import LoadingIncomplete
 
     cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.05)

@@ -335,7 +335,7 @@ def _vertex_program(tmp_path):
 def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
     # A wedge's tip moved into an L-shaped body past its reflex corner V = (1, 1), where
     # it projects onto neither of the corner's segments: the pair pushes it towards V by
-    # kPen l_s (|T - V| + c). Before session 18 it carried no force at all there.
+    # kPen l_s (|T - V| + c); a pair over neither segment would carry no force at all.
     head, cases, pairs, _ = _vertex_program(tmp_path)
     k, c, tip, corner = head["kPen"], head["clearance"], int(head["tip"]), int(head["corner"])
     assert len(cases) == 5
@@ -396,9 +396,10 @@ def test_a_locked_contact_set_holds_its_pairs_as_springs_until_it_is_updated(tmp
 def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back_exactly(
         tmp_path):
     # Two bodies whose free surfaces overlap: savemesh (bamg) refuses the mesh, as it
-    # refused paper-x's last state. A patch of px24's step 40, a bond piece overlapping the
-    # rest of its bond across an eroded sliver's void: savemesh writes it without 19 of its
-    # 54 triangles (px24's checkpoint lost 8 so, and readmesh of it crashed). A mesh of
+    # refused paper-x's last state. A patch of a paper-x state at step 40 (eroded with
+    # loading.slivers_before), a bond piece overlapping the rest of its bond across an
+    # eroded sliver's void: savemesh writes it without 19 of its 54 triangles (the whole
+    # state's savemesh file lost 8 so, and readmesh of that file crashed). A mesh of
     # triangles below gmshload's area floor. WriteGmshMesh and ReadMeshAnyFormat give back
     # the same vertices, triangles, regions and edges.
     from cemgran.probing import mesh_file_format, read_freefem_mesh
@@ -569,8 +570,8 @@ def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(t
     # 2.8e-4, 1.5e-5, 4.4e-7, ...). With a budget of 5 it is still converging when the
     # budget runs out: mechanics.idp grants 10 more (the residual below 1e-3 and halved
     # over the last 4 iterations), where plain cutting would lose the whole attempt (on
-    # paper-x, px19, step 36 was cut at residuals of 9e-6 and 1.4e-6, 8 times in all, and
-    # the run stopped). With a budget of 1 (residual 0.095) there is no grace.
+    # paper-x without it, step 36 was cut at residuals of 9e-6 and 1.4e-6, 8 times in all,
+    # and the run stopped). With a budget of 1 (residual 0.095) there is no grace.
     prog = _program(tmp_path, "verify_contact.edp")
     args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0",
             "-predict", "4"]
@@ -610,7 +611,7 @@ def test_an_increment_stuck_above_1e_3_is_cut_after_stall_iterations(tmp_path):
     # Plain Newton on the step of the tests above never gets below 0.66; the elastic
     # fallback's own rule gives up after 20 iterations. mechanics.idp's stall rule for any
     # iteration matrix (stallAnyIters, paper-x's loading.stall_iterations) gives up after
-    # 6: on paper-x step 35 (px23) attempts sat at 0.05-0.9 for 28 and 39 iterations, the
+    # 6: on paper-x's step 35 attempts sat at 0.05-0.9 for 28 and 39 iterations, the
     # halved increment then converging in 5. A converging step (the predicted one: 0.66,
     # 0.095, 2.8e-4, ...) is not touched, even with a rule of 3.
     prog = _program(tmp_path, "verify_contact.edp")

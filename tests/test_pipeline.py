@@ -199,8 +199,8 @@ def test_a_change_of_a_stage_source_runs_it_and_the_later_stages_again(tmp_path,
 
 @pytest.mark.parametrize("stop", [KeyboardInterrupt(), SystemExit(143)])
 def test_an_interrupted_or_killed_stage_says_how_to_resume(tmp_path, fake_stages, stop):
-    # Ctrl-C, or a kill: the CLI turns SIGTERM into SystemExit(143) (px23, killed during
-    # its loading, had left no word of it in run.log)
+    # Ctrl-C, or a kill: the CLI turns SIGTERM into SystemExit(143) (a process that dies
+    # of the signal itself leaves no word of it in run.log)
     calls, table = fake_stages
 
     def interrupted(cfg, out, **kw):
