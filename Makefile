@@ -9,8 +9,9 @@ JOBS ?= 2
 
 # Debian packages: FreeFEM (with its MUMPS and gmsh plugins, and the idp includes) and
 # OpenBLAS, which MUMPS's factorisations run on (one thread, as the project runs one FreeFEM
-# process per core; faster than Debian's reference BLAS: see bench_blas.py in the README);
-# the MUMPS headers and g++ to build the project's FreeFEM plugin (edp/plugin/).
+# process per core; twice as fast as Debian's reference BLAS on a factorisation of 696k
+# dofs: benchmarks/bench_blas.py, docs/performance.md); the MUMPS headers and g++ to build
+# the project's FreeFEM plugin (edp/plugin/).
 APT_PACKAGES := freefem++ libfreefem++ libfreefem++-dev libopenblas0-serial libmumps-seq-dev g++
 
 .PHONY: install apt demo test test-all bench clean

@@ -4,7 +4,7 @@ Newton iterations, remeshes and peak memory, for the three iteration matrices
 consistent tangent without the body-to-body contact (mode ``no-contact``), and for the
 consistent tangent with FreeFEM's own forms instead of the project's plugin (mode
 ``varf``: the tangent, the displacement gradient and the internal force assembled by
-FreeFEM every time, as before session 23).
+FreeFEM every time, the loading program's ``-tangent-plugin 0``).
 
     python benchmarks/bench_loading.py [--preset small] [--steps 12] [--dir /tmp/bench]
     python benchmarks/bench_loading.py --modes consistent,no-contact --steps 40

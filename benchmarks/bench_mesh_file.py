@@ -4,8 +4,8 @@
 
 Reads ``RUN_DIR/loading/states/<state>/mesh.msh`` (a loading snapshot, any format), then
 writes and reads it back ``--repeat`` times each way: ``WriteGmshMesh`` +
-``ReadMeshAnyFormat`` (MSH 2.2, what every state, checkpoint and re-mesh round trip uses
-since session 16) and ``savemesh`` + ``readmesh`` (bamg's, used before). Prints the median
+``ReadMeshAnyFormat`` (MSH 2.2, what every state, checkpoint and re-mesh round trip uses)
+and ``savemesh`` + ``readmesh`` (bamg's, for comparison). Prints the median
 CPU seconds of each write and read, the file sizes and the triangles each read gave back.
 Where savemesh's file holds fewer triangles than the mesh (see mesh_file.idp), readmesh is
 not tried. Not a pass/fail test.

@@ -28,7 +28,9 @@ from pathlib import Path
 from cemgran.config import load_config
 from cemgran.probing import probe_stage, read_probe
 
-TARGETS = {("paper", 0.15): 120.0, ("paper", 1.5): 600.0}   # s (issue 4)
+# Budgets of one probe of the ``paper`` sample: wall time, s, by frequency (MHz), and peak
+# resident memory of its FreeFEM process, MiB; a probe past either is printed as a MISS.
+TARGETS = {("paper", 0.15): 120.0, ("paper", 1.5): 600.0}
 MEMORY_TARGET_MIB = 8 * 1024
 
 
