@@ -180,6 +180,16 @@ def cmd_dvv(args) -> int:
     from .dvv import measure_pair
     from .traces import read_stream
 
+    own = {"stretching": ("max_stretch", "no_filter", "allow_low_cc"),
+           "mwcs": ("window", "step", "max_shift", "on_max_shift")}
+    other = "mwcs" if args.method == "stretching" else "stretching"
+    given = [k for k in own[other] if getattr(args, k) not in (None, False)]
+    if given:
+        opt = "--" + given[0].replace("_", "-")
+        print(f"cemgran dvv: {opt} applies to --method {other} only, not {args.method}",
+              file=sys.stderr)
+        return 2
+
     def _one(path: str):
         st = read_stream(path, summed=args.receiver is None)
         if args.receiver is not None:
@@ -192,18 +202,40 @@ def cmd_dvv(args) -> int:
         return st[0]
 
     ref, cur = _one(args.ref), _one(args.cur)
-    params = {k: v for k, v in dict(tmin=args.tmin, tmax=args.tmax, fmin=args.fmin,
-                                    fmax=args.fmax, window=args.window, step=args.step,
-                                    max_stretch=args.max_stretch).items() if v is not None}
-    result = measure_pair(ref, cur, method=args.method, units=args.units, **params)
+    params = dict(tmin=args.tmin, tmax=args.tmax, fmin=args.fmin, fmax=args.fmax)
+    if args.method == "stretching":
+        params.update(max_stretch=args.max_stretch, prefilter=not args.no_filter)
+    else:
+        params.update(window=args.window, step=args.step, max_dt=args.max_shift,
+                      on_max_shift=args.on_max_shift)
+    result = measure_pair(ref, cur, method=args.method, units=args.units,
+                          trim=not args.no_trim, definition=args.definition,
+                          allow_low_cc=args.allow_low_cc,
+                          **{k: v for k, v in params.items() if v is not None})
     d = result.to_dict(details=args.details)
     if args.json:
         print(json.dumps(d, indent=2))
-    else:
-        quality = (f"cc = {d['cc']:.4f}" if d.get("cc") is not None
-                   else f"coherence = {d.get('coherence') or float('nan'):.4f}")
-        print(f"dv/v = {100 * d['dvv']:+.4f} % ± {100 * d['error']:.4f} % "
-              f"({args.method}, {quality})")
+        return 0
+    quality = (f"cc = {d['cc']:.4f}" if d.get("cc") is not None
+               else f"coherence = {d.get('coherence') or float('nan'):.4f}")
+    print(f"dv/v = {100 * d['dvv']:+.4f} % ± {100 * d['error']:.4f} % "
+          f"({args.method}, {quality}, definition {d['definition']}: "
+          f"{d['definition_formula']})")
+    prm = d["params"]
+    u = prm["units"]
+    if prm.get("trimmed"):
+        tr = prm["trimmed"]
+        print(f"trimmed to the common span of {tr['samples']} samples: ref [{tr['ref'][0]}, "
+              f"{tr['ref'][1]}) of {tr['ref_npts']}, cur [{tr['cur'][0]}, {tr['cur'][1]}) of "
+              f"{tr['cur_npts']}")
+    if args.method == "mwcs":
+        print(f"window {prm['window']:.4g} {u['time']}, step {prm['step']:.4g} {u['time']}, "
+              f"band {prm['fmin']:.4g}-{prm['fmax']:.4g} {u['frequency']}, largest shift "
+              f"{prm['max_dt']:.4g} {u['time']}"
+              + ("; the current windows followed delays beyond it"
+                 if result.details.get("widened") else ""))
+    for key, how in prm.get("defaults", {}).items():
+        print(f"default {key}: {how}")
     return 0
 
 
@@ -295,19 +327,44 @@ def make_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("dvv", help="dv/v between two traces (probe.h5, cemgran exports, or "
-                       "any file obspy reads)")
+                       "any file obspy reads)", description="dv/v of CUR with respect to REF "
+                       "(positive: CUR is faster). Definitions, defaults and checks: "
+                       "docs/dvv.md.")
     p.add_argument("ref", help="reference trace file")
     p.add_argument("cur", help="current trace file")
     p.add_argument("--method", choices=("stretching", "mwcs"), default="stretching")
-    p.add_argument("--units", choices=("s", "us"), default="s",
-                   help="unit of the time options (frequencies in Hz with s, MHz with us)")
+    p.add_argument("--units", choices=("s", "us"), default=None,
+                   help="unit of the time options (frequencies in Hz with s, MHz with us); "
+                   "default: us for cemgran files (probe.h5 and its exports), else s")
     for name, what in (("tmin", "start of the lapse-time window"),
                        ("tmax", "end of the lapse-time window (0: end of record)"),
-                       ("fmin", "lowest frequency"), ("fmax", "highest frequency"),
-                       ("window", "MWCS window length"), ("step", "MWCS window step")):
+                       ("fmin", "lowest frequency (stretching: band-pass and error; "
+                        "MWCS: the phase fit; default for a probe: 0.5 × its frequency)"),
+                       ("fmax", "highest frequency (default for a probe: 1.5 × its "
+                        "frequency)"),
+                       ("window", "MWCS window length (default: 3 periods of fmin)"),
+                       ("step", "MWCS window step (default: half the window)")):
         p.add_argument(f"--{name}", type=float, help=what)
+    p.add_argument("--max-shift", type=float, dest="max_shift",
+                   help="MWCS: largest delay searched in a window (default: a quarter of "
+                   "the window)")
+    p.add_argument("--on-max-shift", choices=("widen", "error"), default=None,
+                   dest="on_max_shift", help="MWCS: a delay beyond the largest shift makes "
+                   "the current windows follow it (widen, default) or is an error")
     p.add_argument("--max-stretch", type=float, dest="max_stretch",
-                   help="largest |dv/v| searched by stretching")
+                   help="stretching: largest |dv/v| searched (default 0.05)")
+    p.add_argument("--no-filter", action="store_true", dest="no_filter",
+                   help="stretching: do not band-pass the records with --fmin/--fmax "
+                   "(they are, by default: Butterworth, 4 corners, zero phase)")
+    p.add_argument("--allow-low-cc", action="store_true", dest="allow_low_cc",
+                   help="stretching: accept a correlation after stretching below 0.5")
+    p.add_argument("--definition", choices=("ratio", "log", "dt_over_t", "dt_over_t_mid"),
+                   default="ratio", help="ratio: v_cur/v_ref - 1 (default); log: "
+                   "ln(v_cur/v_ref) (SeisMIC); dt_over_t: -dt/t (MSNoise); dt_over_t_mid: "
+                   "-dt/t at the midpoint lapse time")
+    p.add_argument("--no-trim", action="store_true", dest="no_trim",
+                   help="records of different spans are an error (default: both are cut "
+                   "to their common span, and the cut is reported)")
     p.add_argument("--receiver", type=int, help="receiver index in a multi-trace file "
                    "(default: a probe.h5 is summed over its receivers)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

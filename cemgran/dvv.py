@@ -556,8 +556,8 @@ class _Spline3:
     """Cubic B-spline interpolants of many rows, evaluated with derivatives.
 
     Coefficients from ``scipy.ndimage.spline_filter1d`` (mirror boundaries), turned once
-    into the power-basis cubic of every sample interval, stored as 4 contiguous numbers:
-    an evaluation is one gather and a Horner scheme. ``shared=True`` (a single row) serves
+    into the power-basis cubic of every sample interval (one table per power): an
+    evaluation is four gathers and a Horner scheme. ``shared=True`` (a single row) serves
     positions of any number of rows (one reference against many current traces).
     """
 
@@ -565,8 +565,11 @@ class _Spline3:
         coef = ndi.spline_filter1d(Y, order=3, axis=1, mode="mirror")
         c = np.pad(coef, ((0, 0), (1, 2)), mode="reflect")        # taps i-1 .. i+2
         c0, c1, c2, c3 = (c[:, k:k + Y.shape[1]] for k in range(4))
-        self.p = np.stack([(c0 + 4 * c1 + c2) / 6, (c2 - c0) / 2, (c0 - 2 * c1 + c2) / 2,
-                           (-c0 + 3 * c1 - 3 * c2 + c3) / 6], axis=2).reshape(-1, 4)
+        a3 = (-c0 + 3 * c1 - 3 * c2 + c3) / 6
+        # value a0 + f(a1 + f(a2 + f a3)), derivative a1 + f(2a2 + 3 f a3), second 2a2 + 6 f a3
+        self.p = [((c0 + 4 * c1 + c2) / 6).ravel(), ((c2 - c0) / 2).ravel(),
+                  ((c0 - 2 * c1 + c2) / 2).ravel(), a3.ravel(), (c0 - 2 * c1 + c2).ravel(),
+                  (3 * a3).ravel(), (6 * a3).ravel()]
         self.n = Y.shape[1]
         self.shared = bool(shared)
 
@@ -582,13 +585,13 @@ class _Spline3:
         if not self.shared:
             r = np.arange(x.shape[0]) if rows is None else np.asarray(rows)
             i += (r * self.n).reshape((-1,) + (1,) * (x.ndim - 1))
-        a = np.take(self.p, i, axis=0)                               # (..., 4)
-        a0, a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-        out = [a0 + f * (a1 + f * (a2 + f * a3))]
+        p0, p1, p2, p3, q2, q3, s3 = self.p
+        out = [p0.take(i) + f * (p1.take(i) + f * (p2.take(i) + f * p3.take(i)))]
         if deriv >= 1:
-            out.append(a1 + f * (2 * a2 + 3 * f * a3))
+            b2, b3 = q2.take(i), q3.take(i)
+            out.append(p1.take(i) + f * (b2 + f * b3))
         if deriv >= 2:
-            out.append(2 * a2 + 6 * f * a3)
+            out.append(b2 + f * s3.take(i))
         return out
 
 
@@ -696,7 +699,8 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     ``[-max_stretch, max_stretch]``; the best trial is then refined to the continuous
     maximum by Newton steps on the correlation of the current trace with the reference
     evaluated by cubic B-spline interpolation (analytic derivatives), iterated until the
-    step is below 1e-9 (quadratic convergence: two or three steps).
+    next correction is below a hundredth of the error bar (quadratic convergence: two
+    steps, rarely three).
 
     Grid stage: in log time ``u = ln t`` a stretch is a shift, so the correlation at all
     trial stretches is a cross-correlation computed by FFT for every trace at once
@@ -851,6 +855,12 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     # Newton steps are bounded by the u step (in eps): the grid maximum, interpolated
     # between u samples, lies within half a step of the true one
     step_max = max(eps_grid[1] - eps_grid[0], du)
+    if fmin is not None:
+        fc = np.full(ntr, 0.5 * (fmin + fmax))
+        bw = np.full(ntr, fmax - fmin)
+    else:
+        fc, bw = _spectral_centroid(Rw0, fs)
+        fc, bw = np.broadcast_to(fc, (ntr,)).copy(), np.broadcast_to(bw, (ntr,)).copy()
     cc_grid = np.empty((ntr, n_stretch))
     eps = np.empty(ntr)
     cc = np.empty(ntr)
@@ -874,19 +884,16 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
         c_out = cg[np.arange(b - a), k]
         if refine:
             spl = spl_shared if single else _Spline3(R[a:b])
+            # converged once the next correction is below 1 % of the error bar
+            tol = 0.01 * weaver_error(np.clip(c_out, 0.05, 1 - 1e-12), tmin, tmax, fc[a:b],
+                                      bw[a:b])
             e, c_out, n_newton[a:b] = _newton_refine(spl, Cc[a:b], cnorm[a:b], tw, e, t0, fs,
-                                                     step_max, max_stretch)
+                                                     step_max, max_stretch, tol)
         cc[a:b] = c_out
         eps[a:b] = e
     kbest = np.argmax(cc_grid, axis=1)
     at_bound = (kbest == 0) | (kbest == n_stretch - 1) | (np.abs(eps) >= max_stretch
                                                         * (1 - 1e-9))
-    if fmin is not None:
-        fc = np.full(ntr, 0.5 * (fmin + fmax))
-        bw = np.full(ntr, fmax - fmin)
-    else:
-        fc, bw = _spectral_centroid(Rw0, fs)
-        fc, bw = np.broadcast_to(fc, (ntr,)).copy(), np.broadcast_to(bw, (ntr,)).copy()
     err = weaver_error(cc, tmin, tmax, fc, bw)
     params = {"method": "stretching", "fs": fs, "tmin": tmin, "tmax": tmax,
               "max_stretch": max_stretch, "n_stretch": n_stretch, "fmin": fmin, "fmax": fmax,
@@ -903,15 +910,18 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
 
 def _newton_refine(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
                    e: np.ndarray, t0: float, fs: float, step_max: float, bound: float,
-                   tol: float = 1e-9, max_steps: int = 8
+                   tol: Any = 1e-9, max_steps: int = 8
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Newton iterations to the continuous maximum of the direct correlation.
 
     Each step is bounded by ``step_max`` (a concave-down guard: where the curvature is
-    not negative the step goes uphill by ``step_max``); rows stop once their step is
-    below ``tol``. Returns the stretches, the correlation there (from the last step's
-    quadratic model, exact to far below the noise once converged) and the steps taken.
+    not negative the step goes uphill by ``step_max``). A row stops once the next
+    correction, ``ω d²`` after a step ``d`` (quadratic convergence; ``ω = sqrt(-c''/c)``,
+    the correlation's angular frequency in eps), is below ``tol`` (scalar or per row).
+    Returns the stretches, the correlation there (from the last step's quadratic model,
+    exact to far below the noise once converged) and the steps taken.
     """
+    tol = np.broadcast_to(np.asarray(tol, float), e.shape)
     e = e.copy()
     cc = np.empty(len(e))
     steps = np.zeros(len(e), dtype=np.int64)
@@ -927,7 +937,10 @@ def _newton_refine(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndar
         e[act] = new
         cc[act] = c0 + c1 * d + 0.5 * c2 * d * d
         steps[act] += 1
-        act = act[np.abs(d) > tol]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            omega = np.sqrt(np.where(c2 < 0, -c2 / np.abs(c0), np.inf))
+            done = (np.abs(d) < 1e-14) | (omega * d * d < tol[act])
+        act = act[~done]
         if act.size == 0:
             break
     return e, cc, steps
@@ -938,23 +951,32 @@ def _direct_cc(spl: _Spline3, Cc: np.ndarray, cnorm: np.ndarray, tw: np.ndarray,
                rows: np.ndarray | None = None) -> list[np.ndarray]:
     """Pearson correlation of centred current windows with ref(t(1+eps)), eps (n,),
     and its first and second derivatives with respect to eps when ``deriv = 2``;
-    ``rows`` picks the interpolants of ``spl`` (default: one per row, in order)."""
+    ``rows`` picks the interpolants of ``spl`` (default: one per row, in order).
+
+    Written with sums only: ``Cc`` is centred, so the stretched reference needs no
+    centring in its products with it, and its own variance and derivatives follow from
+    its sums (fewer passes over the samples than centring each term)."""
     x = ((tw[None, :] * (1 + eps[:, None])) - t0) * fs
     vals = spl(x, deriv=deriv, rows=rows)
-    r = vals[0] - vals[0].mean(axis=1, keepdims=True)
-    N = (r * Cc).sum(axis=1)
-    E = (r * r).sum(axis=1)
+    m = tw.size
+
+    def dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.einsum("ij,ij->i", u, v)
+
+    v0 = vals[0]
+    s0 = v0.sum(axis=1)
+    N = dot(v0, Cc)
+    E = dot(v0, v0) - s0 * s0 / m
     cc = N / (np.sqrt(E) * cnorm)
     if deriv == 0:
         return [cc]
     tws = tw * fs                                      # d x / d eps
-    r1 = vals[1] * tws
-    r1 -= r1.mean(axis=1, keepdims=True)
-    r2 = vals[2] * tws * tws
-    r2 -= r2.mean(axis=1, keepdims=True)
-    N1, N2 = (r1 * Cc).sum(axis=1), (r2 * Cc).sum(axis=1)
-    E1 = 2 * (r * r1).sum(axis=1)
-    E2 = 2 * ((r1 * r1).sum(axis=1) + (r * r2).sum(axis=1))
+    w1 = vals[1] * tws                                 # d r / d eps
+    w2 = vals[2] * (tws * tws)                         # d² r / d eps²
+    s1, s2 = w1.sum(axis=1), w2.sum(axis=1)
+    N1, N2 = dot(w1, Cc), dot(w2, Cc)
+    E1 = 2 * (dot(v0, w1) - s0 * s1 / m)
+    E2 = 2 * (dot(w1, w1) - s1 * s1 / m + dot(v0, w2) - s0 * s2 / m)
     g = E ** -0.5
     g1 = -0.5 * E ** -1.5 * E1
     g2 = 0.75 * E ** -2.5 * E1 * E1 - 0.5 * E ** -1.5 * E2

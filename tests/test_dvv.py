@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.interpolate
 from obspy import Trace, UTCDateTime
 from obspy.signal.regression import linear_regression
 
@@ -676,3 +677,172 @@ def test_figure_12_shows_the_initial_state_on_each_kind_of_mesh_used_as_a_refere
     figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4], tmp_path / "g12.png")
     assert not [ln for ln in saved[1].axes[0].lines if "reference" in ln.get_label()]
     assert saved[1].axes[1].get_ylabel() == "dV/V (%)"
+
+
+# ----------------------------------------------------------------------------- any pair of records
+
+
+@pytest.mark.parametrize("seed", [80, 82])
+def test_mwcs_delay_beyond_the_largest_shift_is_followed_or_refused(seed):
+    """True -1.96 % on 200 µs records with 4 µs windows: from 50 µs on the delay passes a
+    quarter window (the default largest shift), where a window's search only holds wrong
+    cycles; the fit through them came out near 0 or positive. The windows now follow the
+    delay (the sign and the value are right), or the measurement is refused."""
+    eps = -0.0196
+    t = np.arange(0, 200, 1 / FS)
+    f, ph = modes(1, 200, seed=seed)
+    rng = np.random.default_rng(seed)
+    ref = coda(t, f, ph, tau=100)[0] + 0.05 * rng.standard_normal(len(t))
+    cur = coda(t, f, ph, eps, tau=100)[0] + 0.05 * rng.standard_normal(len(t))
+    kw = {"tmin": 60}
+    m = dvv.mwcs(ref, cur, FS, 4, 1, 0.75, 2.25, **kw)
+    assert m.details["widened"]
+    assert abs(m.dvv - eps) < 4 * m.error and m.error < 2e-5
+    assert np.max(np.abs(m.details["shift"])) > 1.0          # µs: beyond max_dt = 1
+    with pytest.raises(ValueError, match=r"beyond the reach of the largest shift max_dt = 1"):
+        dvv.mwcs(ref, cur, FS, 4, 1, 0.75, 2.25, on_max_shift="error", **kw)
+    # a larger largest shift (and window) measures it without moving the windows
+    w = dvv.mwcs(ref, cur, FS, 20, 5, 0.75, 2.25, max_dt=5, **kw)
+    assert not w.details["widened"] and abs(w.dvv - eps) < 4 * w.error
+    # widening never silently skips: track=False cannot follow, so it refuses
+    with pytest.raises(ValueError, match="max_dt"):
+        dvv.mwcs(ref, cur, FS, 4, 1, 0.75, 2.25, track=False, **kw)
+
+
+def test_mwcs_window_and_step_default_from_the_band_in_any_units():
+    """100 Hz records, band 2-8 Hz, no window given: 3 periods of fmin (1.5 s), half-window
+    steps. The simulation's 4 µs was the default whatever the data ("0 samples")."""
+    fs_hz = 100.0
+    t = np.arange(0, 60, 1 / fs_hz)                       # s
+    rng = np.random.default_rng(5)
+    f = rng.normal(5.0, 1.2, 200)
+    ph = rng.uniform(0, 2 * np.pi, 200)
+    eps = 2e-3
+
+    def sig(e):
+        ts = t * (1 + e)
+        return np.cos(2 * np.pi * f[:, None] * ts + ph[:, None]).sum(0) * np.exp(-ts / 30)
+
+    tr_r = Trace(sig(0.0), header={"sampling_rate": fs_hz, "starttime": UTCDateTime(0)})
+    tr_c = Trace(sig(eps), header={"sampling_rate": fs_hz, "starttime": UTCDateTime(0)})
+    r = dvv.measure_pair(tr_r, tr_c, "mwcs", fmin=2, fmax=8, tmin=1)
+    assert r.params["units"] == {"time": "s", "frequency": "Hz"}
+    assert r.params["window"] == pytest.approx(1.5) and r.params["step"] == pytest.approx(0.75)
+    assert r.params["max_dt"] == pytest.approx(0.375)
+    assert set(r.params["defaults"]) == {"window", "step"}
+    assert r.dvv == pytest.approx(eps, abs=5e-5)
+    # no band on plain traces: one message about the band, not about a window
+    with pytest.raises(ValueError, match=r"MWCS needs a frequency band: give fmin and fmax"):
+        dvv.measure_pair(tr_r, tr_c, "mwcs")
+    with pytest.raises(ValueError, match="do.*not apply to stretching"):
+        dvv.measure_pair(tr_r, tr_c, "stretching", window=2.0)
+    with pytest.raises(ValueError, match="do.*not apply to mwcs"):
+        dvv.measure_pair(tr_r, tr_c, "mwcs", fmin=2, fmax=8, max_stretch=0.02)
+
+
+def _brute_force_optimum(ref, cur, fs, tmin, tmax, centre, half=1e-3, step=1e-6):
+    """Maximum of the direct correlation on a 1e-6 grid, with an independent interpolant
+    (quintic spline) of the reference."""
+    t = np.arange(len(ref)) / fs
+    spl = scipy.interpolate.make_interp_spline(t, ref, k=5)
+    w = (t >= tmin - 1e-9) & (t <= tmax + 1e-9)
+    tw, c = t[w], cur[w] - cur[w].mean()
+    grid = centre + np.arange(-half, half + step / 2, step)
+    R = spl(tw[None, :] * (1 + grid[:, None]))
+    R -= R.mean(axis=1, keepdims=True)
+    cc = (R @ c) / np.sqrt((R * R).sum(axis=1) * (c @ c))
+    return float(grid[np.argmax(cc)])
+
+
+@pytest.mark.parametrize("seed", [200, 202])
+def test_stretching_optimum_is_continuous_not_stuck_on_the_grid(seed):
+    """A 12 µs record with a band: the grid stage's log-time step (1/(4 fmax t)) is 9e-3,
+    90 trial spacings. A refinement that moves one trial spacing stops on a trial value
+    (+0.250 % and +0.220 % here, 0.6 and 0.5 error bars from the optimum); the Newton
+    steps reach the continuous maximum: within 0.2 error bars (in fact 1e-8) of a
+    brute-force search on a 1e-6 grid."""
+    eps, noise = 2.58e-3, 0.05
+    t = np.arange(0, 12.04, 0.04)                         # 302 samples at 25 MHz
+    f, ph = modes(1, 150, seed=seed)
+    rng = np.random.default_rng(seed + 100)
+    ref, cur = coda(t, f, ph, tau=6)[0], coda(t, f, ph, eps, tau=6)[0]
+    ref = ref + noise * ref.std() * gaussian_noise(rng, 1, len(t), 1 / 1.5)[0]
+    cur = cur + noise * ref.std() * gaussian_noise(rng, 1, len(t), 1 / 1.5)[0]
+    kw = {"tmin": 1.0, "tmax": 11.0, "max_stretch": 0.05, "n_stretch": 1001, "fmin": 0.75,
+          "fmax": 2.25, "prefilter": False}
+    r = dvv.stretching(ref, cur, FS, **kw)
+    brute = _brute_force_optimum(ref, cur, FS, 1.0, 11.0, r.dvv)
+    assert abs(r.dvv - brute) < 0.2 * r.error
+    assert abs(r.dvv - brute) < 2e-6
+    assert abs(r.dvv - eps) < 3 * r.error
+    assert r.details["n_newton"] <= 4
+
+
+def test_bandpass_is_obspy_zero_phase_bandpass():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((3, 2000))
+    ours = dvv.bandpass(x, FS, 0.75, 2.25)
+    for row, y in zip(x, ours):
+        tr = Trace(row.copy(), header={"sampling_rate": FS * 1e6})
+        tr.filter("bandpass", freqmin=0.75e6, freqmax=2.25e6, corners=4, zerophase=True)
+        np.testing.assert_allclose(y, tr.data, rtol=0, atol=1e-12 * np.abs(tr.data).max())
+    one_way = dvv.bandpass(x, FS, 0.75, 2.25, zerophase=False)
+    assert np.max(np.abs(one_way - ours)) > 0.1 * np.abs(ours).max()
+    with pytest.raises(ValueError, match="corners"):
+        dvv.bandpass(x, FS, 0.75, 2.25, corners=0)
+
+
+def test_stretching_with_a_band_filters_the_records_first():
+    """Low-frequency noise outside the band: with fmin/fmax the records are band-passed
+    (the result is that of the filtered records), and the estimate is then unbiased."""
+    f, ph = modes(1, 200, seed=91)
+    rng = np.random.default_rng(92)
+    lo = np.linspace(0.05, 0.4, 30)
+
+    def low_noise():
+        p = rng.uniform(0, 2 * np.pi, lo.size)
+        return np.cos(2 * np.pi * lo[:, None] * T50[None, :] + p[:, None]).sum(0) / 3
+
+    eps = 1e-3
+    ref = coda(T50, f, ph)[0] + low_noise()
+    cur = coda(T50, f, ph, eps)[0] + low_noise()
+    kw = {"tmin": 2, "tmax": 40, "max_stretch": 0.02, "n_stretch": 401, "fmin": 0.75,
+          "fmax": 2.25}
+    r = dvv.stretching(ref, cur, FS, **kw)
+    assert r.params["filter"] and "zero phase" in r.params["filter_kind"]
+    pre = dvv.stretching(dvv.bandpass(ref, FS, 0.75, 2.25), dvv.bandpass(cur, FS, 0.75, 2.25),
+                         FS, prefilter=False, **kw)
+    assert r.dvv == pytest.approx(pre.dvv, abs=1e-12) and r.cc == pytest.approx(pre.cc)
+    assert abs(r.dvv - eps) < 3 * r.error
+    raw = dvv.stretching(ref, cur, FS, prefilter=False, allow_low_cc=True, **kw)
+    assert not raw.params["filter"] and abs(raw.dvv - eps) > 5 * r.error
+
+
+def test_definitions_convert_exactly():
+    eps = np.array([-0.05, -1e-3, 0.0, 2e-3, 0.07])
+    err = np.full(5, 1e-4)
+    for d in dvv.DEFINITIONS:
+        v, e = dvv.convert_dvv(eps, d, err)
+        back, eb = dvv.convert_dvv(v, "ratio", e, source=d)
+        np.testing.assert_allclose(back, eps, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(eb, err, rtol=1e-12)
+    # the definitions: r = v_cur/v_ref = 1 + eps, d = 1 - t_cur/t_ref = 1 - 1/r
+    r = 1 + eps
+    np.testing.assert_allclose(dvv.convert_dvv(eps, "log")[0], np.log(r), atol=1e-16)
+    np.testing.assert_allclose(dvv.convert_dvv(eps, "dt_over_t")[0], 1 - 1 / r, atol=1e-16)
+    dmid = dvv.convert_dvv(eps, "dt_over_t_mid")[0]
+    np.testing.assert_allclose(dmid, 2 * eps / (2 + eps), atol=1e-16)
+    # MWCS's slope a = dt/t at the midpoint is exactly -dt_over_t_mid
+    np.testing.assert_allclose(dvv.dt_over_t_to_dvv(-dmid), eps, atol=1e-15)
+    # a SeisMIC-style stretch of the time axis by e^x is recovered as x by "log"
+    x = 3e-3
+    f, ph = modes(1, 200, seed=95)
+    ref, cur = coda(T50, f, ph)[0], coda(T50, f, ph, math.expm1(x))[0]
+    s = dvv.stretching(ref, cur, FS, tmin=2, tmax=40, max_stretch=0.02, n_stretch=401)
+    lg = s.converted("log")
+    assert lg.definition == "log" and lg.dvv == pytest.approx(x, abs=1e-7)
+    assert lg.error == pytest.approx(s.error / (1 + s.dvv), rel=1e-12)
+    j = lg.to_dict(details=False)
+    assert j["definition"] == "log" and "SeisMIC" in j["definition_formula"]
+    with pytest.raises(ValueError, match="definition = 'msnoise'"):
+        dvv.convert_dvv(0.01, "msnoise")
