@@ -212,10 +212,11 @@ class MeshConfig:
 
 @dataclass(frozen=True)
 class LoadingConfig:
-    """Quasi-static edometric compression.
+    """Quasi-static oedometric compression.
 
     The ``paper-x`` figures quoted for the step-control settings were measured on the
-    sample of the reference results (``docs/results.md``): a whole loading with the
+    sample of its reference results (``docs/results.md``: seed 1, ``packing.g_min``
+    0.03 mm; on another sample the steps and bonds named differ): a whole loading with the
     setting changed (``--set loading.<name>=<value>``), or the loading program restarted
     from one of its checkpoints with the setting changed on its command line
     (``FreeFem++ -nw quasistatic.edp -restart <step> -<option> <value>`` in a copy of the
@@ -243,7 +244,8 @@ class LoadingConfig:
     adapt_every : int
         Re-mesh with ``adaptmesh`` on |Dᵖ| every this many steps (0: only when a move
         would distort the mesh, the default; every 10 steps took ``paper`` to 650k dofs
-        and 56 CPU-s per step by 0.8 %, past the time target).
+        and 56 CPU-s per step by 0.8 %, against a median of 12.4 CPU-s a step without:
+        ``docs/performance.md``).
     adapt_ratio : float
         Fine / coarse size ratio of the adapted mesh (the paper's 1/4).
     erosion_max_fraction : float
@@ -291,7 +293,7 @@ class LoadingConfig:
         sliver leaves a void the material then goes through (on ``paper-x`` with
         ``slivers_before``, 2.5e-4 mm² folded over after 1.6e-6 mm² had been eroded from
         bond 100366). False, the default; ``paper-x`` sets it, without
-        ``slivers_before``: its loadings that eroded slivers stopped at 1.37-1.39 %, and
+        ``slivers_before``: its loadings with ``slivers_before`` stopped at 1.37-1.39 %, and
         with the flips (and the contact and last-resort settings below off) it flipped 38
         slivers and eroded none up to 1.59 %.
     contact_geometric : int
