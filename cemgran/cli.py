@@ -77,6 +77,11 @@ def build_config(args: argparse.Namespace, run_dir: Path | None = None) -> RunCo
     return load_config(args.preset, path, args.overrides)
 
 
+def _say(message: str) -> None:
+    """A message of the command itself, on stderr (before any reporter runs)."""
+    print(f"cemgran: {message}", file=sys.stderr)
+
+
 @contextlib.contextmanager
 def writing(args: argparse.Namespace, creates: bool) -> Iterator[RunConfig]:
     """Hold the run directory ``--out`` for a command that writes it; yields the config.
@@ -90,17 +95,24 @@ def writing(args: argparse.Namespace, creates: bool) -> Iterator[RunConfig]:
     if not creates:
         require_run(out)
     cfg = build_config(args)
-    with RunLock(out):
-        claim(out, cfg, force=getattr(args, "force", False))
+    with RunLock(out, log=_say):
+        claim(out, cfg, force=getattr(args, "force", False), log=_say)
         if not (out / "config.toml").is_file():
             atomic_write_text(out / "config.toml", cfg.to_toml())
         yield cfg
 
 
+# -q / -v of the command line (cemgran.progress.Reporter's verbosity).
+VERBOSITY = {"quiet": 0, "normal": 1, "verbose": 2}
+_verbosity = VERBOSITY["normal"]
+
+
 def _reporter(out: Path):
+    """The reporter of a command on run directory ``out`` (a context manager: inside it,
+    the library's log messages go to the terminal and to ``out/run.log``)."""
     from .progress import Reporter
 
-    return Reporter(out / "run.log")
+    return Reporter(out / "run.log", verbosity=_verbosity)
 
 
 # ----------------------------------------------------------------------------- commands
@@ -133,8 +145,7 @@ def cmd_mesh(args) -> int:
 def cmd_load(args) -> int:
     from .loading import LoadingIncomplete, load_stage
 
-    with writing(args, creates=False) as cfg:
-        rep = _reporter(args.out)
+    with writing(args, creates=False) as cfg, _reporter(args.out) as rep:
         try:
             path = load_stage(cfg, args.out, resume=args.resume,
                               progress=rep.callback("load", "strain", cfg.loading.final_strain))
@@ -152,8 +163,7 @@ def cmd_probe(args) -> int:
 
     if args.state not in (None, "all") and not RUN_NAME_RE.fullmatch(args.state):
         raise ConfigError("--state", args.state, "a state name such as initial or e0.0051")
-    with writing(args, creates=False) as cfg:
-        rep = _reporter(args.out)
+    with writing(args, creates=False) as cfg, _reporter(args.out) as rep:
         if args.state == "all" or args.frequency is None or args.direction is None:
             probe = cfg.probe
             if args.frequency is not None:
@@ -266,9 +276,8 @@ def cmd_render(args) -> int:
 def cmd_run(args) -> int:
     from .pipeline import run_pipeline
 
-    with writing(args, creates=True) as cfg:
-        status = run_pipeline(cfg, args.out, jobs=args.jobs, resume=args.resume,
-                              reporter=_reporter(args.out))
+    with writing(args, creates=True) as cfg, _reporter(args.out) as rep:
+        status = run_pipeline(cfg, args.out, jobs=args.jobs, resume=args.resume, reporter=rep)
     print("stages: " + ", ".join(f"{k} {v}" for k, v in status.items()))
     print(f"report: {args.out / 'report' / 'summary.md'}")
     return 0
@@ -277,8 +286,8 @@ def cmd_run(args) -> int:
 def cmd_report(args) -> int:
     from .pipeline import run_pipeline
 
-    with writing(args, creates=False) as cfg:
-        run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=_reporter(args.out),
+    with writing(args, creates=False) as cfg, _reporter(args.out) as rep:
+        run_pipeline(cfg, args.out, stages=("measure", "report"), reporter=rep,
                      force=("measure", "report"))
     print(f"report: {args.out / 'report' / 'summary.md'}")
     return 0
@@ -290,9 +299,11 @@ def cmd_report(args) -> int:
 def make_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``cemgran`` command."""
     parser = argparse.ArgumentParser(
-        prog="cemgran", description="Damage and elastic wave velocity in 2D cemented granular "
-        "media: packing, gmsh meshes, FreeFEM loading and probing, dv/v.")
+        prog="cemgran", formatter_class=_Help,
+        description="Damage and elastic wave velocity in 2D cemented granular media: "
+        "packing, gmsh meshes, FreeFEM loading and probing, dv/v.")
     parser.add_argument("--version", action="version", version=f"cemgran {__version__}")
+    _verbosity_args(parser, "normal")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("config", help="print the full configuration as TOML")
@@ -398,7 +409,53 @@ def make_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _out_arg(p, creates=False)
     p.set_defaults(func=cmd_report)
+    for name, p in sub.choices.items():
+        p.formatter_class = _Help
+        p.epilog = "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES.get(name, ()))
+        _verbosity_args(p, argparse.SUPPRESS)
     return parser
+
+
+# Every command's help ends with examples of it.
+EXAMPLES = {
+    "config": ("cemgran config --preset paper > paper.toml",
+               "cemgran config --preset small --set packing.seed=3"),
+    "pack": ("cemgran pack --preset small --out runs/s1",
+             "cemgran pack --preset paper --set packing.seed=2 --out runs/paper-seed2"),
+    "mesh": ("cemgran mesh --out runs/s1   # after cemgran pack",),
+    "load": ("cemgran load --out runs/s1", "cemgran load --out runs/s1 --resume"),
+    "probe": ("cemgran probe --out runs/s1 --jobs 2",
+              "cemgran probe --out runs/s1 --state e0.0040 --frequency 1.5 --direction y"),
+    "dvv": ("cemgran dvv runs/s1/probes/initial-1.5-y/probe.h5 "
+            "runs/s1/probes/e0.0040-1.5-y/probe.h5",
+            "cemgran dvv ref.mseed cur.mseed --method mwcs --fmin 2 --fmax 8 --json"),
+    "render": ("cemgran render quasistatic.edp.j2 --run-dir runs/s1 --out hand/quasistatic.edp",),
+    "run": ("cemgran run --preset small --out runs/demo --jobs 2",
+            "cemgran run --preset paper --out runs/paper --jobs 2",
+            "cemgran run --out runs/paper --resume     # go on after an interruption"),
+    "report": ("cemgran report --out runs/demo",),
+}
+
+
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Help that shows every option's default value and keeps the examples' line breaks."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "default" in text or default in (None, False, [], argparse.SUPPRESS) \
+                or not action.option_strings:
+            return text
+        return f"{text} (default: {default})"
+
+
+def _verbosity_args(p: argparse.ArgumentParser, default) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_const", const="quiet", dest="verbosity",
+                   default=default, help="only warnings and errors on the terminal")
+    g.add_argument("-v", "--verbose", action="store_const", const="verbose",
+                   dest="verbosity", default=default,
+                   help="also the FreeFEM programs' solver counters (always in run.log)")
 
 
 def terminate_on_sigterm() -> None:
@@ -419,7 +476,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code (2 for a bad configuration or a run directory that
     cannot be used as asked, 1 for a failure)."""
     terminate_on_sigterm()
+    global _verbosity
     args = make_parser().parse_args(argv)
+    _verbosity = VERBOSITY[args.verbosity]
     try:
         return args.func(args)
     except (ConfigError, RunDirError) as exc:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import logging
 import os
 import sys
 import time
@@ -25,6 +26,8 @@ import tomllib
 from pathlib import Path
 
 from .config import RunConfig, from_dict, merge_tables, to_dict
+
+LOGGER = logging.getLogger("cemgran")
 
 LOCK_NAME = ".cemgran.lock"
 CONFIG_NAME = "config.toml"
@@ -61,7 +64,8 @@ class RunLock:
     run_dir : path-like
         The run directory (created if missing).
     log : callable, optional
-        Receives the message said when a stale lock is taken over (default: stderr).
+        Receives the message said when a stale lock is taken over (default: the
+        ``cemgran`` logger's warning, on stderr when no reporter runs).
 
     Raises
     ------
@@ -73,7 +77,7 @@ class RunLock:
     def __init__(self, run_dir: str | Path, log=None):
         self.run_dir = Path(run_dir)
         self.path = self.run_dir / LOCK_NAME
-        self.log = log or (lambda msg: print(f"cemgran: {msg}", file=sys.stderr))
+        self.log = log or LOGGER.warning
 
     def __enter__(self) -> RunLock:
         key = str(self.path.resolve()) if self.path.parent.exists() else str(self.path)
@@ -192,7 +196,7 @@ def claim(run_dir: str | Path, cfg: RunConfig, force: bool = False, log=None) ->
     RunDirError
         The directory belongs to another configuration and ``force`` is false.
     """
-    log = log or (lambda msg: print(f"cemgran: {msg}", file=sys.stderr))
+    log = log or LOGGER.warning
     old = read_run_config(run_dir)
     if old is None:
         return
