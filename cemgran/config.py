@@ -507,9 +507,10 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # and stalled increments cut early: see LoadingConfig for the measured effect
         "loading.stall_iterations": 8,
         "loading.sliver_flips": True,
-        # step 95 passes only with the pairs next to bond-bead junctions left out; a step
-        # whose every halving still fails is committed at its best attempt if that is
-        # balanced to 1e-2 (counted), rather than stopping the run
+        # step 95 passes with the pairs next to bond-bead junctions left out (without, it
+        # fails with every contact tangent and lock); a step whose every halving still
+        # fails is committed at its best attempt if that is balanced to 1e-2 (counted),
+        # rather than stopping the run
         "loading.contact_skip_junction": True,
         "loading.unbalanced_residual": 1e-2,
         # step 95 stays at a residual of 0.0084 through six halvings: committed once
@@ -521,9 +522,8 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # at 1.911 % the erosion of a crushed triangle breaks bond 100610 through; a bond
         # may be so if no body is set free
         "loading.erosion_cut_bridges": True,
-        # the loading takes 2 h 36 min wall on an otherwise quiet 2-core machine
-        # (docs/performance.md), longer beside other jobs: the default 4-hour limit
-        # leaves too little margin
+        # the loading took 2 h 36 min wall on a 2-core machine (docs/performance.md), and
+        # longer beside other jobs: the default 4-hour limit leaves too little margin
         "loading.timeout_s": 12 * 3600.0,
         "probe.frequencies_MHz": (0.15,),
         "probe.directions": ("x", "y"),
