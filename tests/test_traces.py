@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import h5py
@@ -217,3 +218,65 @@ def test_read_stream_dispatches_on_the_file_kind(probe, tmp_path):
         h["x"] = [1]
     with pytest.raises(ValueError, match="not a trace file"):
         traces.read_stream(tmp_path / "other.h5")
+
+
+def _state_files(tmp_path, lengths, eps, dt=DT):
+    """Probe files of one receiver whose records thin with the state (fewer samples)."""
+    files = []
+    for k, (n, e) in enumerate(zip(lengths, eps)):
+        t = dt * np.arange(1, n + 1)
+        files.append(write_probe_fixture(tmp_path / f"s{k}.h5", np.array([_coda(t, e, 1)]), t,
+                                         [1.0], [0], 0 * t, state=f"e{k}", frequency_MHz=1.5))
+    return files
+
+
+def test_records_of_different_lengths_are_trimmed_to_their_common_span(tmp_path):
+    """301/299/297 samples (the records of three states): compared over the common span,
+    and the cut is reported; the stretch is that of the common part."""
+    files = _state_files(tmp_path, (301, 299, 297), (0.0, 1e-3, 2.5e-3), dt=0.04)
+    st = [traces.probe_to_stream(f)[0] for f in files]
+    r = dvv.measure_pair(st[0], st[2], "stretching", tmin=1.0, max_stretch=0.02,
+                         n_stretch=401)
+    assert r.params["units"] == {"time": "us", "frequency": "MHz"}      # from the file
+    assert r.params["trimmed"]["ref"] == [0, 297] and r.params["trimmed"]["cur"] == [0, 297]
+    assert r.params["trimmed"]["ref_npts"] == 301
+    assert r.dvv == pytest.approx(2.5e-3, abs=3 * r.error + 1e-6)
+    same = dvv.measure_pair(st[0], st[0], "stretching", tmin=1.0, max_stretch=0.02,
+                            n_stretch=401)
+    assert same.params["trimmed"] is None and same.dvv == pytest.approx(0, abs=1e-9)
+    with pytest.raises(ValueError, match="different spans"):
+        dvv.measure_pair(st[0], st[1], "stretching", trim=False)
+
+
+def test_cli_dvv_on_the_projects_own_records(tmp_path, capsys):
+    from cemgran.cli import main
+
+    files = [str(f) for f in _state_files(tmp_path, (1501, 1499, 1497), (0.0, 1e-3, 3e-3))]
+    # µs and MHz by default (probe files), trimmed, at_bound always in the JSON
+    assert main(["dvv", files[0], files[2], "--tmin", "2", "--max-stretch", "0.02",
+                 "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["definition"] == "ratio" and d["at_bound"] is False
+    assert d["params"]["units"]["time"] == "us" and d["params"]["filter"] is False
+    assert d["params"]["trimmed"]["samples"] == 1497
+    assert d["dvv"] == pytest.approx(3e-3, abs=3 * d["error"] + 1e-6)
+    # MWCS with no option: band from the probe's frequency, window and step from the band
+    assert main(["dvv", files[0], files[2], "--method", "mwcs", "--tmin", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "window 4 us, step 2 us, band 0.75-2.25 MHz, largest shift 1 us" in out
+    assert "trimmed to the common span of 1497 samples" in out
+    assert "default band: [0.5, 1.5] × the probe frequency 1.5 MHz" in out
+    # a band filters (zero phase), and the definition converts exactly
+    assert main(["dvv", files[0], files[1], "--tmin", "2", "--fmin", "0.75", "--fmax", "2.25",
+                 "--definition", "log", "--json"]) == 0
+    d2 = json.loads(capsys.readouterr().out)
+    assert d2["definition"] == "log" and d2["params"]["filter"] is True
+    assert d2["dvv"] == pytest.approx(np.log1p(1e-3), abs=3 * d2["error"] + 1e-6)
+    # options of the other method: one line, exit 2
+    assert main(["dvv", files[0], files[1], "--window", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "cemgran dvv: --window applies to --method mwcs only, not stretching"
+    assert main(["dvv", files[0], files[1], "--method", "mwcs", "--allow-low-cc"]) == 2
+    assert "--allow-low-cc applies to --method stretching only" in capsys.readouterr().err
+    assert main(["dvv", files[0], files[1], "--no-trim"]) == 1
+    assert "different spans" in capsys.readouterr().err

@@ -242,6 +242,8 @@ def mwcs_diagnostic(result: Any, path: str | Path) -> Path:
 
 def stretching_diagnostic(result: Any, path: str | Path) -> Path:
     """Correlation coefficient against the trial stretch, with the refined maximum."""
+    if getattr(result, "definition", "ratio") != "ratio":
+        result = result.converted("ratio")           # the trial stretches are ratios
     d = result.details
     fig = Figure(figsize=(5.5, 3.5))
     ax = fig.add_subplot()
