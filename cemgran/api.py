@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .config import RunConfig, load_config, with_value
+from .config import RunConfig, load_config, validate, with_value
 
 __all__ = ["Run", "configure", "measure_pair", "open_run", "plot_curve", "plot_velocity",
            "run", "run_stage"]
@@ -50,8 +50,6 @@ def configure(preset: str | None = None, file: str | Path | None = None,
     cfg = load_config(preset, file)
     for key, value in overrides.items():
         cfg = with_value(cfg, key, value)
-    from .config import validate
-
     return validate(cfg)
 
 
