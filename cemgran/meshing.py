@@ -17,29 +17,27 @@ The mesh contract (gmsh physical groups = FreeFEM labels and regions):
 * curves: walls bottom 1, right 2, top 3, left 4 (the parts of the sample's boundary
   on each wall), 5 bead/bond interfaces, 6 the free surface facing the void.
 
-Geometry (default ``kernel="geo"``): every curve is computed analytically and shared
-by construction — bead circles split at the ends of their bond interfaces and wall
-cuts, bonds bounded by their two interface arcs and two straight sides — so the
-interfaces are conforming without any boolean operation (0.1 s at paper scale).
-``kernel="occ"`` builds the same shapes with OpenCASCADE (disks cut by the walls,
-strips cut by their disks, one ``fragment``, physical groups assigned after it) as a
-cross-check; it takes ~8 s at paper scale. The 1D mesh of every curve is prescribed
-(uniform spacing: ``h_fine`` on bond curves, the periphery size elsewhere), which
-keeps gmsh from integrating the size field along 5000 curves (30 s); the 2D mesh
-follows Distance + Threshold fields. Triangles are checked counter-clockwise
-(signed area > 0) and reversed per surface if needed; element quality is gmsh's
-minimum SICN.
+Geometry: every curve is computed analytically and shared by construction — bead
+circles split at the ends of their bond contact arcs and wall cuts, bonds bounded by
+their two contact arcs and two meniscus arcs — so the interfaces are conforming without
+any boolean operation (0.1 s at paper scale). gmsh meshes the curves and surfaces from
+one size callback (:class:`SizeRule`). Triangles are checked counter-clockwise (signed
+area > 0) and reversed per surface if needed; element quality is gmsh's minimum SICN.
 
-Sizes. Loading mesh: ``mesh.h_fine`` on the bonds' curves (interfaces and sides),
-``periphery_factor · h_fine`` on the beads' free surfaces, both growing linearly to
-``mesh.h_coarse`` over ``mesh.grading_distance``. Wave mesh: ``mesh.h_wave``
-everywhere except the bonds, meshed at ``wave_bond_factor · h_wave`` (a 10-µm-thick
-bond meshed at ``h_wave`` would be slivers), back to ``h_wave`` within ``2 h_wave``.
+Sizes (:class:`SizeRule`). Loading mesh: at least ``mesh.bond_elements_across``
+elements across every bond's local thickness (so across its thinnest section, the gap
+on its axis), at most ``mesh.h_fine`` in a bond, ``periphery_factor · h_fine`` on the
+beads' free surfaces, growing into the beads at the rate
+``(h_coarse − h_fine) / grading_distance`` up to ``mesh.h_coarse``. Wave mesh:
+``mesh.h_wave`` except in and near the bonds, meshed at ``wave_bond_factor · h_wave``
+and at least ``mesh.wave_bond_elements_across`` elements across (a 10-µm-thick bond
+meshed at ``h_wave`` would be slivers), back to ``h_wave`` within ``wave_grading · h_wave``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import json
 import math
@@ -47,7 +45,7 @@ import signal
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -247,12 +245,16 @@ class Geometry:
         gmsh curves bounding bonds (the graded mesh is fine near them).
     bead_curves : list of int
         gmsh curves bounding beads (bead peripheries are fine too).
+    owner : dict
+        ``(dim, gmsh tag)`` → ``("bead", i)`` or ``("bond", j)``: the body a surface is,
+        or the body whose size rule a curve follows (interfaces and menisci: their bond).
     """
 
     regions: dict[int, list[int]]
     curves: dict[int, list[int]]
     bond_curves: list[int]
     bead_curves: list[int]
+    owner: dict[tuple[int, int], tuple[str, int]] = field(default_factory=dict)
 
 
 def _classify_boundary_curves(gmsh, width: float, height: float,
@@ -299,12 +301,12 @@ def build_packing_geo(gmsh, pk) -> Geometry:
 
     Every curve is computed analytically and shared by construction: the boundary
     of bead ``i`` is its circle split at the ends of its bond interfaces (the arcs
-    ``φ ± asin(w/Ri)`` about each bond axis, shared with the bond) and at the ends
-    of its wall cuts (the flat chord on the wall, ``±acos((R − c)/R)`` about the
-    wall normal); a bond is bounded by its two interface arcs and its two side
-    segments ``t = ±w``. No boolean operation is needed, so the geometry costs a
-    fraction of a second at paper scale and carries no OpenCASCADE tolerance. It is
-    the same shape as :func:`build_packing_occ` (checked by the tests).
+    ``φ ± ψ`` about each bond axis, shared with the bond) and at the ends of its wall
+    cuts (the flat chord on the wall, ``±acos((R − c)/R)`` about the wall normal); a
+    bond is bounded by its two interface arcs and its two meniscus arcs (radius ρ,
+    :meth:`cemgran.packing.Packing.bond_geometry`). No boolean operation is needed, so
+    the geometry costs a fraction of a second at paper scale and carries no
+    OpenCASCADE tolerance.
     """
     geo = gmsh.model.geo
     W, H = pk.width, pk.height
@@ -312,10 +314,10 @@ def build_packing_geo(gmsh, pk) -> Geometry:
     n = pk.n_beads
     # Angular intervals per bead: (start, end, kind, ref); kind "bond" or "wall".
     intervals: list[list[tuple[float, float, str, int]]] = [[] for _ in range(n)]
-    for j, ((a, b), w) in enumerate(zip(pk.pair, pk.halfwidth)):
-        phi = math.atan2(pk.center[b, 1] - pk.center[a, 1], pk.center[b, 0] - pk.center[a, 0])
-        ba = math.asin(w / pk.radius[a])
-        bb = math.asin(w / pk.radius[b])
+    shape = pk.bond_geometry()
+    for j, (a, b) in enumerate(pk.pair):
+        phi = float(shape["phi"][j])
+        ba, bb = (float(v) for v in shape["psi"][j])
         intervals[a].append((phi - ba, phi + ba, "bond", j))
         intervals[b].append((phi + math.pi - bb, phi + math.pi + bb, "bond", j))
     normals = (-math.pi / 2, 0.0, math.pi / 2, math.pi)  # bottom, right, top, left
@@ -330,6 +332,8 @@ def build_packing_geo(gmsh, pk) -> Geometry:
     bond_arc: dict[tuple[int, int], tuple[int, int, int]] = {}  # (bond, bead) → arc, p0, p1
     bead_loops: list[int] = []
     bead_curves: list[int] = []
+    bead_curve_owner: dict[int, int] = {}
+    interface_curves: set[int] = set()
     wall_tag_of = [WALL_TAGS[w] for w in ("bottom", "right", "top", "left")]
     for i in range(n):
         x, y = float(pk.center[i, 0]), float(pk.center[i, 1])
@@ -380,6 +384,7 @@ def build_packing_geo(gmsh, pk) -> Geometry:
                     c = geo.addCircleArc(p0, ctr, p1)
                     bond_arc[(ref, i)] = (c, p0, p1)
                     curves[INTERFACE_TAG].append(c)
+                    interface_curves.add(c)
                 else:
                     c = geo.addLine(p0, p1)
                     curves[wall_tag_of[ref]].append(c)
@@ -393,103 +398,39 @@ def build_packing_geo(gmsh, pk) -> Geometry:
                     loop.append(c)
                     curves[FREE_TAG].append(c)
         bead_curves.extend(loop)
+        for c in loop:
+            if c not in interface_curves:
+                bead_curve_owner[c] = i
         bead_loops.append(geo.addCurveLoop(loop))
     regions: dict[int, list[int]] = {}
     bond_curves: list[int] = []
     for i in range(n):
         regions[1 + i] = [geo.addPlaneSurface([bead_loops[i]])]
+    owner: dict[tuple[int, int], tuple[str, int]] = {}
+    for i in range(n):
+        owner[(2, regions[1 + i][0])] = ("bead", i)
+    for c, i in bead_curve_owner.items():
+        owner[(1, c)] = ("bead", i)
     for j, (a, b) in enumerate(pk.pair):
-        arc_a, a_minus, a_plus = bond_arc[(j, a)]   # CCW on a: from φ−βa to φ+βa
-        arc_b, b_minus, b_plus = bond_arc[(j, b)]   # CCW on b: from φ+π−βb to φ+π+βb
-        # CCW around the bond: A(−w) → B(−w) → (arc b backwards) → B(+w) → A(+w) → arc a back.
-        l1 = geo.addLine(a_minus, b_plus)
-        l2 = geo.addLine(b_minus, a_plus)
+        arc_a, a_minus, a_plus = bond_arc[(j, a)]   # CCW on a: from φ−ψa to φ+ψa
+        arc_b, b_minus, b_plus = bond_arc[(j, b)]   # CCW on b: from φ+π−ψb to φ+π+ψb
+        # CCW around the bond: a(−) → b(−) on the lower meniscus, arc b backwards,
+        # b(+) → a(+) on the upper meniscus, arc a backwards. The menisci are arcs of
+        # radius ρ about centres outside the bond.
+        cm = geo.addPoint(*(float(v) for v in shape["centre_minus"][j]), 0.0)
+        cp = geo.addPoint(*(float(v) for v in shape["centre_plus"][j]), 0.0)
+        l1 = geo.addCircleArc(a_minus, cm, b_plus)
+        l2 = geo.addCircleArc(b_minus, cp, a_plus)
         curves[FREE_TAG].extend([l1, l2])
         loop = geo.addCurveLoop([l1, -arc_b, l2, -arc_a])
         regions[BOND_TAG0 + j] = [geo.addPlaneSurface([loop])]
         bond_curves.extend([l1, l2, arc_a, arc_b])
+        for c in (l1, l2, arc_a, arc_b):
+            owner[(1, c)] = ("bond", j)
+        owner[(2, regions[BOND_TAG0 + j][0])] = ("bond", j)
     geo.synchronize()
     return Geometry(regions=regions, curves=curves, bond_curves=sorted(bond_curves),
-                    bead_curves=sorted(set(bead_curves)))
-
-
-def build_packing_occ(gmsh, pk) -> Geometry:
-    """The bead/bond sample of a :class:`~cemgran.packing.Packing` in gmsh (occ).
-
-    Each bead is a disk, intersected with the cell when it is cut by a wall; each
-    bond is the rectangle ``0 < s < d, |t| < w`` on its axis minus both disks (the
-    analytic shape of :func:`cemgran.packing.bond_area`). One ``fragment`` of all
-    beads and bonds makes the shared arcs conforming. Regions: bead ``i`` → ``1 + i``,
-    bond ``j`` → ``BOND_TAG0 + j``; curves: walls 1-4 (flat cuts), 5 where a bead
-    meets a bond, 6 elsewhere (free surface).
-    """
-    occ = gmsh.model.occ
-    W, H = pk.width, pk.height
-    box = occ.addRectangle(0.0, 0.0, 0.0, W, H)
-    beads = []
-    for i, ((x, y), r) in enumerate(zip(pk.center, pk.radius)):
-        d = occ.addDisk(float(x), float(y), 0.0, float(r), float(r))
-        if pk.cut[i].any():
-            out, _ = occ.intersect([(2, d)], [(2, box)], removeObject=True, removeTool=False)
-            if len(out) != 1:
-                raise RuntimeError(f"meshing: cutting bead {i} by the walls gave {out}")
-            d = out[0][1]
-        beads.append(d)
-    occ.remove([(2, box)], recursive=True)
-    bonds = []
-    for j, ((a, b), w) in enumerate(zip(pk.pair, pk.halfwidth)):
-        ca, cb = pk.center[a], pk.center[b]
-        dist = float(np.hypot(*(cb - ca)))
-        ang = float(np.arctan2(cb[1] - ca[1], cb[0] - ca[0]))
-        rect = occ.addRectangle(0.0, -float(w), 0.0, dist, 2 * float(w))
-        occ.rotate([(2, rect)], 0, 0, 0, 0, 0, 1, ang)
-        occ.translate([(2, rect)], float(ca[0]), float(ca[1]), 0)
-        out, _ = occ.cut([(2, rect)], [(2, beads[a]), (2, beads[b])], removeObject=True,
-                         removeTool=False)
-        if len(out) != 1:
-            raise RuntimeError(f"meshing: bond {j} (beads {a}, {b}) is not one piece "
-                               f"after clipping by its beads: {out}")
-        bonds.append(out[0][1])
-    inputs = [(2, t) for t in beads] + [(2, t) for t in bonds]
-    _out, out_map = occ.fragment(inputs, [])
-    occ.synchronize()
-    regions: dict[int, list[int]] = {}
-    owner: dict[int, int] = {}
-    n_beads = len(beads)
-    for k, pieces in enumerate(out_map):
-        tag = 1 + k if k < n_beads else BOND_TAG0 + (k - n_beads)
-        for _dim, s in pieces:
-            if s in owner:
-                # A piece shared by two inputs means overlapping shapes.
-                raise RuntimeError(f"meshing: regions {owner[s]} and {tag} overlap")
-            owner[s] = tag
-        regions[tag] = [s for _dim, s in pieces]
-    empty = [t for t, v in regions.items() if not v]
-    if empty:
-        raise RuntimeError(f"meshing: regions {empty[:5]} vanished in the fragment")
-    walls = _classify_boundary_curves(gmsh, W, H, 1e-5)
-    curves: dict[int, list[int]] = {t: [] for t in (*WALL_TAGS.values(), INTERFACE_TAG,
-                                                     FREE_TAG)}
-    bond_curves, bead_curves = set(), set()
-    for _dim, c in gmsh.model.getEntities(1):
-        up, _down = gmsh.model.getAdjacencies(1, c)
-        tags = [owner[s] for s in up if s in owner]
-        if any(t >= BOND_TAG0 for t in tags):
-            bond_curves.add(c)
-        if any(t < BOND_TAG0 for t in tags):
-            bead_curves.add(c)
-        if c in walls:
-            curves[walls[c]].append(c)
-        elif len(tags) == 2:
-            if (tags[0] >= BOND_TAG0) == (tags[1] >= BOND_TAG0):
-                raise RuntimeError(f"meshing: regions {tags} touch along a curve")
-            curves[INTERFACE_TAG].append(c)
-        elif len(tags) == 1:
-            curves[FREE_TAG].append(c)
-        else:
-            raise RuntimeError(f"meshing: curve {c} bounds regions {tags}")
-    return Geometry(regions=regions, curves=curves, bond_curves=sorted(bond_curves),
-                    bead_curves=sorted(bead_curves))
+                    bead_curves=sorted(set(bead_curves)), owner=owner)
 
 
 def _add_physical_groups(gmsh, geo: Geometry) -> None:
@@ -504,77 +445,116 @@ def _add_physical_groups(gmsh, geo: Geometry) -> None:
 # ----------------------------------------------------------------------------- meshing
 
 
-def _threshold(field, curves: list[int], h_min: float, h_max: float, dist: float,
-               sampling: int) -> int:
-    """A Distance + Threshold field: ``h_min`` on ``curves`` growing to ``h_max`` at ``dist``."""
-    d = field.add("Distance")
-    field.setNumbers(d, "CurvesList", curves)
-    field.setNumber(d, "Sampling", sampling)
-    t = field.add("Threshold")
-    field.setNumber(t, "InField", d)
-    field.setNumber(t, "SizeMin", h_min)
-    field.setNumber(t, "SizeMax", h_max)
-    field.setNumber(t, "DistMin", 0.0)
-    field.setNumber(t, "DistMax", dist)
-    return t
+@dataclass(frozen=True)
+class SizeRule:
+    """The local mesh size of one mesh, mm.
 
+    In bond ``j`` (beads a, b): ``h = min(h_bond, max(G, g_j) / n_across)`` with
+    ``G(x) = dist(x, bead a) + dist(x, bead b)`` the thickness of the cement layer through
+    ``x`` (the gap between the two bead surfaces, equal to the bond length ``g_j`` on
+    the axis): every bond has at least ``n_across`` elements across its thinnest
+    section, wherever it is, and thick parts are meshed at ``h_bond``.
+    In bead ``i``: ``h = min(h_far, h_surface + slope·depth, H_j …)`` over the bonds j on
+    the bead, ``H_j = min(h_bond, G_j / n_across) + slope·dist(x, contact arc j)``: the
+    size inside a bead grows from what its bond needs at the contact arc, and from
+    ``h_surface`` on its free surface, at the rate ``slope`` up to ``h_far``. Inside bead
+    a, ``G_j`` is the distance to bead b, so the size also grows at ``1/n_across``
+    away from a thin neck. Curves follow their bond (interfaces, menisci) or their bead.
 
-def _size_fields(gmsh, geo: Geometry, h_bond: float, h_periphery: float, h_far: float,
-                 grading: float) -> None:
-    """The mesh size: ``h_bond`` on the bonds' curves, ``h_periphery`` on the beads'
-    free surfaces, both growing linearly to ``h_far`` over ``grading`` mm."""
-    field = gmsh.model.mesh.field
-    bond = sorted(set(geo.bond_curves))
-    periph = sorted(set(geo.bead_curves) - set(bond))
-    gmsh.option.setNumber("Mesh.MeshSizeMin", min(h_bond, h_periphery, h_far))
-    gmsh.option.setNumber("Mesh.MeshSizeMax", h_far)
-    parts = []
-    # Distance sampling: about 4 samples per smallest element on a curve of ~0.3 mm.
-    sampling = int(min(200, max(10, math.ceil(4 * 0.3 / h_bond))))
-    if bond and h_bond < h_far:
-        parts.append(_threshold(field, bond, h_bond, h_far, grading, sampling))
-    if periph and h_periphery < h_far:
-        parts.append(_threshold(field, periph, h_periphery, h_far, grading,
-                                int(min(200, max(10, math.ceil(4 * 0.6 / h_periphery))))))
-    if not parts:
-        cst = field.add("MathEval")
-        field.setString(cst, "F", repr(float(h_far)))
-        field.setAsBackgroundMesh(cst)
-        return
-    if len(parts) == 1:
-        field.setAsBackgroundMesh(parts[0])
-        return
-    m = field.add("Min")
-    field.setNumbers(m, "FieldsList", parts)
-    field.setAsBackgroundMesh(m)
-
-
-def _curve_length(gmsh, c: int, n: int = 16) -> float:
-    """Length of curve ``c`` from ``n`` points of its parametrisation (arcs < 120°)."""
-    lo, hi = gmsh.model.getParametrizationBounds(1, c)
-    t = np.linspace(lo[0], hi[0], n)
-    xyz = np.asarray(gmsh.model.getValue(1, c, t)).reshape(-1, 3)
-    seg = np.diff(xyz, axis=0)
-    chord = float(np.sum(np.sqrt((seg**2).sum(1))))
-    return chord
-
-
-def _discretise_curves(gmsh, geo: Geometry, h_bond: float, h_other: float) -> int:
-    """Fix the 1D mesh of every curve: ``h_bond`` on the bonds' curves, ``h_other``
-    elsewhere (uniform spacing, at least one element per curve).
-
-    Prescribing the curve nodes keeps gmsh from integrating the background field
-    along thousands of curves, which cost ~30 s at paper scale for ~2 s of 2D work.
-    Returns the number of curve nodes.
+    Attributes
+    ----------
+    h_bond : float
+        Largest size in a bond, mm.
+    n_across : float
+        Elements across a bond's thinnest section.
+    h_surface : float
+        Size on the beads' free surfaces, mm.
+    h_far : float
+        Largest size, mm.
+    slope : float
+        Growth of the size with the distance into a bead (dimensionless).
     """
-    bond = set(geo.bond_curves)
-    total = 0
-    for _dim, c in gmsh.model.getEntities(1):
-        h = h_bond if c in bond else h_other
-        n = max(2, math.ceil(_curve_length(gmsh, c) / h - 1e-9) + 1)
-        gmsh.model.mesh.setTransfiniteCurve(c, n)
-        total += n
-    return total
+
+    h_bond: float
+    n_across: float
+    h_surface: float
+    h_far: float
+    slope: float
+
+
+class _SizeField:
+    """:class:`SizeRule` evaluated for gmsh's size callback (plain floats: gmsh calls it
+    once per point, millions of times at paper scale)."""
+
+    def __init__(self, pk, geo: Geometry, rule: SizeRule):
+        self.rule = rule
+        self.owner = geo.owner
+        c, r = pk.center, pk.radius
+        self.bead = [(float(x), float(y), float(rr)) for (x, y), rr in zip(c, r)]
+        shape = pk.bond_geometry()
+        gap = pk.length
+        self.bond = []
+        self.on_bead: list[list[tuple]] = [[] for _ in range(pk.n_beads)]
+        for j, (a, b) in enumerate(pk.pair):
+            ax, ay, ra = self.bead[a]
+            bx, by, rb = self.bead[b]
+            g = float(gap[j])
+            self.bond.append((ax, ay, ra, bx, by, rb, g))
+            phi = float(shape["phi"][j])
+            for me, other, ang, psi in ((a, b, phi, shape["psi"][j, 0]),
+                                        (b, a, phi + math.pi, shape["psi"][j, 1])):
+                mx, my, mr = self.bead[me]
+                ends = [(mx + mr * math.cos(ang + s * psi), my + mr * math.sin(ang + s * psi))
+                        for s in (-1.0, 1.0)]
+                self.on_bead[me].append((*self.bead[other], g, ang, float(psi), ends))
+        self.calls = 0
+
+    def bond_size(self, j: int, x: float, y: float) -> float:
+        ax, ay, ra, bx, by, rb, g = self.bond[j]
+        t = (max(math.hypot(x - ax, y - ay) - ra, 0.0)
+             + max(math.hypot(x - bx, y - by) - rb, 0.0))
+        return min(self.rule.h_bond, max(t, g) / self.rule.n_across)
+
+    def bead_size(self, i: int, x: float, y: float) -> float:
+        rule = self.rule
+        cx, cy, r = self.bead[i]
+        rr = math.hypot(x - cx, y - cy)
+        h = min(rule.h_far, rule.h_surface + rule.slope * max(r - rr, 0.0))
+        ang = math.atan2(y - cy, x - cx)
+        for ox, oy, orr, g, phi, psi, ends in self.on_bead[i]:
+            t = max(math.hypot(x - ox, y - oy) - orr, 0.0) + max(rr - r, 0.0)
+            base = min(rule.h_bond, max(t, g) / rule.n_across)
+            if base >= h:
+                continue
+            dlt = (ang - phi + math.pi) % (2 * math.pi) - math.pi
+            if abs(dlt) <= psi:
+                dist = abs(r - rr)
+            else:
+                ex, ey = ends[1] if dlt > 0 else ends[0]
+                dist = math.hypot(x - ex, y - ey)
+            h = min(h, base + rule.slope * dist)
+        return h
+
+    def __call__(self, dim: int, tag: int, x: float, y: float, z: float, lc: float) -> float:
+        self.calls += 1
+        kind, idx = self.owner.get((dim, tag), ("", -1))
+        if kind == "bond":
+            return self.bond_size(idx, x, y)
+        if kind == "bead":
+            return self.bead_size(idx, x, y)
+        return min(lc, self.rule.h_far) if lc > 0 else self.rule.h_far
+
+
+class _UniformSize:
+    """The size callback of the ``block`` sample: one size everywhere."""
+
+    def __init__(self, h: float):
+        self.h = h
+        self.calls = 0
+
+    def __call__(self, dim: int, tag: int, x: float, y: float, z: float, lc: float) -> float:
+        self.calls += 1
+        return self.h
 
 
 def _orient_ccw(gmsh) -> int:
@@ -608,26 +588,26 @@ def _min_sicn(gmsh) -> float:
     return worst
 
 
-def mesh_geometry(gmsh, geo: Geometry, path: Path, h_bond: float, h_periphery: float,
-                  h_far: float, grading: float) -> dict:
-    """Mesh the current model and write it to ``path`` (MSH 2.2, CCW, physical only).
+def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
+    """Mesh the current model with the size callback ``size`` and write it to ``path``
+    (MSH 2.2, CCW, physical groups only).
 
     Returns the part of the mesh report for this mesh.
     """
     t0 = time.perf_counter()
     gmsh.model.mesh.clear()
-    for tag in gmsh.model.mesh.field.list():
-        gmsh.model.mesh.field.remove(tag)
-    # Sizes come from the fields only (extending the boundary sizes would make the
+    # Sizes come from the callback only (extending the boundary sizes would make the
     # bead cores as fine as their peripheries).
     gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay: good quality in 2D
     gmsh.option.setNumber("Mesh.ElementOrder", 1)
-    _size_fields(gmsh, geo, h_bond, h_periphery, h_far, grading)
-    _discretise_curves(gmsh, geo, h_bond, min(h_periphery, h_far))
+    gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
+    gmsh.option.setNumber("Mesh.MeshSizeMax", 1e22)
+    gmsh.model.mesh.setSizeCallback(size)
     gmsh.model.mesh.generate(2)
+    gmsh.model.mesh.removeSizeCallback()
     n_reversed = _orient_ccw(gmsh)
     gmsh.option.setNumber("Mesh.MshFileVersion", 2.2)
     gmsh.option.setNumber("Mesh.Binary", 0)
@@ -648,6 +628,7 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, h_bond: float, h_periphery: f
             "nodes": len(msh.nodes), "edges": len(msh.edges),
             "min_sicn": min_q, "min_triangle_area_mm2": float(areas.min()),
             "surfaces_reversed": n_reversed, "mesh_time_s": round(elapsed, 3),
+            "size_calls": int(size.calls),
             "region_areas": msh.region_areas(), "curve_lengths": msh.edge_lengths(),
             "p2_nodes": int(len(msh.nodes) + _n_unique_edges(msh.triangles))}
 
@@ -698,8 +679,8 @@ def _option(value: float | None, section, key: str, default: float) -> float:
     return out
 
 
-def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "geo",
-               threads: int = 1, periphery_factor: float | None = None,
+def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1,
+               periphery_factor: float | None = None,
                wave_bond_factor: float | None = None, wave_grading: float | None = None,
                figures: bool = True) -> dict:
     """Build both meshes of a run: ``DIR/mesh/{loading,wave}.msh``, labels and report.
@@ -713,10 +694,6 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
         (from :func:`cemgran.packing.pack_stage`); the ``block`` preset needs nothing.
     verbose : bool
         Let gmsh print its log.
-    kernel : {"geo", "occ"}
-        How the bead/bond geometry is built: analytic shared curves with gmsh's
-        built-in kernel (default, fast) or OpenCASCADE disks and strips with one
-        ``fragment`` (slower; a cross-check).
     threads : int
         gmsh threads for the 2D meshing of the surfaces.
     periphery_factor : float, optional
@@ -766,8 +743,6 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
         n_beads, n_bonds = len(pk.radius), len(pk.area)
 
         def build(gmsh):
-            if kernel == "occ":
-                return build_packing_occ(gmsh, pk)
             return build_packing_geo(gmsh, pk)
 
     lab = labels(n_beads, n_bonds)
@@ -779,17 +754,22 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, kernel: str = "g
     h_wb = min(m.h_wave, wave_bond_factor * m.h_wave)
     report["h_periphery_mm"] = h_per
     report["h_wave_bond_mm"] = h_wb
-    if kernel not in ("geo", "occ"):
-        raise ValueError(f"mesh_stage: kernel = {kernel!r}; allowed: 'geo' or 'occ'")
     with gmsh_session(verbose=verbose, threads=threads) as gmsh:
         tg = time.perf_counter()
         geo = build(gmsh)
         _add_physical_groups(gmsh, geo)
         report["geometry_time_s"] = round(time.perf_counter() - tg, 3)
-        report["loading"] = mesh_geometry(gmsh, geo, mesh_dir / "loading.msh",
-                                          m.h_fine, h_per, m.h_coarse, m.grading_distance)
-        report["wave"] = mesh_geometry(gmsh, geo, mesh_dir / "wave.msh",
-                                       h_wb, m.h_wave, m.h_wave, wave_grading * m.h_wave)
+        rules = {"loading": SizeRule(h_bond=m.h_fine, n_across=m.bond_elements_across,
+                                     h_surface=h_per, h_far=m.h_coarse,
+                                     slope=(m.h_coarse - m.h_fine) / m.grading_distance),
+                 "wave": SizeRule(h_bond=h_wb, n_across=m.wave_bond_elements_across,
+                                  h_surface=m.h_wave, h_far=m.h_wave,
+                                  slope=(m.h_wave - h_wb) / (wave_grading * m.h_wave))}
+        for key, rule in rules.items():
+            size = (_UniformSize(rule.h_far) if cfg.packing.kind == "block"
+                    else _SizeField(pk, geo, rule))
+            report[key] = mesh_geometry(gmsh, geo, mesh_dir / f"{key}.msh", size)
+            report[key]["size_rule"] = dataclasses.asdict(rule)
     for key in ("loading", "wave"):
         _summarise_areas(report[key], lab["beads"], lab["bonds"], bead_exact, bond_exact)
     if figures:

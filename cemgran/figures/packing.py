@@ -23,8 +23,6 @@ def _save(fig, out: str | Path) -> Path:
 
 def _draw_packing(ax, pk) -> None:
     """Beads (cut by the walls) and bonds as polygons, in mm."""
-    from ..packing import bond_outline
-
     polys = []
     t = np.linspace(0, 2 * np.pi, 90)
     for (x, y), r in zip(pk.center, pk.radius):
@@ -33,8 +31,7 @@ def _draw_packing(ax, pk) -> None:
         pts[:, 1] = np.clip(pts[:, 1], 0, pk.height)
         polys.append(Polygon(pts, closed=True))
     ax.add_collection(PatchCollection(polys, facecolor="0.8", edgecolor="0.4", lw=0.3))
-    bonds = [Polygon(bond_outline(pk.center[a], pk.center[b], pk.radius[a], pk.radius[b], w))
-             for (a, b), w in zip(pk.pair, pk.halfwidth)]
+    bonds = [Polygon(p) for p in pk.outlines()]
     ax.add_collection(PatchCollection(bonds, facecolor="tab:red", edgecolor="none"))
     ax.plot([0, pk.width, pk.width, 0, 0], [0, 0, pk.height, pk.height, 0], "k-", lw=0.8)
     ax.set_xlim(-0.1, pk.width + 0.1)
@@ -89,7 +86,8 @@ def plot_packing_stats(pk, out: str | Path, stats: dict | None = None) -> Path:
     w = st["beads_on_wall"]
     ax_d.set_title(f"{st['n_beads']} beads, fraction {st['packing_fraction']:.4f}, "
                    f"{st['n_bonds']} bonds, bond/bead area "
-                   f"{100 * st['bond_bead_area_ratio']:.2f} %, λ = {st['lambda']:.3f}, "
+                   f"{100 * st['bond_bead_area_ratio']:.2f} %, cement coat "
+                   f"{1e3 * st['cement_coat_mm']:.1f} µm, "
                    f"wall beads b/r/t/l {w['bottom']}/{w['right']}/{w['top']}/{w['left']}",
                    fontsize=10)
     fig.tight_layout()
