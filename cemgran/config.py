@@ -141,21 +141,39 @@ class PackingConfig:
     n_bonds : int
         Number of cement bonds (the closest pairs are bonded).
     bond_bead_area_ratio : float
-        Σ bond area / Σ bead area; sets the bond half-width factor λ.
+        Σ bond area / Σ bead area; sets the cement coat thickness that sizes every
+        bond (:func:`cemgran.packing.cement_shares`).
     seed : int
         Seed of the random generator; same seed, same packing.
-    g_min : float
-        Minimum gap between two beads (and the sample's minimum feature size), mm. The
-        paper gives none (its bond lengths "tend towards zero", most below 0.05 mm). The
-        packing jams beads at this gap, so it is also the commonest bond length (46 % of
-        the bonds at 0.01 mm, 66 % at 0.03 mm). The default 0.03 mm: with 0.01 mm the
-        sample is stiffer than the paper's (M0 18.7 GPa against 12.6) and a bond is
-        squeezed flat at 0.80 % strain, which stops the ``paper`` loading; with 0.03 mm
-        M0 is 15.0 GPa and it reaches 1.26 %. ``small`` keeps 0.01 mm.
+    g_min, g_max : float
+        Range of the per-pair target gaps, mm: every bead pair (and bead–wall pair) gets
+        its own target drawn uniformly in [g_min, g_max] (:class:`cemgran.packing.GapLaw`)
+        and the jammed contacts end at their targets, so the bond lengths form a
+        continuous distribution down to ``g_min`` (the paper's "tend towards zero",
+        §2.2). ``g_min`` 1 µm: below the paper's thinnest visible bonds and still meshed
+        with at least ``mesh.bond_elements_across`` elements. ``g_max`` 0.06 mm: wide
+        enough that no 2-µm window holds more than 5 % of the bonds, narrow enough that
+        most bonds stay below 0.05 mm (Fig. 2c).
+    bond_contact_angle : float
+        Angle between a bond's free surface and its bead at the contact line, degrees
+        (the cement wedge): each free surface is a circular meniscus arc cutting both
+        beads at this angle (a pendular bridge). 30°: a wedge that meshes without
+        slivers and leaves room for contact arcs up to 44° on a bead.
+    bond_clearance : float
+        Least distance between a bond and a third bead, and between two bonds that do
+        not share a bead, mm (and the angular room kept between bonds on one bead).
     wall_cut : float
         Depth by which a bead touching a wall is cut by it (flat contact), mm.
     wall_contact_gap : float
-        Beads whose gap to a wall is below this are put in contact with it, mm.
+        Beads that may touch a wall and come closer than this to it in the first quench
+        are put onto it and cut (the sample's flats on the walls), mm. Every other bead
+        keeps its own target gap to each wall, drawn uniformly in [g_min, this], so that
+        the gaps of the beads nearest a wall are continuous down to ``g_min`` too.
+    wall_contact_fraction : float
+        Share of the beads that may touch each wall (drawn per bead and wall); the
+        others stay at their own target gap from it, so that new bead–wall contacts form
+        early in a compression (paper §3.3). 0.5: about half of the beads pressed on a
+        wall carry the sample at the start, and as many come in during loading.
     """
 
     kind: str = "disks"
@@ -166,9 +184,13 @@ class PackingConfig:
     n_bonds: int = 956
     bond_bead_area_ratio: float = 0.0632
     seed: int = 1
-    g_min: float = 0.03
+    g_min: float = 0.001
+    g_max: float = 0.06
+    bond_contact_angle: float = 30.0
+    bond_clearance: float = 0.01
     wall_cut: float = 0.01
     wall_contact_gap: float = 0.02
+    wall_contact_fraction: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -193,6 +215,13 @@ class MeshConfig:
     wave_grading : float
         Distance over which the wave mesh grows from the bond size back to ``h_wave``,
         in units of ``h_wave``.
+    bond_elements_across : float
+        Loading mesh: least number of elements across a bond's local thickness, so across
+        its thinnest section (the gap on its axis, down to ``packing.g_min``). 3 P2
+        elements resolve the bending and the shear band of a squeezed neck.
+    wave_bond_elements_across : float
+        Wave mesh: the same for the wave problem, where a bond only needs its area and
+        its stiffness (waves are millimetres long): 1.
 
     Notes
     -----
@@ -208,6 +237,8 @@ class MeshConfig:
     periphery_factor: float = 3.0
     wave_bond_factor: float = 0.3
     wave_grading: float = 1.0
+    bond_elements_across: float = 3.0
+    wave_bond_elements_across: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -939,11 +970,19 @@ def validate(cfg: RunConfig) -> RunConfig:
                f"<= 3 × n_beads = {3 * p.n_beads} (a planar contact network)")
         _check(0 < p.bond_bead_area_ratio <= 0.3, "packing.bond_bead_area_ratio",
                p.bond_bead_area_ratio, "0 < value <= 0.3")
-        _check(p.g_min < p.r_min, "packing.g_min", p.g_min, f"< r_min = {p.r_min} mm")
+        _check(p.g_min < p.g_max < p.r_min, "packing.g_max", p.g_max,
+               f"g_min = {p.g_min} mm < value < r_min = {p.r_min} mm")
+        _check(10 <= p.bond_contact_angle <= 40, "packing.bond_contact_angle",
+               p.bond_contact_angle, "10 to 40 degrees (contact arcs up to 44° need "
+               "angles below 46°; below 10° the cement wedge is a sliver)")
+        _check(0 <= p.bond_clearance < p.r_min / 2, "packing.bond_clearance",
+               p.bond_clearance, f"0 <= value < r_min/2 = {p.r_min / 2} mm")
         _check(0 <= p.wall_cut < p.r_min / 2, "packing.wall_cut", p.wall_cut,
                f"0 <= value < r_min/2 = {p.r_min / 2} mm")
         _check(p.wall_contact_gap >= 0, "packing.wall_contact_gap", p.wall_contact_gap,
                ">= 0 mm")
+        _check(0 < p.wall_contact_fraction <= 1, "packing.wall_contact_fraction",
+               p.wall_contact_fraction, "0 < value <= 1")
         # The bead areas must fit: the rescaled radii stay within the drawn range.
         mean_area = math.pi * (p.r_min**2 + p.r_min * p.r_max + p.r_max**2) / 3
         implied = p.n_beads * mean_area / (c.width * c.height)
@@ -959,6 +998,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(m.h_fine <= m.h_coarse, "mesh.h_fine", m.h_fine, f"<= mesh.h_coarse = {m.h_coarse}")
     _check(0 < m.wave_bond_factor <= 1, "mesh.wave_bond_factor", m.wave_bond_factor,
            "0 < value <= 1")
+    for key in ("bond_elements_across", "wave_bond_elements_across"):
+        _check(1 <= getattr(m, key) <= 20, f"mesh.{key}", getattr(m, key), "1 to 20")
     _check(m.h_coarse <= min(c.width, c.height) / 4, "mesh.h_coarse", m.h_coarse,
            f"<= a quarter of the smaller cell side ({min(c.width, c.height) / 4} mm)")
 
