@@ -687,7 +687,7 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
                      n_stretch: int = 1001, fmin: float | None = None,
                      fmax: float | None = None, t0: float = 0.0, refine: bool = True,
                      oversample: float = 1.0, log_ratio: float = 16.0,
-                     chunk: int = 256, prefilter: bool = True, corners: int = 4,
+                     chunk: int = 64, prefilter: bool = True, corners: int = 4,
                      min_cc: float = LOW_CC) -> dict:
     """Stretching on many trace pairs at once (vectorised across traces).
 
@@ -740,7 +740,8 @@ def stretching_batch(ref: Any, cur: Any, fs: float, tmin: float | None = None,
     log_ratio : float
         The grid stage uses ``[max(tmin, tmax/log_ratio), tmax]``.
     chunk : int
-        Traces processed together (memory bound).
+        Traces processed together: 64 keeps a chunk's arrays in cache (1000 × 4000
+        samples: 0.28 CPU-s against 0.44 with 256).
     prefilter : bool
         Band-pass the records when a band is given (default); False keeps them as they
         are (already filtered data, or to reproduce a tool that does not filter).
