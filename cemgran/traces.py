@@ -15,6 +15,8 @@ Export
 * :func:`write_asdf_like` / :func:`read_asdf_like`: HDF5 in the spirit of ASDF
   (``/Waveforms/<NET.STA>/<trace id>`` datasets with ``starttime`` in ns and
   ``sampling_rate`` in Hz as float64 attributes) — lossless for MHz rates.
+* :func:`read_probe_obspy`: the obspy waveform plug-in (format ``CEMGRAN``), so that
+  ``obspy.read("probe.h5")`` gives the receivers and the summed trace.
 * :func:`write_mseed_rescaled` / :func:`read_mseed_rescaled`: MiniSEED with time
   rescaled by ``time_scale`` (default 1e-6: one file second is one real microsecond, so
   25 MHz is written as 25 Hz and a record starting 2 µs after the origin starts 2 s after
@@ -38,9 +40,9 @@ from obspy.core.util import AttribDict
 from .store import atomic_h5, atomic_write_text, provenance
 
 __all__ = [
-    "ProbeData", "bead_gathers", "bead_stream", "probe_to_stream", "read_asdf_like",
-    "read_mseed_rescaled", "read_probe", "read_stream", "source_trace", "stream_to_array",
-    "summed_trace",
+    "OBSPY_FORMAT", "ProbeData", "bead_gathers", "bead_stream", "is_probe_file",
+    "probe_to_stream", "read_asdf_like", "read_mseed_rescaled", "read_probe",
+    "read_probe_obspy", "read_stream", "source_trace", "stream_to_array", "summed_trace",
     "trace_time_us", "write_asdf_like", "write_mseed_rescaled",
 ]
 
@@ -406,4 +408,49 @@ def read_stream(path: str | Path, summed: bool = False) -> Stream:
         st = read(str(path))
     if summed:
         return Stream([summed_trace(st)])
+    return st
+
+
+# ----------------------------------------------------------------------------- obspy plug-in
+
+OBSPY_FORMAT = "CEMGRAN"
+"""The format name of :func:`read_probe_obspy` in obspy's waveform plug-in group: with the
+entry points ``obspy.plugin.waveform: CEMGRAN = cemgran.traces`` and
+``obspy.plugin.waveform.CEMGRAN: isFormat = cemgran.traces:is_probe_file,
+readFormat = cemgran.traces:read_probe_obspy`` installed, ``obspy.read("probe.h5")``
+returns the Stream of :func:`read_probe_obspy`."""
+
+
+def is_probe_file(filename: Any) -> bool:
+    """Whether ``filename`` (a path or a binary file object) is a cemgran ``probe.h5``
+    (obspy's ``isFormat``: never raises)."""
+    try:
+        if isinstance(filename, (str, Path)) and not h5py.is_hdf5(filename):
+            return False
+        with h5py.File(filename, "r") as h:
+            return all(k in h for k in ("traces", "time", "receiver_position", "source"))
+    except Exception:  # noqa: BLE001 - any unreadable input is "not this format"
+        return False
+
+
+def read_probe_obspy(filename: Any, headonly: bool = False, **kwargs: Any) -> Stream:
+    """A ``probe.h5`` as obspy reads it (obspy's ``readFormat``).
+
+    One Trace per receiver (station ``R0000``…) then the summed trace (station ``SUM``),
+    in real seconds: ``sampling_rate`` the true rate in Hz, ``starttime`` the epoch plus
+    the first sample's lapse time, and ``stats.cemgran`` with the state, strain, frequency
+    (MHz), direction, thickness (mm), receiver position (mm) and bead (module docstring).
+    ``headonly`` gives the same headers (``npts`` included) with empty data. Other
+    keywords of ``obspy.read`` are ignored.
+    """
+    if not isinstance(filename, (str, Path)):
+        raise TypeError(f"{OBSPY_FORMAT}: read a probe.h5 from its path, got "
+                        f"{type(filename).__name__}")
+    st = probe_to_stream(filename)
+    st.append(summed_trace(filename))
+    if headonly:
+        for tr in st:
+            n = tr.stats.npts
+            tr.data = np.empty(0)
+            tr.stats.npts = n
     return st

@@ -280,3 +280,41 @@ def test_cli_dvv_on_the_projects_own_records(tmp_path, capsys):
     assert "--allow-low-cc applies to --method stretching only" in capsys.readouterr().err
     assert main(["dvv", files[0], files[1], "--no-trim"]) == 1
     assert "different spans" in capsys.readouterr().err
+
+
+def test_obspy_read_of_a_probe_file_returns_its_stream(probe, monkeypatch):
+    """``obspy.read("probe.h5")``: one Trace per receiver then the summed trace, the true
+    sampling rate, state, frequency and direction in stats. Through obspy's plug-in
+    machinery: the installed entry point when the package declares it, else the same
+    entry point put where obspy looks (its registry and its entry-point cache)."""
+    import importlib.metadata
+    from types import SimpleNamespace
+
+    import obspy.core.util.base as obase
+    import obspy.core.util.misc as omisc
+
+    installed = any(ep.name == traces.OBSPY_FORMAT for ep in importlib.metadata.entry_points(
+        group="obspy.plugin.waveform"))
+    if not installed:
+        name = traces.OBSPY_FORMAT
+        eps = dict(obase.ENTRY_POINTS["waveform"])
+        eps[name] = SimpleNamespace(name=name, dist=SimpleNamespace(name="cemgran"))
+        monkeypatch.setitem(obase.ENTRY_POINTS, "waveform", eps)
+        for key, fn in (("isFormat", traces.is_probe_file),
+                        ("readFormat", traces.read_probe_obspy)):
+            monkeypatch.setitem(omisc._ENTRY_POINT_CACHE,
+                                f"cemgran/obspy.plugin.waveform.{name}/{key}", fn)
+    st = read(str(probe))
+    p = traces.read_probe(probe)
+    assert len(st) == 11 and [tr.stats.station for tr in st][-2:] == ["R0009", "SUM"]
+    for tr in st:
+        assert tr.stats.sampling_rate == pytest.approx(1e6 / DT, rel=1e-12)
+        assert tr.stats._format == traces.OBSPY_FORMAT
+        cg = tr.stats.cemgran
+        assert (cg.state, cg.frequency_MHz, cg.direction) == ("e0.0051", 1.5, "y")
+    np.testing.assert_array_equal(st[4].data, p.traces[4])
+    np.testing.assert_allclose(st[-1].data, p.traces.sum(axis=0), rtol=1e-12)
+    assert st[0].stats.starttime.ns == UTCDateTime(0).ns + round(DT * 1e3)
+    head = read(str(probe), headonly=True)
+    assert len(head) == 11 and head[0].data.size == 0 and head[0].stats.npts == NT
+    assert traces.is_probe_file(probe) and not traces.is_probe_file(__file__)
