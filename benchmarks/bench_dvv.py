@@ -1,10 +1,12 @@
 """Benchmark of the dv/v batch functions against straightforward per-trace loops.
 
-Targets (issue 5): stretching over 1000 traces × 4000 samples × 1001 trial stretches
-<= 5 s; MWCS over 1000 traces <= 5 s. The straightforward loops (one trial stretch at a
-time with ``np.interp`` + ``np.corrcoef``; one window at a time with numpy FFTs) take
-minutes on 1000 traces, so they are timed on a subset and scaled linearly (per-trace
-cost is constant); the ratio is printed beside. Medians of several runs.
+Targets: stretching over 1000 traces × 4000 samples × 1001 trial stretches <= 5 s; MWCS
+over 1000 traces <= 5 s. Each trace has its own reference here; one reference against
+many currents (cheaper: the reference is resampled and interpolated once) and the
+comparison with SeisMIC and MSNoise are in ``bench_dvv_peers.py``. The straightforward
+loops (one trial stretch at a time with ``np.interp`` + ``np.corrcoef``; one window at a
+time with numpy FFTs) take minutes on 1000 traces, so they are timed on a subset and
+scaled linearly (per-trace cost is constant); the ratio is printed beside. Medians of several runs.
 
 Run: ``.venv/bin/python benchmarks/bench_dvv.py [--quick]``.
 """
