@@ -1147,7 +1147,7 @@ def _mwcs_windows(R: np.ndarray, C: np.ndarray, starts: np.ndarray, nw: int, fs:
     # J(τ) = Re Σ w e^{i(φ - 2π f τ)} over the band bins, on the lags |τ| <= search; it
     # has no free phase, so it is the fit through the origin, and no unwrapping is
     # involved (unwrapping from DC, or even across a noisy band edge, slips cycles)
-    dtau = 1.0 / (8.0 * fmax)
+    dtau = min(1.0 / (8.0 * fmax), search / 4)        # >= 9 lags in a small max_dt
     tau = np.arange(-math.floor(search / dtau), math.floor(search / dtau) + 1) * dtau
     E = np.exp(-2j * np.pi * np.outer(f[band], tau))
     with np.errstate(invalid="ignore", divide="ignore"):

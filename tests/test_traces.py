@@ -280,6 +280,14 @@ def test_cli_dvv_on_the_projects_own_records(tmp_path, capsys):
     assert "--allow-low-cc applies to --method stretching only" in capsys.readouterr().err
     assert main(["dvv", files[0], files[1], "--no-trim"]) == 1
     assert "different spans" in capsys.readouterr().err
+    # the largest shift is an option; a delay beyond its reach is followed or refused
+    assert main(["dvv", files[0], files[2], "--method", "mwcs", "--tmin", "2",
+                 "--max-shift", "0.05", "--json"]) == 0
+    d3 = json.loads(capsys.readouterr().out)
+    assert d3["params"]["max_dt"] == 0.05 and d3["dvv"] == pytest.approx(3e-3, abs=2e-4)
+    assert main(["dvv", files[0], files[2], "--method", "mwcs", "--tmin", "2",
+                 "--max-shift", "0.05", "--on-max-shift", "error"]) == 1
+    assert "beyond the reach of the largest shift max_dt = 0.05" in capsys.readouterr().err
 
 
 def test_obspy_read_of_a_probe_file_returns_its_stream(probe, monkeypatch):
