@@ -1726,9 +1726,13 @@ def _band_from_traces(*trs: Any) -> float | None:
 
 
 def default_units(*trs: Any) -> str:
-    """``"us"`` for cemgran traces (``stats.cemgran``: probe files and their exports,
+    """``"us"`` for cemgran traces (``stats.cemgran.t0_us``: probe files and their exports,
     simulated in µs and MHz), else ``"s"``."""
-    return "us" if all(tr.stats.get("cemgran", None) is not None for tr in trs) else "s"
+    def cemgran_trace(tr: Any) -> bool:
+        cg = tr.stats.get("cemgran", None)
+        return cg is not None and "t0_us" in cg
+
+    return "us" if all(cemgran_trace(tr) for tr in trs) else "s"
 
 
 _STRETCHING_ONLY = ("max_stretch", "n_stretch", "refine", "oversample", "log_ratio",

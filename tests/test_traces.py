@@ -326,3 +326,25 @@ def test_obspy_read_of_a_probe_file_returns_its_stream(probe, monkeypatch):
     head = read(str(probe), headonly=True)
     assert len(head) == 11 and head[0].data.size == 0 and head[0].stats.npts == NT
     assert traces.is_probe_file(probe) and not traces.is_probe_file(__file__)
+
+
+def test_cli_dvv_on_plain_miniseed_is_in_seconds(tmp_path, capsys):
+    """100 Hz MiniSEED records, band 2-8 Hz, nothing else given: seconds and Hz (not a
+    cemgran file), a 1.5 s window (3 periods of fmin), -2 % recovered."""
+    from cemgran.cli import main
+
+    t = np.arange(0, 60, 0.01)
+    rng = np.random.default_rng(5)
+    f, ph = rng.normal(5, 1.2, 200), rng.uniform(0, 2 * np.pi, 200)
+    for name, e in (("ref", 0.0), ("cur", -0.02)):
+        ts = t * (1 + e)
+        x = np.cos(2 * np.pi * f[:, None] * ts + ph[:, None]).sum(0) * np.exp(-ts / 30)
+        Trace(x, header={"sampling_rate": 100.0, "starttime": UTCDateTime(2024, 1, 1)}).write(
+            str(tmp_path / f"{name}.mseed"), format="MSEED", encoding="FLOAT64")
+    args = ["dvv", str(tmp_path / "ref.mseed"), str(tmp_path / "cur.mseed"), "--method",
+            "mwcs", "--fmin", "2", "--fmax", "8"]
+    assert main(args + ["--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["params"]["units"] == {"time": "s", "frequency": "Hz"}
+    assert d["params"]["window"] == pytest.approx(1.5) and d["params"]["step"] == 0.75
+    assert d["dvv"] == pytest.approx(-0.02, abs=3 * d["error"] + 1e-6)
