@@ -135,7 +135,9 @@ def msnoise_mwcs(ref: np.ndarray, cur: np.ndarray, fs: float = FS, tmin: float =
                               t0 + i0 / fs, window, step, smoothing_half_win=5))
     t, dt, err, coh = out[:, 0], out[:, 1], out[:, 2], out[:, 3]
     ok = (coh >= 0.5) & (np.abs(dt) <= window / 4) & (err > 0)
-    m, em = linear_regression(t[ok], dt[ok], 1.0 / err[ok], intercept_origin=True)
+    with warnings.catch_warnings():               # one window: no error estimate (inf)
+        warnings.simplefilter("ignore")
+        m, em = linear_regression(t[ok], dt[ok], 1.0 / err[ok], intercept_origin=True)
     v, e = dvv.convert_dvv(-m, "ratio", em, source="dt_over_t_mid")
     return float(v), float(e)
 
