@@ -19,6 +19,15 @@ Conventions (checked both ways by the tests)
   midpoint convention (``≈ -a``).
 * Times are *acoustic* lapse times, zero at the excitation: ``t0`` is the time of the
   first sample. Stretching is about that origin, not about the first sample.
+* That ``dvv`` is the velocity ratio minus one; SeisMIC's log ratio and MSNoise's
+  ``-dt/t`` are other definitions, converted exactly by :func:`convert_dvv`
+  (:data:`DEFINITIONS`; ``docs/dvv.md``).
+
+Checks that keep a number from being silently wrong: stretching band-passes the records
+(zero phase) when given a band, refines to the continuous optimum, flags an optimum on
+the search bound and refuses a correlation below :data:`LOW_CC` (single pairs); MWCS
+follows, or refuses, delays beyond the largest shift of a window (a global stretch guide,
+then the fitted line, are checked against it: :func:`mwcs_batch`).
 
 Reference-tool pitfalls avoided here (DESIGN.md, each has a test in ``tests/test_dvv.py``):
 the phase is never unwrapped from DC: each window's delay starts from the maximum of
