@@ -290,42 +290,70 @@ def test_cli_dvv_on_the_projects_own_records(tmp_path, capsys):
     assert "beyond the reach of the largest shift max_dt = 0.05" in capsys.readouterr().err
 
 
-def test_obspy_read_of_a_probe_file_returns_its_stream(probe, monkeypatch):
+OBSPY_ENTRY_POINTS = """[obspy.plugin.waveform]
+CEMGRAN = cemgran.traces
+
+[obspy.plugin.waveform.CEMGRAN]
+isFormat = cemgran.traces:is_probe_file
+readFormat = cemgran.traces:read_probe_obspy
+"""
+"""The entry points the package declares for obspy (pyproject.toml)."""
+
+_READ_WITH_OBSPY = """
+import json, sys
+import numpy as np
+from obspy import read
+st = read(sys.argv[1])
+head = read(sys.argv[1], headonly=True)
+print(json.dumps({
+    "stations": [tr.stats.station for tr in st],
+    "rates": [tr.stats.sampling_rate for tr in st],
+    "formats": sorted({tr.stats._format for tr in st}),
+    "cemgran": [[tr.stats.cemgran.state, tr.stats.cemgran.frequency_MHz,
+                 tr.stats.cemgran.direction] for tr in st],
+    "r4": st[4].data.tolist(), "sum": st[-1].data.tolist(),
+    "start_ns": st[0].stats.starttime.ns,
+    "head": [len(head), int(head[0].data.size), int(head[0].stats.npts)]}))
+"""
+
+
+def test_obspy_read_of_a_probe_file_returns_its_stream(probe, tmp_path):
     """``obspy.read("probe.h5")``: one Trace per receiver then the summed trace, the true
-    sampling rate, state, frequency and direction in stats. Through obspy's plug-in
-    machinery: the installed entry point when the package declares it, else the same
-    entry point put where obspy looks (its registry and its entry-point cache)."""
-    import importlib.metadata
-    from types import SimpleNamespace
+    sampling rate, state, frequency and direction in stats. Through obspy's own plug-in
+    discovery: in a fresh interpreter that sees a distribution declaring the package's
+    entry points (the installed package itself once it declares them)."""
+    import os
+    import subprocess
+    import sys
 
-    import obspy.core.util.base as obase
-    import obspy.core.util.misc as omisc
-
-    installed = any(ep.name == traces.OBSPY_FORMAT for ep in importlib.metadata.entry_points(
-        group="obspy.plugin.waveform"))
-    if not installed:
-        name = traces.OBSPY_FORMAT
-        eps = dict(obase.ENTRY_POINTS["waveform"])
-        eps[name] = SimpleNamespace(name=name, dist=SimpleNamespace(name="cemgran"))
-        monkeypatch.setitem(obase.ENTRY_POINTS, "waveform", eps)
-        for key, fn in (("isFormat", traces.is_probe_file),
-                        ("readFormat", traces.read_probe_obspy)):
-            monkeypatch.setitem(omisc._ENTRY_POINT_CACHE,
-                                f"cemgran/obspy.plugin.waveform.{name}/{key}", fn)
-    st = read(str(probe))
+    dist = tmp_path / "site" / "cemgran_obspy_plugin-0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: cemgran-obspy-plugin\n"
+                                   "Version: 0\n")
+    (dist / "entry_points.txt").write_text(OBSPY_ENTRY_POINTS)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(dist.parent)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
+                              if p]))
+    out = subprocess.run([sys.executable, "-c", _READ_WITH_OBSPY, str(probe)], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout.strip().splitlines()[-1])
     p = traces.read_probe(probe)
-    assert len(st) == 11 and [tr.stats.station for tr in st][-2:] == ["R0009", "SUM"]
-    for tr in st:
-        assert tr.stats.sampling_rate == pytest.approx(1e6 / DT, rel=1e-12)
-        assert tr.stats._format == traces.OBSPY_FORMAT
-        cg = tr.stats.cemgran
-        assert (cg.state, cg.frequency_MHz, cg.direction) == ("e0.0051", 1.5, "y")
-    np.testing.assert_array_equal(st[4].data, p.traces[4])
-    np.testing.assert_allclose(st[-1].data, p.traces.sum(axis=0), rtol=1e-12)
-    assert st[0].stats.starttime.ns == UTCDateTime(0).ns + round(DT * 1e3)
-    head = read(str(probe), headonly=True)
-    assert len(head) == 11 and head[0].data.size == 0 and head[0].stats.npts == NT
+    assert len(d["stations"]) == 11 and d["stations"][-2:] == ["R0009", "SUM"]
+    assert d["rates"] == [pytest.approx(1e6 / DT, rel=1e-12)] * 11
+    assert d["formats"] == [traces.OBSPY_FORMAT]
+    assert all(c == ["e0.0051", 1.5, "y"] for c in d["cemgran"])
+    np.testing.assert_array_equal(d["r4"], p.traces[4])
+    np.testing.assert_allclose(d["sum"], p.traces.sum(axis=0), rtol=1e-12)
+    assert d["start_ns"] == UTCDateTime(0).ns + round(DT * 1e3)
+    assert d["head"] == [11, 0, NT]
     assert traces.is_probe_file(probe) and not traces.is_probe_file(__file__)
+    import importlib.metadata
+
+    if not any(ep.name == traces.OBSPY_FORMAT for ep in importlib.metadata.entry_points(
+            group="obspy.plugin.waveform")):
+        with pytest.raises(TypeError, match="Unknown format"):   # the plug-in is what reads it
+            read(str(probe))
 
 
 def test_cli_dvv_on_plain_miniseed_is_in_seconds(tmp_path, capsys):
