@@ -293,6 +293,43 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_ensemble(args) -> int:
+    from .ensemble import define, read_definition, run_ensemble
+
+    if args.scheduler and args.workers:
+        raise ConfigError("--workers", args.workers, "no value with --scheduler (the "
+                          "workers are the scheduler's)")
+    stored = read_definition(args.out)
+    asked = (args.preset, args.config, args.overrides, args.seeds, args.sweep)
+    if stored is not None and not any(asked):
+        ens = stored            # `cemgran ensemble --out DIR --resume`: the definition there
+    else:
+        if args.seeds is None:
+            raise ConfigError("--seeds", None, "the seeds of a new ensemble, e.g. 1-20 or "
+                              "1,3,5")
+        # without --preset and --config, the base the directory's ensemble started from
+        base = stored.base if stored is not None and args.preset is None \
+            and args.config is None else None
+        ens = define(args.preset, args.config, args.overrides, args.seeds, args.sweep,
+                     base=base)
+    outcome = run_ensemble(ens, args.out, scheduler=args.scheduler, workers=args.workers,
+                           resume=args.resume,
+                           say=None if _verbosity else (lambda line: None))
+    print(f"members: {len(outcome.finished)} finished, {len(outcome.skipped)} finished "
+          f"before, {len(outcome.failed)} failed")
+    for name, (stage, reason) in outcome.failed.items():
+        print(f"  {name}: failed at stage {stage}: {reason}")
+    print(f"report: {outcome.report}")
+    return 1 if outcome.failed else 0
+
+
+def cmd_ensemble_report(args) -> int:
+    from .ensemble import ensemble_report
+
+    print(f"report: {ensemble_report(args.dir)}")
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -409,6 +446,33 @@ def make_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _out_arg(p, creates=False)
     p.set_defaults(func=cmd_report)
+    p = sub.add_parser("ensemble", help="many runs, over seeds and swept values, scheduled "
+                       "by Dask; then their report", description="Every member (a seed crossed "
+                       "with one value of every swept key) is a run in DIR/members/<name>/, "
+                       "with its own stage cache. Finished members are never run again; a "
+                       "member that fails is retried once, then reported. docs/ensemble.md.")
+    _config_args(p)
+    p.add_argument("--seeds", metavar="LIST", help="packing seeds: 1-20, 1,3,5 or 1-4,10 "
+                   "(required for a new ensemble)")
+    p.add_argument("--sweep", metavar="KEY=V1,V2,...", action="append", default=[],
+                   help="values of a config key, read as TOML (arrays in brackets: "
+                   "probe.frequencies_MHz=[0.75],[1.5]); repeatable: the members cross them")
+    p.add_argument("--out", metavar="DIR", required=True, type=Path,
+                   help="ensemble directory (created; holds ensemble.toml and members/)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a local "
+                   "cluster of single-threaded workers)")
+    p.add_argument("--workers", type=_jobs, default=None,
+                   help="workers of the local cluster, one member each (default: one per "
+                   "core)")
+    p.add_argument("--resume", action="store_true",
+                   help="let the members' interrupted loadings go on from their checkpoints")
+    p.set_defaults(func=cmd_ensemble)
+
+    p = sub.add_parser("ensemble-report", help="(re)make the report of an ensemble: tables "
+                       "and band figures against the paper")
+    p.add_argument("dir", type=Path, help="the ensemble directory")
+    p.set_defaults(func=cmd_ensemble_report, out=None)
     for name, p in sub.choices.items():
         p.formatter_class = _Help
         p.epilog = "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES.get(name, ()))
@@ -434,6 +498,13 @@ EXAMPLES = {
             "cemgran run --preset paper --out runs/paper --jobs 2",
             "cemgran run --out runs/paper --resume     # go on after an interruption"),
     "report": ("cemgran report --out runs/demo",),
+    "ensemble": ("cemgran ensemble --preset paper --seeds 1-20 --out runs/paper-ens",
+                 "cemgran ensemble --preset small --seeds 1-5 --sweep bonds.yield_MPa=120,150 "
+                 "--out runs/yield --workers 2",
+                 "cemgran ensemble --out runs/paper-ens --resume     # after an interruption",
+                 "cemgran ensemble --preset paper --seeds 1-50 --out runs/big "
+                 "--scheduler tcp://10.0.0.5:8786"),
+    "ensemble-report": ("cemgran ensemble-report runs/paper-ens",),
 }
 
 

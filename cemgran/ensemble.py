@@ -31,6 +31,7 @@ import os
 import re
 import socket
 import sys
+import threading
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -311,7 +312,7 @@ def _plain_sweep(sweep: dict) -> dict:
 
 def define(preset: str | None = None, config_file: str | Path | None = None,
            overrides: Sequence[str] = (), seeds: str | Sequence[int] = "1",
-           sweep: Sequence[str] | dict = ()) -> Ensemble:
+           sweep: Sequence[str] | dict = (), base: RunConfig | None = None) -> Ensemble:
     """An ensemble's definition from the command's arguments; every member validated.
 
     Parameters
@@ -323,6 +324,9 @@ def define(preset: str | None = None, config_file: str | Path | None = None,
         ``"1-20"``, ``"1,3,5"`` (:func:`parse_seeds`) or the seeds themselves.
     sweep : sequence of str or dict
         ``["key=v1,v2", ...]`` (:func:`parse_sweep`) or ``{key: values}``.
+    base : RunConfig, optional
+        Start from this configuration instead of ``preset`` and ``config_file`` (an
+        existing ensemble's base), then apply ``overrides``.
 
     Raises
     ------
@@ -331,7 +335,12 @@ def define(preset: str | None = None, config_file: str | Path | None = None,
     """
     if any(parse_override(o)[0] == SEED_KEY for o in overrides):
         raise ConfigError("--set", SEED_KEY, "not set here: --seeds gives every member's seed")
-    base = load_config(preset, config_file, list(overrides))
+    if base is None:
+        base = load_config(preset, config_file, list(overrides))
+    else:
+        for text in overrides:
+            base = with_value(base, *parse_override(text))
+        base = validate(base)
     seeds = parse_seeds(seeds) if isinstance(seeds, str) else tuple(int(s) for s in seeds)
     if not seeds:
         raise ConfigError("--seeds", seeds, "at least one seed")
@@ -446,6 +455,51 @@ def _first_line(text: str, limit: int = 300) -> str:
     return line if len(line) <= limit else line[:limit - 3] + "..."
 
 
+class _ThreadStdout:
+    """``sys.stdout`` while members run: each thread's prints go to its member's log (the
+    workers of a threaded cluster share one ``sys.stdout``), other threads' to the stream
+    it replaced."""
+
+    def __init__(self, default):
+        self.default = default
+        self.local = threading.local()
+
+    def _target(self):
+        return getattr(self.local, "stream", None) or self.default
+
+    def write(self, text: str) -> int:
+        return self._target().write(text)
+
+    def flush(self) -> None:
+        self._target().flush()
+
+    def __getattr__(self, name: str):
+        return getattr(self.default, name)
+
+
+_STDOUT_LOCK = threading.Lock()
+_STDOUT_USERS = [0]
+
+
+@contextlib.contextmanager
+def _stdout_to(stream):
+    """Send this thread's ``print`` output to ``stream`` meanwhile."""
+    with _STDOUT_LOCK:
+        if _STDOUT_USERS[0] == 0:
+            sys.stdout = _ThreadStdout(sys.stdout)
+        _STDOUT_USERS[0] += 1
+        proxy = sys.stdout
+    proxy.local.stream = stream
+    try:
+        yield
+    finally:
+        proxy.local.stream = None
+        with _STDOUT_LOCK:
+            _STDOUT_USERS[0] -= 1
+            if _STDOUT_USERS[0] == 0:
+                sys.stdout = proxy.default
+
+
 def run_member(member: Member, root: str, resume: bool = False) -> dict:
     """Run one member through the pipeline, in its directory: what a Dask task does.
 
@@ -473,8 +527,7 @@ def run_member(member: Member, root: str, resume: bool = False) -> dict:
             claim(out, member.config)
             # what the stages print goes to the member's log, not the worker's terminal
             with Reporter(out / "run.log", stream=None, verbosity=0) as rep, \
-                    open(out / "run.log", "a", buffering=1) as log, \
-                    contextlib.redirect_stdout(log):
+                    open(out / "run.log", "a", buffering=1) as log, _stdout_to(log):
                 status = run_pipeline(member.config, out, jobs=1, resume=resume,
                                       reporter=rep)
     except StageError as exc:
