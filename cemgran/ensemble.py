@@ -704,24 +704,13 @@ def run_ensemble(ens: Ensemble, root: str | Path, scheduler: str | None = None,
     with RunLock(root, log=say):
         claim_ensemble(root, ens)
         status = read_status(root)
-        todo = []
-        for m in members:
-            if member_finished(root, m):
-                outcome.skipped.append(m.name)
-                status.setdefault(m.name, {}).update(status="finished")
-            else:
-                todo.append(m)
-        progress = _Progress(len(members), len(outcome.skipped), say)
-        if outcome.skipped:
-            progress.line(f"{len(outcome.skipped)} of {len(members)} members are finished "
-                          "already and are not run again")
+        progress = _Progress(len(members), 0, say)
         if ens.base.packing.kind == "block":
             progress.line("the block preset has no packing: its members differ by their "
                           "swept values only, not by their seed")
         try:
-            if todo:
-                _schedule(todo, root, scheduler, workers, resume, processes, status,
-                          outcome, progress)
+            _schedule(members, root, scheduler, workers, resume, processes, status, outcome,
+                      progress)
         finally:
             progress.close()
             atomic_write_text(root / STATUS_NAME, json.dumps(status, indent=2) + "\n")
@@ -730,15 +719,37 @@ def run_ensemble(ens: Ensemble, root: str | Path, scheduler: str | None = None,
     return outcome
 
 
-def _schedule(todo: list[Member], root: Path, scheduler: str | None, workers: int | None,
+def _schedule(members: list[Member], root: Path, scheduler: str | None, workers: int | None,
               resume: bool, processes: bool, status: dict, outcome: Outcome,
               progress: _Progress) -> None:
+    """Check the members that have a report, run the others, on one Dask cluster."""
     from dask.distributed import as_completed
 
     from .progress import format_duration
 
     client, cluster = _client(scheduler, workers, processes)
     try:
+        # Whether a member with a report is finished takes the sha256 of its outputs
+        # (loading.h5, the probes: about 0.5 GB for a paper run): done by the workers, side
+        # by side, next to the files.
+        reported = [m for m in members
+                    if (member_dir(root, m.name) / "report" / "summary.json").is_file()]
+        checks = client.map(member_finished, [str(root)] * len(reported), reported,
+                            pure=False, key=[f"check-{m.name}" for m in reported])
+        done = {m.name for m, ok in zip(reported, client.gather(checks)) if ok}
+        for m in members:
+            if m.name in done:
+                outcome.skipped.append(m.name)
+                status.setdefault(m.name, {}).update(status="finished")
+        todo = [m for m in members if m.name not in done]
+        progress.done = len(done)
+        if progress.bar is not None:
+            progress.bar.update(len(done))
+        if done:
+            progress.line(f"{len(done)} of {len(members)} members are finished already and "
+                          "are not run again")
+        if not todo:
+            return
         where = scheduler or f"a local cluster of {len(client.scheduler_info()['workers'])} " \
                              "workers"
         progress.line(f"{len(todo)} members to run on {where}")
