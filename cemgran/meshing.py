@@ -605,6 +605,10 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
     gmsh.option.setNumber("Mesh.ElementOrder", 1)
     gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
     gmsh.option.setNumber("Mesh.MeshSizeMax", 1e22)
+    # The 1D mesher integrates the size along each curve; its default precision (1e-9)
+    # made ~5000 callback calls a curve (1.6 M for the small sample, 95 % of the time),
+    # 1e-3 about 300, for the same mesh (31 497 triangles against 31 487 there).
+    gmsh.option.setNumber("Mesh.LcIntegrationPrecision", 1e-3)
     gmsh.model.mesh.setSizeCallback(size)
     gmsh.model.mesh.generate(2)
     gmsh.model.mesh.removeSizeCallback()

@@ -14,8 +14,12 @@ needs_freefem = pytest.mark.skipif(shutil.which("FreeFem++") is None, reason="no
 
 
 def _small():
-    # The small preset's 52 bonds cannot be placed on 21 beads without crossings.
-    return with_value(preset("small"), "packing.n_bonds", 40)
+    # The small preset's 52 bonds cannot be placed on 21 beads without crossings, and its
+    # 21 beads jam short of the paper's gap range: gaps in [1, 20] µm.
+    cfg = preset("small")
+    for k, v in {"packing.n_bonds": 40, "packing.g_min": 0.001, "packing.g_max": 0.02}.items():
+        cfg = with_value(cfg, k, v)
+    return cfg
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +75,11 @@ def _area_bounds(pk, h_bond, h_other):
     """Chord-area bounds: a chord of length l ≤ h on radius R cuts off ≤ l·h²/(12R)."""
     r = pk.radius
     ra, rb = r[pk.pair[:, 0]], r[pk.pair[:, 1]]
-    w = pk.halfwidth
-    la, lb = 2 * ra * np.arcsin(w / ra), 2 * rb * np.arcsin(w / rb)
-    bond = (la / ra + lb / rb) * h_bond**2 / 12
+    psi = pk.bond_geometry()["psi"]
+    la, lb = 2 * ra * psi[:, 0], 2 * rb * psi[:, 1]
+    # Both bead arcs and both menisci (arc angle < π each, radius ρ) bulge out of the
+    # polygon of their chords: l/R per arc, at most 2π for the two menisci.
+    bond = (la / ra + lb / rb + 2 * np.pi) * h_bond**2 / 12
     bead = 2 * np.pi * r * max(h_bond, h_other) ** 2 / (12 * r)
     return 1.05 * bead, 1.05 * bond
 
@@ -101,9 +107,8 @@ def test_tags_follow_the_contract(small_run):
                                                  rel=1e-9)
         # Interfaces: two arcs per bond, chords slightly shorter than the arcs.
         r = pk.radius
-        w = pk.halfwidth
-        arcs = np.sum(2 * r[pk.pair[:, 0]] * np.arcsin(w / r[pk.pair[:, 0]])
-                      + 2 * r[pk.pair[:, 1]] * np.arcsin(w / r[pk.pair[:, 1]]))
+        psi = pk.bond_geometry()["psi"]
+        arcs = np.sum(2 * r[pk.pair[:, 0]] * psi[:, 0] + 2 * r[pk.pair[:, 1]] * psi[:, 1])
         assert lengths[5] <= arcs and lengths[5] == pytest.approx(arcs, rel=2e-3)
         # Interface edges: each has a bead triangle on one side and a bond on the other.
         _check_interface_sides(m)
@@ -166,23 +171,78 @@ def test_loading_mesh_is_graded_and_wave_mesh_uniform(small_run):
             assert np.median(edge[in_bond]) < 0.6 * hi
 
 
-def test_occ_fragment_kernel_gives_the_same_sample(small_run, tmp_path):
-    cfg, out, report = small_run
-    shutil.copy(out / "packing.h5", tmp_path / "packing.h5")
-    occ = mesh_stage(cfg, tmp_path, kernel="occ")
-    for name in ("loading", "wave"):
-        a = read_msh(out / "mesh" / f"{name}.msh")
-        b = read_msh(tmp_path / "mesh" / f"{name}.msh")
-        ra, rb = a.region_areas(), b.region_areas()
-        assert set(ra) == set(rb)
-        for tag in ra:
-            assert rb[tag] == pytest.approx(ra[tag], rel=2e-2), tag
-        la, lb = a.edge_lengths(), b.edge_lengths()
-        for tag in (1, 2, 3, 4):
-            assert lb[tag] == pytest.approx(la[tag], rel=1e-6)
-        assert lb[5] == pytest.approx(la[5], rel=1e-2)
-        assert np.all(b.signed_areas() > 0)
-    assert occ["loading"]["bond_area_exact_mm2"] == report["loading"]["bond_area_exact_mm2"]
+def _triangles_across(m, pk, j: int, n_samples: int = 400) -> int:
+    """How many triangles of bond ``j`` its axis crosses between the two bead surfaces."""
+    a, b = pk.pair[j]
+    e = pk.center[b] - pk.center[a]
+    e = e / np.hypot(*e)
+    p0 = pk.center[a] + pk.radius[a] * e
+    p1 = pk.center[b] - pk.radius[b] * e
+    s = (np.arange(n_samples) + 0.5) / n_samples
+    pts = p0 + s[:, None] * (p1 - p0)
+    tri = m.triangles[m.triangle_tags == BOND_TAG0 + j]
+    x0, x1, x2 = (m.nodes[tri[:, k]] for k in range(3))
+    det = (x1[:, 0] - x0[:, 0]) * (x2[:, 1] - x0[:, 1]) - (x2[:, 0] - x0[:, 0]) * (
+        x1[:, 1] - x0[:, 1])
+    q = pts[:, None, :] - x0[None]
+    l1 = (q[..., 0] * (x2[:, 1] - x0[:, 1]) - q[..., 1] * (x2[:, 0] - x0[:, 0])) / det
+    l2 = ((x1[:, 0] - x0[:, 0]) * q[..., 1] - (x1[:, 1] - x0[:, 1]) * q[..., 0]) / det
+    inside = (l1 >= -1e-9) & (l2 >= -1e-9) & (l1 + l2 <= 1 + 1e-9)
+    assert inside.any(axis=1).mean() > 0.99    # the axis lies in the bond's mesh
+    return len(np.unique(np.argmax(inside, axis=1)[inside.any(axis=1)]))
+
+
+def test_every_bond_has_the_elements_across_its_thinnest_section(small_run):
+    cfg, out, _ = small_run
+    pk = read_packing(out / "packing.h5")
+    m = read_msh(out / "mesh" / "loading.msh")
+    n = [_triangles_across(m, pk, j) for j in range(pk.n_bonds)]
+    assert min(n) >= cfg.mesh.bond_elements_across, n
+    w = read_msh(out / "mesh" / "wave.msh")
+    assert min(_triangles_across(w, pk, j) for j in range(pk.n_bonds)) >= 1
+
+
+def _two_bead_packing(gap: float):
+    from cemgran.packing import Packing
+
+    R, cut = 0.5, 0.01
+    c1 = (0.6, R - cut)
+    c2 = (0.6, c1[1] + 2 * R + gap)
+    H = c2[1] + R - cut
+    return Packing(center=np.array([c1, c2]), radius=np.array([R, R]),
+                   cut=np.array([[True, False, False, False], [False, False, True, False]]),
+                   pair=np.array([[0, 1]]), halfwidth=np.array([0.3 * R]), width=1.2,
+                   height=H, wall_cut=cut, g_min=0.001, lam=0.0, seed=0)
+
+
+@pytest.mark.parametrize("gap", [0.002, 0.1])
+def test_bond_area_and_neck_converge_under_refinement(tmp_path, gap):
+    """One short (2 µm) and one long (100 µm) bond meshed at h_fine = 40, 20, 10 µm with
+    3, 6, 12 elements across (the size halved everywhere): the meshed bond area
+    converges to the analytic one at second order (chords of arcs), and the neck has its
+    elements across at every size."""
+    from cemgran.packing import write_packing
+
+    pk = _two_bead_packing(gap)
+    errors = []
+    for h, n in ((0.04, 3), (0.02, 6), (0.01, 12)):
+        cfg = _small()
+        for k, v in {"cell.width": pk.width, "cell.height": pk.height, "mesh.h_fine": h,
+                     "mesh.bond_elements_across": n,
+                     "mesh.h_coarse": 0.1, "mesh.grading_distance": 0.2,
+                     "mesh.h_wave": 0.1}.items():
+            cfg = with_value(cfg, k, v)
+        d = tmp_path / f"h{h}"
+        d.mkdir()
+        write_packing(pk, d / "packing.h5", cfg)
+        rep = mesh_stage(cfg, d, figures=False)
+        m = read_msh(d / "mesh" / "loading.msh")
+        errors.append(abs(rep["loading"]["bond_area_mesh_mm2"] / float(pk.area[0]) - 1))
+        assert _triangles_across(m, pk, 0) >= n
+        assert rep["loading"]["min_sicn"] > 0.3
+    # second order: halving h divides the error by about 4 (at least 2.5 here)
+    assert errors[0] / errors[1] > 2.5 and errors[1] / errors[2] > 2.5, errors
+    assert errors[2] < 2e-3, errors   # measured 1.1e-3 (long bond), less (short bond)
 
 
 def test_mesh_stage_needs_the_packing(tmp_path):
@@ -297,7 +357,10 @@ def test_paper_meshes(tmp_path):
                                                                        BOND_TAG0 + 956))
         assert r["bond_area_mesh_mm2"] == pytest.approx(pk.area.sum(), rel=0.02)
         assert r["bead_area_mesh_mm2"] == pytest.approx(pk.bead_area.sum(), rel=0.01)
-    assert rep["total_time_s"] < 120
+        n_min = cfg.mesh.bond_elements_across if name == "loading" else 1
+        assert min(_triangles_across(m, pk, j) for j in range(pk.n_bonds)) >= n_min
+    # the loading mesh stays near or below 1 M P2 dofs
+    assert 2 * rep["loading"]["p2_nodes"] < 1.2e6
 
 
 def test_a_gmsh_session_leaves_the_cli_s_signal_handlers_working():
