@@ -217,17 +217,20 @@ class MeshConfig:
         in units of ``h_wave``.
     bond_elements_across : float
         Loading mesh: least number of elements across a bond's local thickness, so across
-        its thinnest section (the gap on its axis, down to ``packing.g_min``). 3 P2
-        elements resolve the bending and the shear band of a squeezed neck.
+        its thinnest section (the gap on its axis, down to ``packing.g_min``). 2 P2
+        elements (5 nodes, a quadratic displacement twice over) keep the ``paper``
+        loading mesh near 1 M P2 dofs: 259k triangles / 1.07 M dofs with 2, 412k / 1.68 M
+        with 3 (seed 1, ``benchmarks/bench_pack_mesh.py``).
     wave_bond_elements_across : float
         Wave mesh: the same for the wave problem, where a bond only needs its area and
         its stiffness (waves are millimetres long): 1.
 
     Notes
     -----
-    The paper-scale defaults (measured by ``benchmarks/bench_pack_mesh.py``): loading mesh
-    127k triangles (min SICN 0.44), wave mesh 121k triangles / 505k P2 dofs (min SICN 0.44),
-    pack + meshes about 10 s on 2 cores.
+    The paper-scale defaults (seed 1, measured by ``benchmarks/bench_pack_mesh.py``):
+    loading mesh 259k triangles / 1.07 M P2 dofs (min SICN 0.34), wave mesh 169k
+    triangles / 706k P2 dofs (min SICN 0.27-0.35 from run to run: one triangle next to
+    a neck), both meshes about 25 s of CPU.
     """
 
     h_fine: float = 0.03
@@ -237,7 +240,7 @@ class MeshConfig:
     periphery_factor: float = 3.0
     wave_bond_factor: float = 0.3
     wave_grading: float = 1.0
-    bond_elements_across: float = 3.0
+    bond_elements_across: float = 2.0
     wave_bond_elements_across: float = 1.0
 
 

@@ -57,6 +57,9 @@ WALL_TAGS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 INTERFACE_TAG = 5
 FREE_TAG = 6
 
+LC_INTEGRATION_PRECISION = 1e-3
+"""gmsh's precision of the size integration along curves (see :func:`mesh_geometry`)."""
+
 # gmsh is a process-wide singleton and not thread-safe: serialise every session.
 _GMSH_LOCK = threading.Lock()
 
@@ -608,7 +611,7 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
     # The 1D mesher integrates the size along each curve; its default precision (1e-9)
     # made ~5000 callback calls a curve (1.6 M for the small sample, 95 % of the time),
     # 1e-3 about 300, for the same mesh (31 497 triangles against 31 487 there).
-    gmsh.option.setNumber("Mesh.LcIntegrationPrecision", 1e-3)
+    gmsh.option.setNumber("Mesh.LcIntegrationPrecision", LC_INTEGRATION_PRECISION)
     gmsh.model.mesh.setSizeCallback(size)
     gmsh.model.mesh.generate(2)
     gmsh.model.mesh.removeSizeCallback()
