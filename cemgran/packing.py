@@ -6,33 +6,41 @@ Construction (:func:`generate_packing`, pure and seeded):
    ``numpy.random.default_rng(packing.seed)`` and rescaled by one common factor so
    that the bead area inside the cell is exactly ``packing_fraction · width · height``
    (the rescaled radii may leave the drawn range by that factor, a few %).
-2. Positions: a soft-disk quench. Centres start uniformly at random; an overlap
-   energy ``Σ (Ri + Rj + g − dij)₊²`` with the skin ``g`` slightly above ``g_min`` is
-   minimised with L-BFGS-B, walls entering as bounds on the centres, while the
-   radii grow to full size in three steps (0.9, 0.96, 1). The quench from random
-   positions is isotropic (no growth direction, no gravity), which the bond fabric
-   inherits. When it jams short of zero energy (small, wall-dominated samples),
-   radii of random bead pairs are swapped and a swap is kept when it lowers the
-   energy: the drawn radius set is unchanged, only who sits where.
-3. Walls (documented choice): a bead whose gap to a wall is below
-   ``packing.wall_contact_gap`` is moved onto the wall and cut flat by it to the
-   depth ``packing.wall_cut``: its centre lies at ``R − wall_cut`` from the wall and
-   the chord of half-length ``√(2R·c − c²)`` is a finite flat contact (mesh label of
-   the wall). Every other bead keeps at least ``wall_contact_gap`` from the walls,
-   so that the void between a bead and a wall is never thinner than what the mesh
-   resolves, and such a bead may come to touch the wall during loading (a new
-   contact). The bead areas, the packing fraction and the meshes count the cut
-   beads without their cut-off segments.
-4. Bonds: the ``n_bonds`` pairs with the smallest gaps whose axis is not obstructed
-   by a third bead. Bond ``j`` between beads ``a`` and ``b`` is the strip ``|t| < w``
-   about the centre-to-centre axis, between the centres, minus both disks:
-   ``A = 2 w d − S(Ra, w) − S(Rb, w)`` with ``S(R, w) = w√(R² − w²) + R² asin(w/R)``.
-   ``w = λ · min(Ra, Rb)``, capped so that a bond keeps at least ``g_min`` from any
-   third bead and from the other bonds on its beads (large λ would make two
-   bonds on one bead overlap). λ is calibrated (Brent) so that
-   Σ bond area / Σ bead area = ``bond_bead_area_ratio``.
+2. Gaps: every bead pair has its own target gap, drawn uniformly in
+   ``[packing.g_min, packing.g_max]`` from a hash of the seed and the two indices
+   (:class:`GapLaw`): the cement film between two grains varies from contact to
+   contact, and the paper's bond lengths have "no minimal limit" (§2.2). A jammed
+   contact ends at its own target, so the bond lengths inherit a continuous law with no
+   peak (a single jamming skin put two thirds of the bonds at one length).
+3. Positions: a soft-disk quench. Centres start uniformly at random; the overlap
+   energy ``Σ (Ri + Rj + g_ij − dij)₊²`` is minimised with L-BFGS-B, walls entering as
+   bounds on the centres, while the radii grow to full size in three steps (0.9, 0.96,
+   1). The quench from random positions is isotropic (no growth direction, no gravity),
+   which the bond fabric inherits. When it jams short of zero energy, radii of random
+   bead pairs are swapped and a swap is kept when it lowers the energy (the drawn radius
+   set is unchanged); a jam whose every gap is still at least ``g_min`` is accepted.
+4. Walls (documented choice): a share ``packing.wall_contact_fraction`` of the beads may
+   touch each wall (drawn per bead and wall); those of them closer than
+   ``packing.wall_contact_gap`` after the first quench are moved onto the wall and cut
+   flat by it to the depth ``packing.wall_cut`` (centre at ``R − wall_cut``, a chord of
+   half-length ``√(2R·c − c²)``: the wall label of the mesh). Every other bead keeps
+   its own target gap to each wall, drawn uniformly in ``[g_min, wall_contact_gap]``,
+   so that the beads nearest a wall sit at gaps down to ``g_min`` and new bead–wall
+   contacts come in early in a compression (§3.3). A wall with no contact takes its
+   nearest bead. The bead areas, the fraction and the meshes count the cut beads
+   without their cut-off segments.
+5. Bonds: the ``n_bonds`` pairs with the smallest gaps whose axis is not obstructed by
+   a third bead. Each bond is a pendular bridge (:func:`meniscus`): its free surfaces
+   are circular arcs of radius ρ cutting both beads at the cement contact angle
+   ``packing.bond_contact_angle``, so it joins its beads without corners that stand out
+   of the neck. Its area, the cement it holds, is ``τ · share`` with the share of the
+   Dvorkin et al. (1994) contact-cement scheme (:func:`cement_shares`): a uniform coat
+   τ on the grains gathered at their contacts. ρ is capped so that a bond's contact
+   arcs stay within 44° on a bead, it keeps ``packing.bond_clearance`` from third beads
+   and from the other bonds, and bonds on one bead stay apart on its surface; τ is
+   calibrated (Brent) so that Σ bond area / Σ bead area = ``bond_bead_area_ratio``.
 
-All lengths are mm, areas mm², angles rad.
+All lengths are mm, areas mm², angles rad (``packing.bond_contact_angle``: degrees).
 """
 
 from __future__ import annotations
@@ -792,11 +800,10 @@ def _wall_contacts(near: np.ndarray, law: GapLaw, fraction: float) -> np.ndarray
     return near & (u.reshape(n, 4) < fraction)
 
 
-def _near_walls(x, r, width, height, contact_gap, strict=False) -> np.ndarray:
+def _near_walls(x, r, width, height, contact_gap) -> np.ndarray:
+    """(N, 4): is each bead closer than ``contact_gap`` to each wall?"""
     gaps = np.stack([x[:, 1] - r, width - x[:, 0] - r, height - x[:, 1] - r, x[:, 0] - r], 1)
-    # strict: a bound-held bead sits at exactly contact_gap; only a violation counts.
-    tol = -1e-9 if strict else 0.0
-    return gaps < contact_gap + tol
+    return gaps < contact_gap
 
 
 # ----------------------------------------------------------------------------- bonds
