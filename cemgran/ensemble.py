@@ -522,8 +522,13 @@ def run_member(member: Member, root: str, resume: bool = False) -> dict:
 
     out = member_dir(root, member.name)
     t0 = time.monotonic()
+
+    def log(message: str) -> None:          # a stale lock taken over: said in the log
+        with open(out / "run.log", "a") as f:
+            f.write(f"[{time.strftime('%H:%M:%S')}] {message}\n")
+
     try:
-        with RunLock(out):
+        with RunLock(out, log=log):
             claim(out, member.config)
             # what the stages print goes to the member's log, not the worker's terminal
             with Reporter(out / "run.log", stream=None, verbosity=0) as rep, \
@@ -719,6 +724,10 @@ def run_ensemble(ens: Ensemble, root: str | Path, scheduler: str | None = None,
     return outcome
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _schedule(members: list[Member], root: Path, scheduler: str | None, workers: int | None,
               resume: bool, processes: bool, status: dict, outcome: Outcome,
               progress: _Progress) -> None:
@@ -750,9 +759,9 @@ def _schedule(members: list[Member], root: Path, scheduler: str | None, workers:
                           "are not run again")
         if not todo:
             return
-        where = scheduler or f"a local cluster of {len(client.scheduler_info()['workers'])} " \
-                             "workers"
-        progress.line(f"{len(todo)} members to run on {where}")
+        n = len(client.scheduler_info()["workers"])
+        where = scheduler or f"a local cluster of {_count(n, 'worker')}"
+        progress.line(f"{_count(len(todo), 'member')} to run on {where}")
         futures, submitted = {}, []
         for m in todo:
             # resume: a member's own interrupted loading goes on from its checkpoint
@@ -984,11 +993,6 @@ def _case_bands(records: list[dict]) -> dict[CurveId, dict]:
             else _state_grid(curves)
         out[cid] = band(curves, grid)
     return out
-
-
-def _curve_name(cid: CurveId) -> str:
-    q, f, d = cid
-    return q + (f"@{f:g}MHz" if f is not None else "") + (f"-{d}" if d else "")
 
 
 def _fmt(v: float | None, digits: int = 4) -> str:
