@@ -684,6 +684,34 @@ def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
     return removed
 
 
+REMESH_FIELDS = ("step", "d_int_before", "d_int_transferred", "d_int_balanced", "residual",
+                 "balanced", "ndof")
+
+
+def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
+    """The program's ``REMESH`` records (one per re-mesh) up to ``last_step``.
+
+    The log is appended to by every attempt of a resumed loading: a record of a step at or
+    before the previous record's step starts another attempt, which replaces what the
+    earlier one said from that step on. Several re-meshes of one step are all kept.
+    """
+    rows: list[dict[str, float]] = []
+    if not log.is_file():
+        return rows
+    for line in log.read_text(errors="replace").splitlines():
+        if not line.startswith("REMESH "):
+            continue
+        rec = dict(kv.split("=", 1) for kv in line.split()[1:] if "=" in kv)
+        try:
+            row = {k: float(rec[k]) for k in REMESH_FIELDS}
+        except (KeyError, ValueError):
+            continue            # a line cut by a kill
+        if rows and row["step"] < rows[-1]["step"]:
+            rows = [r for r in rows if r["step"] < row["step"]]
+        rows.append(row)
+    return [r for r in rows if r["step"] <= last_step]
+
+
 def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                      extra_attrs: dict | None = None, stop_state: str | None = None) -> Path:
     """Parse ``DIR/loading`` (curve, states) and write ``DIR/loading.h5`` atomically.
@@ -732,6 +760,15 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                       "d_int_remesh_change", "ep_max", "substeps", "wall_time",
                       "body_contacts", "eroded_area"):
             g[extra] = curve[extra]
+        remesh = read_remesh_records(work / "freefem.log", int(curve["step"][-1]))
+        rg = f.create_group("remesh")
+        rg.attrs["description"] = ("one row per re-mesh: the damage integral before it, after "
+                                   "the transfer and after the balancing solve, and that "
+                                   "solve's relative residual")
+        for key in REMESH_FIELDS:
+            rg[key] = np.array([r[key] for r in remesh], dtype=float)
+        for key in ("d_int_before", "d_int_transferred", "d_int_balanced"):
+            rg[key].attrs["units"] = "mm2"
         sg = f.create_group("states")
         stored = [(step, name, s, False) for step, name, s in state_steps(cfg)]
         if stop_state is not None:

@@ -438,6 +438,37 @@ def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     assert n_dm[-1] >= 5
 
 
+def test_a_remesh_alone_keeps_the_damage(tmp_path):
+    """adaptmesh on |D^p| (the paper's fine/coarse ratio 1/4) in the plastic part of small:
+    the transfer keeps every bond's damage integral (a conservative limiter and a per-bond
+    correction of the projection's quadrature error), and the balancing solve restores
+    equilibrium to the Newton tolerance without committing plastic flow of its own."""
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    cfg = preset("small")
+    for key, value in (("loading.final_strain", 0.008), ("loading.n_steps", 20),
+                       ("loading.states", (0.0, 0.008)), ("loading.adapt_every", 10)):
+        cfg = with_value(cfg, key, value)
+    pack_stage(cfg, tmp_path)
+    mesh_stage(cfg, tmp_path)
+    with h5py.File(load_stage(validate(cfg), tmp_path)) as f:
+        assert f.attrs["completed"] == 1
+        r = {k: f["remesh"][k][()] for k in f["remesh"]}
+        ndof0 = f["curve/ndof"][0]
+        d_ave = f["curve/d_ave"][()]
+    assert list(r["step"]) == [10, 20]
+    assert np.all(r["ndof"] != ndof0)                         # the mesh was adapted
+    assert r["d_int_before"][-1] > 0                          # into the damaged part
+    assert np.all(r["balanced"] == 1)
+    assert np.all(r["residual"] <= cfg.loading.tolerance)
+    damaged = r["d_int_before"] > 0
+    change = np.abs(r["d_int_transferred"][damaged] / r["d_int_before"][damaged] - 1)
+    assert np.all(change < 0.01), change
+    np.testing.assert_allclose(r["d_int_balanced"], r["d_int_transferred"], rtol=1e-12)
+    assert np.all(np.diff(d_ave) >= -1e-12)
+
+
 def test_halvings_that_stop_helping_commit_the_larger_increment_at_once(tmp_path):
     """With ``loading.unbalanced_stagnation``, an attempt after a halving that balances no
     better than that fraction of the kept attempt's ends the halvings: the kept attempt,
