@@ -541,22 +541,14 @@ def _inflated(g: np.ndarray) -> np.ndarray:
     return g * (1 + _INFLATE_REL) + _INFLATE_ABS
 
 
-def _overlap_energy(x: np.ndarray, radius: np.ndarray, law: GapLaw, cutoff: float):
-    """E = Σ (Ri + Rj + g_ij − dij)₊² and its gradient, for flat positions x."""
-    p = x.reshape(-1, 2)
-    pairs = cKDTree(p).query_pairs(cutoff, output_type="ndarray")
+def _overlap_energy(p: np.ndarray, radius: np.ndarray, i: np.ndarray, j: np.ndarray,
+                    target: np.ndarray):
+    """E = Σ (Ri + Rj + g_ij − dij)₊² over the candidate pairs (i, j) of targets
+    ``target`` and its gradient, for positions p (N, 2)."""
     grad = np.zeros_like(p)
-    if len(pairs) == 0:
-        return 0.0, grad.ravel()
-    i, j = pairs[:, 0], pairs[:, 1]
     dv = p[j] - p[i]
     d = np.sqrt((dv**2).sum(1))
-    ov = radius[i] + radius[j] - d
-    m = ov + law.g_max * (1 + _INFLATE_REL) + _INFLATE_ABS > 0
-    if not np.any(m):
-        return 0.0, grad.ravel()
-    i, j, dv, d, ov = i[m], j[m], dv[m], d[m], ov[m]
-    ov = ov + _inflated(law.pair(i, j))
+    ov = radius[i] + radius[j] + target - d
     m = ov > 0
     if not np.any(m):
         return 0.0, grad.ravel()
@@ -601,11 +593,26 @@ def _relax(x0: np.ndarray, radius: np.ndarray, law: GapLaw, bounds, maxiter: int
     The energy is scaled by 1/g_max² inside the optimiser, so that its stopping
     tolerances are relative to the gaps; an unjammed state ends at E = 0 exactly.
     """
-    cutoff = 2 * radius.max() + 2 * law.g_max
     scale = 1.0 / law.g_max**2
+    # A neighbour list with a margin (rebuilt once a bead has moved by half of it): the
+    # tree query and the pair hash were two thirds of the quench's time.
+    margin = 0.1 * float(radius.max())
+    cutoff = 2 * radius.max() + 2 * law.g_max + margin
+    cache: dict = {}
+
+    def neighbours(p):
+        ref = cache.get("ref")
+        if ref is None or np.max(np.hypot(*(p - ref).T)) > 0.5 * margin:
+            pairs = cKDTree(p).query_pairs(cutoff, output_type="ndarray")
+            if len(pairs) == 0:
+                pairs = np.zeros((0, 2), dtype=np.int64)
+            cache.update(ref=p.copy(), i=pairs[:, 0], j=pairs[:, 1],
+                         target=_inflated(law.pair(pairs[:, 0], pairs[:, 1])))
+        return cache["i"], cache["j"], cache["target"]
 
     def fun(x):
-        e, g = _overlap_energy(x, radius, law, cutoff)
+        p = x.reshape(-1, 2)
+        e, g = _overlap_energy(p, radius, *neighbours(p))
         return e * scale, g * scale
 
     res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
