@@ -9,6 +9,7 @@ while a member's FreeFEM program runs and resumes it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -367,11 +368,21 @@ def _freefem_under(root: Path) -> list[int]:
     return found
 
 
+def _alive(pid: int) -> bool:
+    import psutil
+
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
 @pytest.mark.freefem
 def test_block_ensemble_killed_and_resumed(tmp_path):
     """Three block members (one with a loading time limit too short to finish), on one
     worker in a subprocess killed (-9) while the second member's FreeFEM runs; then
-    resumed on a local cluster of two workers: the first member is not run again."""
+    resumed on a local cluster of two workers, one killed while it runs the second member:
+    the first member is not run again, the second is tried again and finishes."""
     import psutil
 
     root = tmp_path / "ens"
@@ -407,9 +418,31 @@ def test_block_ensemble_killed_and_resumed(tmp_path):
     assert not [w for w in workers if w.is_running() and w.status() != "zombie"]
     assert not (second / "report" / "summary.json").exists()
 
+    # resumed; the worker running the second member's FreeFEM is killed (-9) meanwhile:
+    # its FreeFEM ends with it, and the member is tried again on a live worker
+    killed: dict[str, int] = {}
+
+    def kill_a_worker():
+        t = time.monotonic()
+        while time.monotonic() - t < 200 and not killed:
+            for pid in _freefem_under(second):
+                with contextlib.suppress(psutil.Error):
+                    worker = psutil.Process(pid).parent()
+                    killed.update(freefem=pid, worker=worker.pid)
+                    worker.kill()
+                    return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_a_worker, daemon=True)
+    killer.start()
     ens = ensemble.read_definition(root)
     said: list[str] = []
     out = ensemble.run_ensemble(ens, root, workers=2, resume=True, say=said.append)
+    killer.join()
+    assert killed and not _alive(killed["freefem"]) and not _alive(killed["worker"])
+    assert ensemble.read_status(root)["seed1_timeout_s-900"]["attempts"] == 2
+    assert any("seed1_timeout_s-900: failed at stage" in ln and "KilledWorker" in ln
+               and "attempt 2 of 2" in ln for ln in said), said
     assert out.skipped == ["seed1_timeout_s-600"]
     assert out.finished == ["seed1_timeout_s-900"]
     stage, reason = out.failed["seed1_timeout_s-0.2"]
