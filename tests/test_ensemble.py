@@ -199,9 +199,16 @@ def fake_members(monkeypatch):
                    "V_mps": 2000.0, "dV_over_V": -0.1 * cfg.packing.seed * s,
                    "d_macro": 0.2 * s, "thickness_mm": 1.0}
                   for s in cfg.loading.states if s <= reached + 1e-12]
+        # probed along x too: Vx / Vy = 1 + 0.1 seed ε
+        anisotropy = [{"name": r["name"], "strain": r["strain"], "Vy_mps": 2000.0,
+                       "Vx_mps": 2000.0 * (1 + 0.1 * cfg.packing.seed * r["strain"]),
+                       "dVx_over_Vx": 0.1 * cfg.packing.seed * r["strain"],
+                       "dVy_over_Vy": r["dV_over_V"], "d_ave_x": 0.0, "d_ave_y": 0.0}
+                      for r in states]
         (out / "analysis.json").write_text(json.dumps({
             "tof_frequency_MHz": 1.5, "doublet_frequency_MHz": 1.5, "direction": "y",
-            "loading": {}, "states": states, "doublet": [], "states_doublet_frequency": []}))
+            "loading": {}, "states": states, "doublet": [], "states_doublet_frequency": [],
+            "anisotropy": anisotropy}))
 
     def report_stage(cfg, out, **kw):
         calls.append(("report", out.name))
@@ -271,6 +278,10 @@ def test_fake_ensemble_runs_reports_and_resumes(tmp_path, fake_members):
     assert dvv["n"] == [3, 3, 2]
     assert dvv["mean"][1] == pytest.approx(-0.1 * 0.03 * 2)
     assert dvv["mean"][2] == pytest.approx(-0.1 * 0.06 * 1.5)
+    dvx = bands[("dV_over_V", 1.5, "x")]
+    assert dvx["n"] == [3, 3, 2] and dvx["mean"][1] == pytest.approx(0.1 * 0.03 * 2)
+    ratio = bands[("Vx_over_Vy", 1.5, None)]
+    assert ratio["mean"][2] == pytest.approx(1 + 0.1 * 0.06 * 1.5)
     early = next(m for m in data["members"] if m["name"] == "seed3_E_GPa-10")
     assert early["status"] == "stopped early" and early["strain_reached"] == pytest.approx(0.03)
     assert next(m for m in data["members"] if m["name"] == failing)["stage"] == "probe"
@@ -288,10 +299,10 @@ def test_fake_ensemble_runs_reports_and_resumes(tmp_path, fake_members):
     assert m0_rows.groupby("bonds.E_GPa")["value"].mean()[10] == pytest.approx(10.2)
     curve = df[(df["quantity"] == "stress_MPa") & (df["member"] == "seed3_E_GPa-10")]
     assert curve["strain"].max() == pytest.approx(0.03) and len(curve) == 13
-    for name in ("stress_strain", "d_ave_strain", "dvv_strain", "d_macro_strain"):
+    for name in ("stress_strain", "d_ave_strain", "dvv_strain", "d_macro_strain",
+                 "anisotropy"):
         assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 10_000
         assert (tmp_path / "figures" / f"{name}.pdf").is_file()
-    assert not (tmp_path / "figures" / "anisotropy.png").exists()   # no x and y probes
 
     # again: the finished members are not run, the failed one is tried (twice) again
     n = len(calls)

@@ -70,7 +70,11 @@ def plot_band(ax, band: Band, label: str | None = None, color: str | None = None
             marker="o" if len(x) < 20 else None, ms=3,
             label=f"{label} ({text})" if label else text)
     if n_ax is not None:
-        n_ax.step(x, band["n"], where="mid", color=color)
+        # a dense curve (the loading's) as steps; a few states as points
+        if len(x) >= 20:
+            n_ax.step(x, band["n"], where="mid", color=color)
+        else:
+            n_ax.plot(x, band["n"], color=color, marker="o", ms=3)
 
 
 def band_figure(bands: Mapping[str, Band], ylabel: str, members: Mapping[str, Curves] | None
