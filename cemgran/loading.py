@@ -8,11 +8,18 @@ re-meshed with ``adaptmesh`` on the plastic strain rate. This module renders it,
 through :func:`cemgran.freefem.run`, parses what it writes and stores ``DIR/loading.h5``:
 
 ``curve/strain, stress, d_ave, packing_fraction, n_plastic_bonds, n_damaged_bonds, area``
-    one row per load step (σ_macro = F/L in MPa, compression positive);
+    one row per load step from the initial state, against the dimension scale ``strain``
+    (``stress`` = −F/L in MPa, tension positive as every stress of the file: the paper's
+    σ_macro is ``-stress``, :func:`cemgran.store.macro_stress`); the solver's counters
+    (``iterations``, ``residual``...) one row per load step against the scale ``step``;
 ``states/<name>``
     the deformed mesh with its regions, P1dc damage, plastic strain and stress, and the
     damage integral of every bond; beside it ``DIR/loading/states/<name>/{mesh.msh,
-    damage.txt}`` (the wave stage's input) and a ``.vtu`` for ParaView.
+    damage.txt}`` (the wave stage's input) and a binary ``state.vtu`` for ParaView, all
+    of them in the series ``DIR/loading/states.pvd`` (time = the strain).
+
+Every dataset with a unit has a ``units`` attribute (``"1"``: a dimensionless fraction);
+the root attribute ``stress_sign`` says the convention (``"tension positive"``).
 
 It also holds :func:`oedometer_analytic`, the analytic plane-strain oedometric response
 of a homogeneous block of bond material that the FreeFEM integration is verified against.
@@ -34,7 +41,15 @@ from pathlib import Path
 import numpy as np
 
 from .config import RunConfig, state_name, validate
-from .store import atomic_h5, atomic_write_text, provenance, require_file
+from .store import (
+    STRESS_SIGN,
+    atomic_h5,
+    atomic_write_text,
+    attach_axes,
+    provenance,
+    require_file,
+    set_units,
+)
 
 BOND_TAG0 = 100001
 TEMPLATE = "quasistatic.edp.j2"
@@ -586,34 +601,13 @@ def initial_modulus(strain: np.ndarray, stress: np.ndarray, n_plastic: np.ndarra
 
 
 def write_vtu(path: Path, st: StateFields) -> Path:
-    """A ParaView ``.vtu`` of a state: triangles with cell data (centroid values)."""
-    nv, nt = len(st.vertices), len(st.triangles)
-    pts = np.column_stack([st.vertices, np.zeros(nv)])
-    cell = {"region": st.region.astype(float), "damage": st.damage.mean(axis=1),
-            "eps_p": st.eps_p.mean(axis=1)}
-    s = st.stress.mean(axis=1)
-    cell.update(sxx=s[:, 0], syy=s[:, 1], sxy=s[:, 2], szz=s[:, 3],
-                mean_stress=(s[:, 0] + s[:, 1] + s[:, 3]) / 3, von_mises=von_mises(s))
+    """A binary ParaView ``.vtu`` of a state (meshio): triangles with the damage, plastic
+    strain, stress components, mean and von Mises stress as cell values and as vertex
+    values (:func:`cemgran.export.state_fields`)."""
+    from .export import write_state_vtu
 
-    def arr(a, fmt="%.9g"):
-        return " ".join(fmt % x for x in np.ravel(a))
-
-    parts = ['<?xml version="1.0"?>',
-             '<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian">',
-             "<UnstructuredGrid>", f'<Piece NumberOfPoints="{nv}" NumberOfCells="{nt}">',
-             "<Points>", '<DataArray type="Float64" NumberOfComponents="3" format="ascii">',
-             arr(pts), "</DataArray>", "</Points>", "<Cells>",
-             '<DataArray type="Int64" Name="connectivity" format="ascii">',
-             arr(st.triangles, "%d"), "</DataArray>",
-             '<DataArray type="Int64" Name="offsets" format="ascii">',
-             arr(3 * np.arange(1, nt + 1), "%d"), "</DataArray>",
-             '<DataArray type="UInt8" Name="types" format="ascii">',
-             arr(np.full(nt, 5), "%d"), "</DataArray>", "</Cells>", "<CellData>"]
-    for name, a in cell.items():
-        parts += [f'<DataArray type="Float64" Name="{name}" format="ascii">', arr(a),
-                  "</DataArray>"]
-    parts += ["</CellData>", "</Piece>", "</UnstructuredGrid>", "</VTKFile>", ""]
-    return atomic_write_text(path, "\n".join(parts))
+    return write_state_vtu(path, st.vertices, st.triangles, st.region, st.damage, st.eps_p,
+                           st.stress)
 
 
 def von_mises(s: np.ndarray) -> np.ndarray:
@@ -738,9 +732,11 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
     m0 = initial_modulus(strain[1:], stress[1:], n_pl[1:])
     path = run_dir / "loading.h5"
     attrs = provenance(cfg, program_hash, **(extra_attrs or {}))
+    series: list[tuple[float, Path]] = []
     with atomic_h5(path, attrs) as f:
         for key, value in (extra_attrs or {}).items():
             f.attrs[key] = value  # numbers stay numbers
+        f.attrs["stress_sign"] = STRESS_SIGN
         f.attrs["M0_GPa"] = m0 / 1e3
         f.attrs["strain_first_plastic"] = first_strain(strain, n_pl)
         f.attrs["strain_first_damage"] = first_strain(strain, n_dm)
@@ -749,17 +745,34 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         f.attrs["n_remeshes"] = int(curve["remeshed"].sum())
         g = f.create_group("curve")
         g["strain"] = strain
-        g["stress"] = stress
-        g["stress"].attrs["units"] = "MPa (F/L, compression positive)"
+        set_units(g["strain"], "1", long_name="macroscopic strain Δl/l0 (fraction, "
+                  "compression > 0)")
+        # The program gives σ_macro = F/L (compression positive): stored tension positive.
+        g["stress"] = -stress
+        set_units(g["stress"], "MPa", long_name="macroscopic stress on the moving wall, "
+                  "-F/L (tension positive: the paper's sigma_macro is -stress)")
         g["d_ave"] = col("d_ave")
+        set_units(g["d_ave"], "1", long_name="average damage of the bonds (fraction)")
         g["packing_fraction"] = col("packing_fraction", pf0)
+        set_units(g["packing_fraction"], "1")
         g["n_plastic_bonds"] = n_pl.astype(np.int64)
         g["n_damaged_bonds"] = n_dm.astype(np.int64)
         g["area"] = col("area", area0)
+        set_units(g["area"], "mm2", long_name="area of the sample")
+        for key in ("stress", "d_ave", "packing_fraction", "n_plastic_bonds",
+                    "n_damaged_bonds", "area"):
+            attach_axes(g[key], g["strain"])
+        # Per load step (no row for the initial state): against the step number.
+        g["step"] = curve["step"].astype(np.int64)
         for extra in ("nt", "ndof", "iterations", "residual", "remeshed", "contact_length",
                       "d_int_remesh_change", "ep_max", "substeps", "wall_time",
                       "body_contacts", "eroded_area"):
             g[extra] = curve[extra]
+            attach_axes(g[extra], g["step"])
+        for key, units in (("contact_length", "mm"), ("d_int_remesh_change", "mm2"),
+                           ("residual", "1"),
+                           ("ep_max", "1"), ("wall_time", "s"), ("eroded_area", "mm2")):
+            set_units(g[key], units)
         remesh = read_remesh_records(work / "freefem.log", int(curve["step"][-1]))
         rg = f.create_group("remesh")
         rg.attrs["description"] = ("one row per re-mesh: the damage integral before it, after "
@@ -768,7 +781,8 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         for key in REMESH_FIELDS:
             rg[key] = np.array([r[key] for r in remesh], dtype=float)
         for key in ("d_int_before", "d_int_transferred", "d_int_balanced"):
-            rg[key].attrs["units"] = "mm2"
+            set_units(rg[key], "mm2")
+        set_units(rg["residual"], "1")
         sg = f.create_group("states")
         stored = [(step, name, s, False) for step, name, s in state_steps(cfg)]
         if stop_state is not None:
@@ -788,17 +802,28 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
             h.attrs["p1dc_layout"] = ("(nt, 3): dof j of triangle k sits 1% inside "
                                       "towards vertex j from the centroid")
             h["vertices"] = st.vertices
+            set_units(h["vertices"], "mm")
             h["vertex_label"] = st.vertex_label
             h["triangles"] = st.triangles
             h["region"] = st.region
             h["damage"] = st.damage
+            set_units(h["damage"], "1")
             h["eps_p"] = st.eps_p
+            set_units(h["eps_p"], "1", long_name="equivalent plastic strain")
             h["stress"] = st.stress
-            h["stress"].attrs["components"] = "sxx, syy, sxy, szz (MPa, tension positive)"
+            set_units(h["stress"], "MPa", components="sxx, syy, sxy, szz (tension positive)")
             h["bond_damage"] = st.bond_damage
-            h["bond_damage"].attrs["units"] = "mm² (integral of d over each bond)"
+            set_units(h["bond_damage"], "mm2", long_name="integral of d over each bond")
             h["bond_eps_p_max"] = st.bond_eps_p_max
-            h.attrs["vtu"] = str(write_vtu(work / "states" / name / "state.vtu", st))
+            set_units(h["bond_eps_p_max"], "1")
+            vtu = write_vtu(work / "states" / name / "state.vtu", st)
+            # Relative to the run directory: the attribute survives a copy of the run.
+            h.attrs["vtu"] = vtu.relative_to(run_dir).as_posix()
+            series.append((float(h.attrs["strain"]), vtu))
+    if series:
+        from .export import write_loading_series
+
+        write_loading_series(work / "states.pvd", series)
     return path
 
 

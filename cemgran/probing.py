@@ -55,7 +55,7 @@ import numpy as np
 
 from .config import ConfigError, Material, RunConfig, state_name
 from .freefem import EDP_DIR, TEMPLATE_DIR, included_libraries, render, run
-from .store import atomic_h5, provenance, require_file
+from .store import STRESS_SIGN, atomic_h5, attach_axes, provenance, require_file, set_units
 
 BOND_TAG0 = 100001
 WALL_LABELS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
@@ -1078,35 +1078,56 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
 def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, state: str,
                 strain: float, frequency_MHz: float, direction: str, wall_s: float = float("nan"),
                 peak_rss_MiB: float = float("nan"), **extra) -> Path:
-    """Write a :class:`WaveResult` as ``probe.h5`` (atomically, with provenance)."""
+    """Write a :class:`WaveResult` as ``probe.h5`` (atomically, with provenance).
+
+    Every dataset with a unit has a ``units`` attribute; ``traces`` has the dimension
+    scales ``receiver`` and ``time``, ``source`` and the receiver arrays theirs; the root
+    attribute ``stress_sign`` is ``"tension positive"``. When the snapshots were stored and
+    the wave mesh is beside the file, they are also written as the ParaView series
+    ``snapshots.pvd`` (time in µs, :func:`cemgran.export.write_snapshot_series`).
+    """
     s = res.summary
     prov = provenance(cfg, program_hash=res.program_sha256)
+    path = Path(path)
     with atomic_h5(path, prov) as h:
+        h["time"] = res.time
+        set_units(h["time"], "us", long_name="lapse time from the start of the pulse")
+        h["receiver"] = np.arange(res.traces.shape[0], dtype=np.int64)
+        h["receiver"].attrs["long_name"] = "receiver index"
         h.create_dataset("traces", data=res.traces.astype(np.float64), compression="gzip",
                          shuffle=True)
-        h["traces"].attrs["unit"] = "MPa"
-        h["traces"].attrs["quantity"] = f"sigma_{direction}{direction} (tension > 0)"
-        h["time"] = res.time
-        h["time"].attrs["unit"] = "us"
+        set_units(h["traces"], "MPa",
+                  quantity=f"sigma_{direction}{direction} (tension positive)")
+        attach_axes(h["traces"], h["receiver"], h["time"])
         h["source"] = res.source
-        h["source"].attrs["unit"] = "MPa"
+        set_units(h["source"], "MPa", quantity="applied sigma_nn on the emitting wall "
+                  "(tension positive)")
+        attach_axes(h["source"], h["time"])
         h["receiver_position"] = res.receiver_position
-        h["receiver_position"].attrs["unit"] = "mm along the receiving wall"
+        set_units(h["receiver_position"], "mm", long_name="position along the receiving wall")
         h["receiver_xy"] = res.receiver_xy
+        set_units(h["receiver_xy"], "mm")
         h["receiver_bead"] = res.receiver_bead
         h["receiver_region"] = res.receiver_region
+        for key in ("receiver_position", "receiver_xy", "receiver_bead", "receiver_region"):
+            attach_axes(h[key], h["receiver"])
         if res.receiver_offset is not None:
             h["receiver_offset"] = res.receiver_offset
-            h["receiver_offset"].attrs["unit"] = "mm from the receiving wall's plane, > 0 inside"
+            set_units(h["receiver_offset"], "mm",
+                      long_name="distance from the receiving wall's plane, > 0 inside")
+            attach_axes(h["receiver_offset"], h["receiver"])
         if res.energy is not None:
             h["energy"] = res.energy
             h["energy"].attrs["columns"] = "t_us, energy_MPa_mm2"
+            set_units(h["energy"], "us, MPa mm2")
         if res.snapshots:
             g = h.create_group("snapshots")
             g.attrs["mesh"] = "wave_mesh.msh (MSH 2.2, beside this file)"
             for k, (t, vals) in enumerate(res.snapshots):
                 ds = g.create_dataset(f"{k}", data=vals, compression="gzip")
                 ds.attrs["t_us"] = t
+                set_units(ds, "MPa", quantity=f"P0 sigma_{direction}{direction} per triangle "
+                          "(tension positive)")
         a = h.attrs
         a["frequency_MHz"] = float(frequency_MHz)
         a["direction"] = direction
@@ -1115,6 +1136,7 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
         a["thickness_mm"] = float(s.get("thickness_mm", float("nan")))
         a["dt_us"] = float(s.get("dt_us", res.time[1] - res.time[0]))
         a["n_receivers"] = int(res.traces.shape[0])
+        a["stress_sign"] = STRESS_SIGN
         a["sign_convention"] = "continuum mechanics: tension > 0; source = applied sigma_nn"
         a["wall_s"] = float(wall_s)
         a["peak_rss_MiB"] = float(peak_rss_MiB)
@@ -1122,7 +1144,13 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
             a[f"fem_{key}"] = value
         for key, value in extra.items():
             a[key] = value if isinstance(value, (int, float, str)) else json.dumps(value)
-    return Path(path)
+    mesh = path.parent / "wave_mesh.msh"
+    if res.snapshots and mesh.is_file():
+        # Figure 9's fields for ParaView: snapshots.pvd and snapshots/snap_<k>.vtu here.
+        from .export import write_snapshot_series
+
+        write_snapshot_series(path.parent, res.snapshots, mesh, direction=direction)
+    return path
 
 
 def read_probe(path: str | Path) -> dict:

@@ -181,3 +181,70 @@ def require_file(path: str | Path, producer: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: run `{producer}` first")
     return path
+
+
+# ----------------------------------------------------------------------------- units, axes
+
+STRESS_SIGN = "tension positive"
+"""The sign convention of every stress a cemgran HDF5 file holds (root attribute
+``stress_sign``): continuum mechanics, a normal stress is positive in tension. The paper's
+macroscopic stress σ_macro = F/L (positive in compression) is ``-curve/stress`` of
+``loading.h5`` (:func:`macro_stress`)."""
+
+
+def set_units(obj: h5py.Dataset | h5py.Group, units: str, **more: str) -> None:
+    """Write the ``units`` attribute (the one name cemgran files use) and more attributes.
+
+    Parameters
+    ----------
+    obj : h5py Dataset or Group
+    units : str
+        The unit, e.g. ``"MPa"``, ``"us"``, ``"mm"``, ``"1"`` for a dimensionless fraction.
+    **more : str
+        Other attributes (``long_name``, ``description``...).
+    """
+    obj.attrs["units"] = units
+    for key, value in more.items():
+        obj.attrs[key] = value
+
+
+def attach_axes(ds: h5py.Dataset, *scales: h5py.Dataset | None) -> None:
+    """Attach HDF5 dimension scales to the dimensions of ``ds``, in order (None: none).
+
+    Each scale is made one (``make_scale``, named after its dataset) if it is not yet, and
+    the dimension is labelled with that name, so h5py and xarray (``engine="h5netcdf"``)
+    users see named axes: ``curve/stress`` against ``strain``, ``traces`` against
+    ``receiver`` and ``time``.
+    """
+    if len(scales) > ds.ndim:
+        raise ValueError(f"{ds.name}: {len(scales)} scales for {ds.ndim} dimensions")
+    for dim, scale in enumerate(scales):
+        if scale is None:
+            continue
+        if scale.shape != (ds.shape[dim],):
+            raise ValueError(f"{ds.name}: dimension {dim} has {ds.shape[dim]} entries but the "
+                             f"scale {scale.name} has shape {scale.shape}")
+        name = scale.name.rsplit("/", 1)[-1]
+        if not scale.is_scale:
+            scale.make_scale(name)
+        ds.dims[dim].attach_scale(scale)
+        ds.dims[dim].label = name
+
+
+def macro_stress(f: h5py.File) -> np.ndarray:
+    """σ_macro = F/L of an open ``loading.h5``, MPa, positive in compression (the paper's).
+
+    Files with the root attribute ``stress_sign = "tension positive"`` (:data:`STRESS_SIGN`)
+    store ``curve/stress`` tension positive; files written before that attribute stored
+    σ_macro itself.
+    """
+    stress = np.asarray(f["curve/stress"][()], dtype=float)
+    sign = f.attrs.get("stress_sign", "compression positive")
+    if isinstance(sign, bytes):
+        sign = sign.decode()
+    if sign == STRESS_SIGN:
+        return -stress
+    if sign == "compression positive":
+        return stress
+    raise ValueError(f"{f.filename}: stress_sign = {sign!r} is unknown; allowed: "
+                     f"{STRESS_SIGN!r} or 'compression positive'")

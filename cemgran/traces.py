@@ -12,12 +12,13 @@ The data unit is MPa (σ_nn, tension > 0).
 
 Export
 ------
-* :func:`write_asdf_like` / :func:`read_asdf_like`: HDF5 in the spirit of ASDF
-  (``/Waveforms/<NET.STA>/<trace id>`` datasets with ``starttime`` in ns and
-  ``sampling_rate`` in Hz as float64 attributes) — lossless for MHz rates.
+* :func:`write_asdf` / :func:`read_asdf`: a real ASDF file (pyasdf), lossless for MHz
+  rates (``starttime`` in ns, ``sampling_rate`` in Hz as float64), the run's provenance
+  and the cemgran headers as auxiliary data; pyasdf and obspy read it back.
 * :func:`read_probe_obspy`: the obspy waveform plug-in (format ``CEMGRAN``), so that
   ``obspy.read("probe.h5")`` gives the receivers and the summed trace.
-* :func:`write_mseed_rescaled` / :func:`read_mseed_rescaled`: MiniSEED with time
+* :func:`write_mseed_rescaled`, :func:`write_sac_rescaled` / :func:`read_mseed_rescaled`:
+  MiniSEED (or SAC, one file per trace) with time
   rescaled by ``time_scale`` (default 1e-6: one file second is one real microsecond, so
   25 MHz is written as 25 Hz and a record starting 2 µs after the origin starts 2 s after
   the epoch), float64 samples, and a JSON sidecar ``<file>.json`` recording the scale and
@@ -37,13 +38,14 @@ import numpy as np
 from obspy import Stream, Trace, UTCDateTime
 from obspy.core.util import AttribDict
 
-from .store import atomic_h5, atomic_write_text, provenance
+from .store import atomic_write_text, provenance
 
 __all__ = [
     "OBSPY_FORMAT", "ProbeData", "bead_gathers", "bead_stream", "is_probe_file",
-    "probe_to_stream", "read_asdf_like", "read_mseed_rescaled", "read_probe",
-    "read_probe_obspy", "read_stream", "source_trace", "stream_to_array", "summed_trace",
-    "trace_time_us", "write_asdf_like", "write_mseed_rescaled",
+    "probe_to_stream", "read_asdf", "read_asdf_like", "read_asdf_provenance",
+    "read_mseed_rescaled", "read_probe", "read_probe_obspy", "read_stream", "source_trace",
+    "stream_to_array", "summed_trace", "trace_time_us", "write_asdf", "write_asdf_like",
+    "write_mseed_rescaled", "write_sac_rescaled",
 ]
 
 NETWORK = "CG"
@@ -257,53 +259,153 @@ def _cg_json(tr: Trace) -> str:
     return json.dumps(dict(cg) if cg is not None else {}, default=float)
 
 
-def write_asdf_like(stream: Stream, path: str | Path, provenance_attrs: dict | None = None
-                    ) -> Path:
-    """Write a Stream to HDF5 (ASDF-like; lossless for MHz sampling rates).
+ASDF_TAG = "cemgran"
+# Auxiliary data of a cemgran ASDF file: the run's provenance and the cemgran headers.
+ASDF_PROVENANCE = "CemgranProvenance"
+ASDF_HEADERS = "CemgranHeaders"
 
-    Layout: ``/Waveforms/<NET.STA>/<NET.STA.LOC.CHA>__<k>`` float64 datasets with
-    attributes ``starttime`` (ns since the epoch, int64), ``sampling_rate`` (Hz,
-    float64), ``cemgran`` (JSON of ``stats.cemgran``) and ``processing`` (JSON list).
-    Root attributes: ``file_format``, ``time_unit`` and the provenance.
+
+def _text_data(text: str) -> np.ndarray:
+    return np.frombuffer(text.encode(), dtype=np.uint8)
+
+
+def write_asdf(stream: Stream, path: str | Path, provenance_attrs: dict | None = None
+               ) -> Path:
+    """Write a Stream as a real ASDF file (pyasdf), atomically; lossless for MHz rates.
+
+    ASDF keeps ``starttime`` in ns (int64) and ``sampling_rate`` in Hz (float64), so the
+    real time base is kept. The waveforms carry the tag ``cemgran``; a trace without a
+    network gets ``CG``. Auxiliary data:
+
+    * ``CemgranProvenance/config_toml``: the run's ``config.toml`` text (UTF-8 bytes),
+      with the other provenance attributes (``cemgran_version``, ``git_revision``...)
+      as its parameters;
+    * ``CemgranHeaders/traces``: JSON of every trace's id, ``stats.cemgran`` and
+      ``processing``, in the stream's order (:func:`read_asdf` restores them).
+
+    Parameters
+    ----------
+    stream : Stream
+        Real-time traces (seconds, Hz).
+    path : path-like
+    provenance_attrs : dict, optional
+        Default :func:`cemgran.store.provenance` of this process.
     """
+    import pyasdf
+
     path = Path(path)
-    attrs = dict(provenance_attrs or provenance())
-    attrs.update({"file_format": "ASDF-like (cemgran)", "time_unit": "s",
-                  "sampling_rate_unit": "Hz", "data_unit": "MPa"})
-    with atomic_h5(path, attrs) as h:
-        wf = h.create_group("Waveforms")
-        for k, tr in enumerate(stream):
-            st = tr.stats
-            # "." alone (no network, no station) would name the parent group itself in HDF5.
-            key = f"{st.network}.{st.station}"
-            g = wf.require_group(key if key != "." else "_._")
-            ds = g.create_dataset(f"{tr.id}__{k:05d}", data=np.asarray(tr.data, np.float64))
-            ds.attrs["starttime"] = np.int64(st.starttime.ns)
-            ds.attrs["sampling_rate"] = np.float64(st.sampling_rate)
-            ds.attrs["cemgran"] = _cg_json(tr)
-            ds.attrs["processing"] = json.dumps(
-                list(st.get("processing", [])) + [f"cemgran.traces.write_asdf_like: {path.name}"])
+    prov = {k: str(v) for k, v in (provenance_attrs or provenance()).items()}
+    st = Stream()
+    headers = []
+    for tr in stream:
+        t = tr.copy()
+        t.stats.network = t.stats.network or NETWORK
+        t.stats.station = t.stats.station or "NONE"
+        t.data = np.asarray(tr.data, np.float64)
+        headers.append({"id": t.id, "starttime_ns": t.stats.starttime.ns,
+                        "cemgran": json.loads(_cg_json(tr)),
+                        "processing": list(tr.stats.get("processing", []))
+                        + [f"cemgran.traces.write_asdf: {path.name}"]})
+        for k in ("cemgran", "processing", "_format", "mseed", "sac"):
+            t.stats.pop(k, None)
+        st.append(t)
+    keys = {(h["id"], h["starttime_ns"]) for h in headers}
+    if len(keys) != len(headers):
+        raise ValueError("two traces share an id and a start time; ASDF would keep one")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        with pyasdf.ASDFDataSet(str(tmp), mode="w", compression="gzip-3") as ds:
+            ds.add_waveforms(st, tag=ASDF_TAG)
+            ds.add_auxiliary_data(data=_text_data(prov.pop("config_toml", "")),
+                                  data_type=ASDF_PROVENANCE, path="config_toml",
+                                  parameters=prov)
+            ds.add_auxiliary_data(data=_text_data(json.dumps(headers, default=float)),
+                                  data_type=ASDF_HEADERS, path="traces",
+                                  parameters={"format": "JSON list, in the stream's order"})
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
-def read_asdf_like(path: str | Path) -> Stream:
-    """Read a file of :func:`write_asdf_like` back into a Stream (original order)."""
-    items = []
-    with h5py.File(path, "r") as h:
-        if "Waveforms" not in h:
-            raise ValueError(f"{path}: no /Waveforms group (not an ASDF-like file)")
-        for g in h["Waveforms"].values():
-            for dname, ds in g.items():
-                tid, k = dname.rsplit("__", 1)
-                net, sta, loc, cha = tid.split(".")
-                st = {"network": net, "station": sta, "location": loc, "channel": cha,
-                      "sampling_rate": float(ds.attrs["sampling_rate"]),
-                      "starttime": UTCDateTime(ns=int(ds.attrs["starttime"]))}
-                tr = Trace(data=ds[()], header=st)
-                tr.stats.cemgran = AttribDict(json.loads(_attr(ds.attrs["cemgran"])))
-                tr.stats.processing = json.loads(_attr(ds.attrs["processing"]))
-                items.append((int(k), tr))
-    return Stream([tr for _, tr in sorted(items, key=lambda x: x[0])])
+def read_asdf(path: str | Path) -> Stream:
+    """Read an ASDF file back into a Stream (pyasdf).
+
+    A file of :func:`write_asdf` gives its traces in the original order with their
+    ``stats.cemgran`` and ``processing``; any other ASDF file gives all its waveforms.
+    """
+    import pyasdf
+
+    with pyasdf.ASDFDataSet(str(path), mode="r") as ds:
+        st = Stream()
+        for name in ds.waveforms.list():
+            sta = ds.waveforms[name]
+            for tag in sta.get_waveform_tags():
+                st += sta[tag]
+        aux = ds.auxiliary_data
+        headers = (json.loads(bytes(aux[ASDF_HEADERS]["traces"].data[()]).decode())
+                   if ASDF_HEADERS in aux.list() else None)
+    if headers is None:
+        return st
+    by_key = {(tr.id, tr.stats.starttime.ns): tr for tr in st}
+    out = Stream()
+    for h in headers:
+        tr = by_key.get((h["id"], int(h["starttime_ns"])))
+        if tr is None:
+            raise ValueError(f"{path}: trace {h['id']} of the headers is not in /Waveforms")
+        tr.stats.cemgran = AttribDict(h["cemgran"])
+        tr.stats.processing = list(h["processing"])
+        out.append(tr)
+    return out
+
+
+def read_asdf_provenance(path: str | Path) -> dict[str, str]:
+    """The provenance a :func:`write_asdf` file carries: its parameters and ``config_toml``."""
+    import pyasdf
+
+    with pyasdf.ASDFDataSet(str(path), mode="r") as ds:
+        item = ds.auxiliary_data[ASDF_PROVENANCE]["config_toml"]
+        out = {k: _attr(v) for k, v in item.parameters.items()}
+        out["config_toml"] = bytes(item.data[()]).decode()
+    return out
+
+
+# The names of the ASDF writer and reader before the files were real ASDF.
+write_asdf_like = write_asdf
+read_asdf_like = read_asdf
+
+
+def _rescaled(stream: Stream, time_scale: float, writer: str
+              ) -> tuple[list[Trace], list[dict]]:
+    """Copies of the traces on the rescaled time base, and what their sidecar records."""
+    if not time_scale > 0:
+        raise ValueError(f"time_scale = {time_scale!r} is invalid; allowed: > 0")
+    out, meta = [], []
+    for tr in stream:
+        t = tr.copy()
+        real_start_ns = tr.stats.starttime.ns
+        t.stats.sampling_rate = tr.stats.sampling_rate * time_scale
+        t.stats.starttime = UTCDateTime(ns=EPOCH.ns + round((real_start_ns - EPOCH.ns)
+                                                             / time_scale))
+        t.data = np.asarray(tr.data, np.float64)
+        for k in ("cemgran", "processing", "mseed", "sac", "_format"):
+            t.stats.pop(k, None)
+        out.append(t)
+        meta.append({"id": tr.id, "sampling_rate_Hz": tr.stats.sampling_rate,
+                     "starttime_ns": real_start_ns, "cemgran": json.loads(_cg_json(tr)),
+                     "processing": list(tr.stats.get("processing", []))
+                     + [f"cemgran.traces.{writer}: time_scale {time_scale}"]})
+    return out, meta
+
+
+def _write_sidecar(path: Path, time_scale: float, meta: list[dict]) -> None:
+    atomic_write_text(path.with_name(path.name + ".json"), json.dumps({
+        "time_scale": time_scale,
+        "note": ("file time = real time / time_scale from the epoch (the excitation); "
+                 "file sampling rate = real rate × time_scale"),
+        "traces": meta}, indent=1))
 
 
 def write_mseed_rescaled(stream: Stream, path: str | Path, time_scale: float = 1e-6) -> Path:
@@ -319,38 +421,46 @@ def write_mseed_rescaled(stream: Stream, path: str | Path, time_scale: float = 1
         Real seconds per file second (1e-6: a file second is a real microsecond).
     """
     path = Path(path)
-    if not time_scale > 0:
-        raise ValueError(f"time_scale = {time_scale!r} is invalid; allowed: > 0")
-    out = Stream()
-    meta = []
-    for tr in stream:
-        t = tr.copy()
-        real_start_ns = tr.stats.starttime.ns
-        t.stats.sampling_rate = tr.stats.sampling_rate * time_scale
-        t.stats.starttime = UTCDateTime(ns=EPOCH.ns + round((real_start_ns - EPOCH.ns)
-                                                             / time_scale))
-        t.data = np.asarray(tr.data, np.float64)
-        for k in ("cemgran", "processing", "mseed", "_format"):
-            t.stats.pop(k, None)
-        out.append(t)
-        meta.append({"id": tr.id, "sampling_rate_Hz": tr.stats.sampling_rate,
-                     "starttime_ns": real_start_ns, "cemgran": json.loads(_cg_json(tr)),
-                     "processing": list(tr.stats.get("processing", []))
-                     + [f"cemgran.traces.write_mseed_rescaled: time_scale {time_scale}"]})
+    out, meta = _rescaled(stream, time_scale, "write_mseed_rescaled")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    out.write(str(tmp), format="MSEED", encoding="FLOAT64")
+    Stream(out).write(str(tmp), format="MSEED", encoding="FLOAT64")
     tmp.replace(path)
-    atomic_write_text(path.with_name(path.name + ".json"), json.dumps({
-        "time_scale": time_scale,
-        "note": ("file time = real time / time_scale from the epoch (the excitation); "
-                 "file sampling rate = real rate × time_scale"),
-        "traces": meta}, indent=1))
+    _write_sidecar(path, time_scale, meta)
     return path
 
 
+def write_sac_rescaled(stream: Stream, out_dir: str | Path, time_scale: float = 1e-6
+                       ) -> list[Path]:
+    """Write one SAC file per trace, ``<out_dir>/<trace id>.sac``, time rescaled as
+    :func:`write_mseed_rescaled`, each with its JSON sidecar ``<file>.json``.
+
+    The SAC header says the scale too: ``user0`` = ``time_scale`` (real seconds per file
+    second) and ``kuser0 = "TSCALE"``; ``b`` = 0 at the file start time. SAC stores the
+    interval as a float32: 0.04 file seconds (25 MHz) comes back to 1e-7 relative, the
+    sidecar keeps the exact real rate.
+    """
+    out_dir = Path(out_dir)
+    traces, meta = _rescaled(stream, time_scale, "write_sac_rescaled")
+    ids = [t.id for t in traces]
+    if len(set(ids)) != len(ids):
+        raise ValueError("two traces share an id; SAC files are named after it")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for t, m in zip(traces, meta):
+        t.stats.sac = AttribDict({"user0": float(time_scale), "kuser0": "TSCALE"})
+        path = out_dir / f"{t.id}.sac"
+        tmp = path.with_name(f".{path.name}.tmp")
+        t.write(str(tmp), format="SAC")
+        tmp.replace(path)
+        _write_sidecar(path, time_scale, [m])
+        paths.append(path)
+    return paths
+
+
 def read_mseed_rescaled(path: str | Path) -> Stream:
-    """Read a file of :func:`write_mseed_rescaled` back to real time (using its sidecar).
+    """Read a MiniSEED or SAC file of :func:`write_mseed_rescaled` or
+    :func:`write_sac_rescaled` back to real time (using its sidecar).
 
     Raises ValueError when the file's rate disagrees with the sidecar (beyond float32).
     """
@@ -362,7 +472,7 @@ def read_mseed_rescaled(path: str | Path) -> Stream:
         raise FileNotFoundError(f"{side} is missing: the time scale of {path} is unknown")
     meta = json.loads(side.read_text())
     scale = float(meta["time_scale"])
-    st = read(str(path), format="MSEED")
+    st = read(str(path))
     if len(st) != len(meta["traces"]):
         raise ValueError(f"{path}: {len(st)} traces (records merged or split?) but the "
                          f"sidecar lists {len(meta['traces'])}")
@@ -375,6 +485,8 @@ def read_mseed_rescaled(path: str | Path) -> Stream:
         tr.stats.starttime = UTCDateTime(ns=int(m["starttime_ns"]))
         tr.stats.cemgran = AttribDict(m["cemgran"])
         tr.stats.processing = list(m["processing"])
+        for k in ("sac", "mseed", "_format"):
+            tr.stats.pop(k, None)
         tr.data = np.asarray(tr.data, np.float64)
     return st
 
@@ -384,8 +496,9 @@ def read_stream(path: str | Path, summed: bool = False) -> Stream:
 
     * ``probe.h5`` (datasets ``traces``, ``time``…): one Trace per receiver, or the summed
       trace with ``summed=True``;
-    * an ASDF-like HDF5 of :func:`write_asdf_like`;
-    * MiniSEED with a ``<file>.json`` sidecar of :func:`write_mseed_rescaled`;
+    * an ASDF file (:func:`read_asdf`);
+    * MiniSEED or SAC with a ``<file>.json`` sidecar of :func:`write_mseed_rescaled` or
+      :func:`write_sac_rescaled`;
     * anything else obspy reads (its own time base).
     """
     path = Path(path)
@@ -397,7 +510,7 @@ def read_stream(path: str | Path, summed: bool = False) -> Stream:
         if kind == "probe":
             return Stream([summed_trace(path)]) if summed else probe_to_stream(path)
         if kind == "asdf":
-            st = read_asdf_like(path)
+            st = read_asdf(path)
         else:
             raise ValueError(f"{path}: HDF5 without /Waveforms or /traces (not a trace file)")
     elif path.with_name(path.name + ".json").is_file():
