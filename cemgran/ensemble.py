@@ -500,6 +500,25 @@ def _stdout_to(stream):
                 sys.stdout = proxy.default
 
 
+def _undo_dask_malloc_setting() -> None:
+    """Let FreeFEM have cemgran's allocator settings in a Dask worker.
+
+    Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (its
+    ``distributed.nanny.pre-spawn-environ``); FreeFEM would inherit it instead of
+    :data:`cemgran.freefem.MALLOC_ENV`, with which a factorisation of the paper's matrices
+    takes 4.4-4.8 CPU-s instead of 5.1-5.2. The worker's own allocator read it at its
+    start; only the programs it starts see the change.
+    """
+    try:
+        import dask
+    except ImportError:
+        return
+    theirs = dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {}
+    value = theirs.get("MALLOC_TRIM_THRESHOLD_")
+    if value is not None and os.environ.get("MALLOC_TRIM_THRESHOLD_") == str(value):
+        del os.environ["MALLOC_TRIM_THRESHOLD_"]
+
+
 def run_member(member: Member, root: str, resume: bool = False) -> dict:
     """Run one member through the pipeline, in its directory: what a Dask task does.
 
@@ -522,6 +541,7 @@ def run_member(member: Member, root: str, resume: bool = False) -> dict:
 
     out = member_dir(root, member.name)
     t0 = time.monotonic()
+    _undo_dask_malloc_setting()
 
     def log(message: str) -> None:          # a stale lock taken over: said in the log
         with open(out / "run.log", "a") as f:
@@ -655,8 +675,11 @@ def _client(scheduler: str | None, workers: int | None, processes: bool):
     n = workers or os.cpu_count() or 1
     # The workers' own logs are silenced: a member's failure is said by the progress lines.
     # A worker lost while running a member is that member's failure (retried once, as any
-    # other): without this the scheduler would run it on up to three more workers.
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+    # other): without this the scheduler would run it on up to three more workers. A worker
+    # holds only the member it runs (saturation 1): the others wait at the scheduler, and
+    # a worker lost loses no member queued behind its own.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": 1.0}):
         # memory_limit 0: a member's memory is its FreeFEM processes', which the
         # configuration's estimate checks (config.estimated_sizes); the worker's own
         # monitor would see the Python process only.

@@ -28,6 +28,7 @@ import pytest
 from cemgran import ensemble, pipeline
 from cemgran.cli import main
 from cemgran.config import ConfigError
+from cemgran.freefem import MALLOC_ENV
 from cemgran.rundir import RunDirError
 
 # ----------------------------------------------------------------------------- definitions
@@ -415,6 +416,10 @@ def test_block_ensemble_killed_and_resumed(tmp_path):
     while not _freefem_under(second):
         assert time.monotonic() - t0 < 300, "".join(seen)
         time.sleep(0.05)
+    # FreeFEM has cemgran's allocator settings, not those Dask gives its workers
+    env = dict(kv.split("=", 1) for kv in Path(f"/proc/{_freefem_under(second)[0]}/environ")
+               .read_text().split("\0") if "=" in kv)
+    assert env["MALLOC_TRIM_THRESHOLD_"] == MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"]
     workers = psutil.Process(proc.pid).children(recursive=True)
     first = root / "members" / "seed1_timeout_s-600"
     mtimes = {p: p.stat().st_mtime_ns for p in first.rglob("*") if p.is_file()}
