@@ -293,6 +293,23 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    """Export a run's probes or loading states; read-only on the run (takes no lock)."""
+    from .export import export_run
+
+    require_run(args.run_dir)
+    try:
+        files = export_run(args.run_dir, args.format, state=args.state,
+                           receivers=args.receivers, out=args.out)
+    except ValueError as exc:      # a state, receivers or run content the export cannot use
+        _say(f"export: {exc}")
+        return 2
+    out = (args.out or args.run_dir / "export") / args.format
+    print(f"{len(files)} file{'s' if len(files) != 1 else ''} in {out} (list: "
+          f"{out / 'export.json'})")
+    return 0
+
+
 def cmd_ensemble(args) -> int:
     from .ensemble import define, read_definition, run_ensemble
 
@@ -473,6 +490,23 @@ def make_parser() -> argparse.ArgumentParser:
                        "and band figures against the paper")
     p.add_argument("dir", type=Path, help="the ensemble directory")
     p.set_defaults(func=cmd_ensemble_report, out=None)
+    p = sub.add_parser("export", help="a run's traces as MiniSEED, SAC or ASDF, its states and "
+                       "snapshots as ParaView series", description="Reads a finished run "
+                       "(no lock: it may run beside a writer) and writes OUT/FORMAT/. MiniSEED "
+                       "and SAC keep the rescaled time base (one file second = one real µs, "
+                       "said in a <file>.json sidecar and in SAC's user0); ASDF is in real "
+                       "seconds with the run's provenance. docs/outputs.md.")
+    p.add_argument("run_dir", type=Path, help="the run directory")
+    p.add_argument("--format", required=True, choices=("mseed", "sac", "asdf", "vtu"),
+                   help="mseed, sac, asdf: the probes' traces; vtu: the loading states "
+                   "(states.pvd, time = strain) and the wave snapshots (time in µs)")
+    p.add_argument("--state", default=None, help="only this state (initial, e0.0040 ...)")
+    p.add_argument("--receivers", choices=("all", "summed"), default=None,
+                   help="every receiver's trace, or the summed trace (default all; not "
+                   "for vtu)")
+    p.add_argument("--out", metavar="DIR", type=Path, default=None,
+                   help="output directory (default RUN_DIR/export)")
+    p.set_defaults(func=cmd_export)
     for name, p in sub.choices.items():
         p.formatter_class = _Help
         p.epilog = "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES.get(name, ()))
@@ -498,6 +532,9 @@ EXAMPLES = {
             "cemgran run --preset paper --out runs/paper --jobs 2",
             "cemgran run --out runs/paper --resume     # go on after an interruption"),
     "report": ("cemgran report --out runs/demo",),
+    "export": ("cemgran export runs/demo --format asdf",
+               "cemgran export runs/demo --format mseed --receivers summed --state e0.0040",
+               "cemgran export runs/demo --format vtu --out /tmp/paraview"),
     "ensemble": ("cemgran ensemble --preset paper --seeds 1-20 --out runs/paper-ens",
                  "cemgran ensemble --preset small --seeds 1-5 --sweep bonds.yield_MPa=120,150 "
                  "--out runs/yield --workers 2",

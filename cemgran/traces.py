@@ -437,8 +437,9 @@ def write_sac_rescaled(stream: Stream, out_dir: str | Path, time_scale: float = 
 
     The SAC header says the scale too: ``user0`` = ``time_scale`` (real seconds per file
     second) and ``kuser0 = "TSCALE"``; ``b`` = 0 at the file start time. SAC stores the
-    interval as a float32: 0.04 file seconds (25 MHz) comes back to 1e-7 relative, the
-    sidecar keeps the exact real rate.
+    interval ``delta`` as a float32 (1e-7 relative); obspy's reader rounds
+    ``stats.delta`` further to 1e-6 file seconds (2e-5 relative at 60 MHz), while
+    ``stats.sac.delta`` keeps the header's value and the sidecar the exact real rate.
     """
     out_dir = Path(out_dir)
     traces, meta = _rescaled(stream, time_scale, "write_sac_rescaled")
@@ -478,8 +479,12 @@ def read_mseed_rescaled(path: str | Path) -> Stream:
                          f"sidecar lists {len(meta['traces'])}")
     for tr, m in zip(st, meta["traces"]):
         rate = float(m["sampling_rate_Hz"])
-        if abs(tr.stats.sampling_rate / scale - rate) > 1e-6 * rate:
-            raise ValueError(f"{tr.id}: file rate {tr.stats.sampling_rate} × 1/{scale} "
+        # obspy rounds a SAC interval to 1e-6 file seconds on reading; the header's own
+        # float32 is 1e-7 exact.
+        sac = tr.stats.get("sac", None)
+        file_rate = 1 / float(sac["delta"]) if sac is not None else tr.stats.sampling_rate
+        if abs(file_rate / scale - rate) > 1e-6 * rate:
+            raise ValueError(f"{tr.id}: file rate {file_rate} × 1/{scale} "
                              f"disagrees with the sidecar's {rate} Hz")
         tr.stats.sampling_rate = rate
         tr.stats.starttime = UTCDateTime(ns=int(m["starttime_ns"]))
