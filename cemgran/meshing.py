@@ -57,6 +57,11 @@ WALL_TAGS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 INTERFACE_TAG = 5
 FREE_TAG = 6
 
+MESH_SMOOTHING = 5
+"""Smoothing passes of gmsh after the 2D mesh (``Mesh.Smoothing``): 5 instead of gmsh's 1
+raised the worst triangle of the ``paper`` loading mesh (seed 1, one flat triangle in a
+bead core) from SICN 0.235 to 0.279, for about 20 % more meshing time."""
+
 LC_INTEGRATION_PRECISION = 1e-3
 """gmsh's precision of the size integration along curves (see :func:`mesh_geometry`)."""
 
@@ -605,6 +610,7 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay: good quality in 2D
+    gmsh.option.setNumber("Mesh.Smoothing", MESH_SMOOTHING)
     gmsh.option.setNumber("Mesh.ElementOrder", 1)
     gmsh.option.setNumber("Mesh.MeshSizeMin", 0.0)
     gmsh.option.setNumber("Mesh.MeshSizeMax", 1e22)
