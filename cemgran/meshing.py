@@ -3,11 +3,11 @@
 Two meshes per run, both conforming at every bead/bond interface:
 
 ``DIR/mesh/loading.msh``
-    graded (Figure 3 of the paper): ``mesh.h_fine`` in the bonds and the bead
-    peripheries, growing to ``mesh.h_coarse`` in the bead cores over
-    ``mesh.grading_distance``.
+    graded (Figure 3 of the paper): at least ``mesh.bond_elements_across`` elements
+    across every bond's local thickness and at most ``mesh.h_fine`` in the bonds, the
+    bead peripheries fine, growing to ``mesh.h_coarse`` in the bead cores.
 ``DIR/mesh/wave.msh``
-    uniform, size ``mesh.h_wave`` (Figure 8).
+    uniform, size ``mesh.h_wave`` (Figure 8), finer only in and near the bonds.
 
 The mesh contract (gmsh physical groups = FreeFEM labels and regions):
 
@@ -711,8 +711,8 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1
         gmsh threads for the 2D meshing of the surfaces.
     periphery_factor : float, optional
         Loading mesh: size on the beads' free surfaces = this × ``mesh.h_fine``
-        (capped at ``mesh.h_coarse``); the bonds and their interfaces get ``h_fine``.
-        Default: ``cfg.mesh.periphery_factor`` if the config has it, else 3.
+        (capped at ``mesh.h_coarse``); the bonds get at most ``h_fine`` (finer where
+        thin, :class:`SizeRule`). Default: ``cfg.mesh.periphery_factor``, else 3.
     wave_bond_factor : float, optional
         Wave mesh: size on the bonds' curves = this × ``mesh.h_wave`` (a bond only
         ~10 µm thick meshed at ``h_wave`` would be slivers, and its area would be off
@@ -728,8 +728,9 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1
     -------
     dict
         The mesh report (also written to ``DIR/mesh/report.json``): per mesh the
-        element and node counts, the minimum SICN quality, the bead and bond areas
-        of the mesh against the analytic areas.
+        element and node counts, the P2 node count, the minimum SICN quality, the size
+        rule used and the number of size evaluations, the bead and bond areas of the
+        mesh against the analytic areas.
     """
     out_dir = Path(out_dir)
     mesh_dir = out_dir / "mesh"
