@@ -222,6 +222,8 @@ def fake_members(monkeypatch):
     table = {"mesh": mesh, "load": load, "probe": probe, "measure": measure,
              "report": report_stage}
     monkeypatch.setattr(pipeline, "_stage_function", lambda name: table[name])
+    # the stages' keys without their sources: the fake stages are not those sources
+    monkeypatch.setattr(pipeline, "source_digest", lambda stage: f"fake {stage}")
     return calls
 
 
@@ -389,8 +391,33 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.fixture
+def frozen_sources(tmp_path, monkeypatch):
+    """The ensemble's processes run a copy of cemgran's sources taken now: the stages' keys
+    include their sources' digests, and a source edited in the checkout while the test
+    runs would make its finished member look out of date. Plugins are built (or found) in
+    the checkout's build directory, by their sources' hash."""
+    import shutil
+
+    from cemgran.freefem import EDP_DIR, PACKAGE_DIR, PLUGIN_BUILD_DIR, TEMPLATE_DIR
+
+    src = tmp_path / "src"
+    skip = shutil.ignore_patterns("__pycache__")
+    shutil.copytree(PACKAGE_DIR, src / "cemgran", ignore=skip)
+    for d in (EDP_DIR, TEMPLATE_DIR):
+        if not (src / "cemgran" / d.name).is_dir():
+            shutil.copytree(d, src / d.name, ignore=skip)
+    monkeypatch.setenv("PYTHONPATH", str(src))              # the subprocess
+    monkeypatch.syspath_prepend(str(src))                   # the workers it spawns
+    monkeypatch.setenv("CEMGRAN_BUILD_DIR", str(PLUGIN_BUILD_DIR))
+    found = subprocess.run([sys.executable, "-c", "import cemgran; print(cemgran.__file__)"],
+                           capture_output=True, text=True, cwd=tmp_path, check=True).stdout
+    assert Path(found.strip()).is_relative_to(src)
+    return src
+
+
 @pytest.mark.freefem
-def test_block_ensemble_killed_and_resumed(tmp_path):
+def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
     """Three block members (one with a loading time limit too short to finish), on one
     worker in a subprocess killed (-9) while the second member's FreeFEM runs; then
     resumed on a local cluster of two workers, one killed while it runs the second member:
@@ -401,7 +428,8 @@ def test_block_ensemble_killed_and_resumed(tmp_path):
     cmd = [sys.executable, "-c", "import sys; from cemgran.cli import main; "
            "sys.exit(main(sys.argv[1:]))", "ensemble", "--preset", "block", "--seeds", "1",
            "--sweep", "loading.timeout_s=600,900,0.2", "--out", str(root), "--workers", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=tmp_path)
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stdout], daemon=True).start()
     seen, t0 = [], time.monotonic()
