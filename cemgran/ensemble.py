@@ -667,8 +667,12 @@ class _Progress:
 def _client(scheduler: str | None, workers: int | None, processes: bool):
     """A Dask client: of the running scheduler at ``scheduler``, or of a new LocalCluster of
     ``workers`` single-threaded workers (default: one per core)."""
-    import dask
-    from dask.distributed import Client, LocalCluster
+    try:
+        import dask
+        from dask.distributed import Client, LocalCluster
+    except ImportError as exc:
+        raise RuntimeError(f"an ensemble runs on Dask distributed, which is not installed "
+                           f"({exc}): pip install 'dask[distributed]'") from None
 
     if scheduler:
         return Client(scheduler), None
