@@ -248,8 +248,9 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
         reached = float(f["curve/strain"][-1])
         reason = str(f.attrs.get("stop_reason", ""))
         eroded = erosion_record(f)
+        contacts = contact_record(f)
     return {"completed": done, "strain_reached": reached,
-            "final_strain": cfg.loading.final_strain, "reason": reason, **eroded}
+            "final_strain": cfg.loading.final_strain, "reason": reason, **eroded, **contacts}
 
 
 def erosion_record(f: h5py.File) -> dict:
@@ -267,6 +268,41 @@ def erosion_record(f: h5py.File) -> dict:
             "strain_first_erosion": float(strain[hit[0]]) if len(hit) else None}
 
 
+def contact_record(f: h5py.File) -> dict:
+    """The body-to-body contacts of the loading, from ``loading.h5``'s curve:
+    ``{body_contacts_max, steps_with_body_contacts, strain_first_body_contact}`` (the most
+    pairs active at once, in how many steps any was, from which strain; the sample is
+    meant to need none: the paper reports no new contact between grains)."""
+    n = np.nan_to_num(f["curve/body_contacts"][:]) if "body_contacts" in f["curve"] \
+        else np.zeros(0)
+    strain = f["curve/strain"][-len(n):] if len(n) else np.zeros(0)
+    hit = np.flatnonzero(n > 0)
+    return {"body_contacts_max": int(n.max()) if len(n) else 0,
+            "steps_with_body_contacts": int(len(hit)),
+            "strain_first_body_contact": float(strain[hit[0]]) if len(hit) else None}
+
+
+def wave_modulus(cfg: RunConfig, out: Path, analysis: dict) -> float | None:
+    """ρ V0² of the initial state, GPa: V0 by time of flight at the analysis' frequency, ρ
+    the sample's mean density (beads and cement by their areas over the cell's, voids
+    empty). The paper's own pair is M0 = 12.6 GPa from the curve against ρ V_y0² = 14.95
+    GPa (V_y0 = 2690 m/s, ρ = 2066 kg/m³)."""
+    v0 = next((r.get("V_mps") for r in analysis.get("states", [])
+               if r.get("name") == "initial"), None)
+    path = out / "loading.h5"
+    if v0 is None or not path.is_file():
+        return None
+    with h5py.File(path, "r") as f:
+        c = f["curve"]
+        if len(c["area"]) < 2:
+            return None
+        cell = cfg.cell.width * cfg.cell.height
+        beads = float(c["packing_fraction"][1]) * cell
+        cement = float(c["area"][1]) - beads
+    rho = (cfg.beads.rho * beads + cfg.bonds.rho * cement) / cell
+    return rho * v0**2 / 1e9
+
+
 def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
     """``summary.json``: the run's measured values (M0, the first plastic and damage
     strains, the states, the doublet, the anisotropy of an ``x`` loading) and the
@@ -277,6 +313,7 @@ def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
         "run": cfg.name,
         "loading_status": loading_status(cfg, out),
         "M0_GPa": info.get("M0_GPa"),
+        "M0_wave_GPa": wave_modulus(cfg, out, analysis),
         "strain_first_plastic": info.get("strain_first_plastic"),
         "strain_first_damage": info.get("strain_first_damage"),
         "states": [{k: r.get(k) for k in ("name", "strain", "d_ave", "thickness_mm", "V_mps",

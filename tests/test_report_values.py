@@ -1,0 +1,43 @@
+"""Values of the report that come from the loading curve: the wave modulus ρV0², the
+body-to-body contacts."""
+
+import h5py
+import numpy as np
+import pytest
+
+from cemgran.config import load_config
+from cemgran.report import contact_record, loading_status, wave_modulus
+
+
+def write_curve(path, strain, body_contacts, packing_fraction, area):
+    with h5py.File(path, "w") as f:
+        c = f.create_group("curve")
+        c["strain"] = strain
+        c["body_contacts"] = body_contacts
+        c["packing_fraction"] = packing_fraction
+        c["area"] = area
+        c["eroded_area"] = np.zeros(len(strain))
+        f.attrs["completed"] = 1
+
+
+def test_the_wave_modulus_of_the_papers_sample_is_its_14_95_gpa(tmp_path):
+    """The paper's sample: beads 77.2 %, cement 4.88 % of the 30 × 10 mm cell, V_y0 =
+    2690 m/s: ρ = 2066 kg/m³ and ρV² = 14.95 GPa (§2.1, §3.3)."""
+    cfg = load_config("paper")
+    cell = cfg.cell.width * cfg.cell.height
+    write_curve(tmp_path / "loading.h5", [0.0, 2e-4], [0, 0], [0.0, 0.772],
+                [cell, (0.772 + 0.0488) * cell])
+    analysis = {"states": [{"name": "initial", "V_mps": 2690.0}]}
+    assert wave_modulus(cfg, tmp_path, analysis) == pytest.approx(14.95, rel=2e-3)
+    assert wave_modulus(cfg, tmp_path, {"states": []}) is None
+
+
+def test_body_contacts_are_counted_from_the_curve(tmp_path):
+    write_curve(tmp_path / "loading.h5", [0.0, 1e-3, 2e-3, 3e-3, 4e-3], [0, 0, 3, 0, 5],
+                [0.77] * 5, [1.0] * 5)
+    with h5py.File(tmp_path / "loading.h5") as f:
+        rec = contact_record(f)
+    assert rec == {"body_contacts_max": 5, "steps_with_body_contacts": 2,
+                   "strain_first_body_contact": 2e-3}
+    status = loading_status(load_config("small"), tmp_path)
+    assert status["body_contacts_max"] == 5 and status["eroded_triangles"] == 0
