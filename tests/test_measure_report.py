@@ -125,6 +125,7 @@ def test_report_writes_summary_table_and_figures(run_dir):
     assert (run_dir / "report" / "fig12_velocity.pdf").is_file()  # PNG and PDF
     assert (run_dir / "report" / "fig14_doublet.png").is_file()
     assert (run_dir / "report" / "fig04_stress_strain.png").is_file()
+    assert not (run_dir / "figures").exists()        # the report's copy is the only one
     # Figures needing files the synthetic run lacks are listed with their reason.
     assert any("Figure 2" in f["figure"] for f in summ["figures_not_made"])
 

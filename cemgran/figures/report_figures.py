@@ -1,9 +1,11 @@
 """The paper's figures made again from a run directory (used by :mod:`cemgran.report`).
 
-Every maker takes ``(cfg, run_dir, analysis, report_dir)`` and returns the PNG paths it
-wrote (a PDF sits beside each), or an empty list when the run has no data for that
-figure (e.g. Figure 16 without probes along both axes). A missing input file raises
-FileNotFoundError, which the report lists with its reason.
+Every maker takes ``(cfg, run_dir, analysis, report_dir)``, draws its figures with the
+functions of :mod:`cemgran.figures` and writes each into ``report_dir``
+(:func:`~cemgran.figures.save_figure`, a PNG and a PDF beside it); it returns the PNG
+paths, or an empty list when the run has no data for that figure (e.g. Figure 16 without
+probes along both axes). A missing input file raises FileNotFoundError, which the report
+lists with its reason. These are the only writers of the paper's figures of a run.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 
 from ..config import RunConfig
 from ..store import require_file
+from . import save_figure
 
 
 def _probes(run_dir: Path, frequency: float | None = None, direction: str | None = None
@@ -61,10 +64,10 @@ def fig4_5_6(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[
     from .loading import fig4_stress_strain, fig5_stress_maps, fig6_damage_map
 
     h5 = require_file(run_dir / "loading.h5", "cemgran load")
-    out = [fig4_stress_strain(h5, rdir / "fig04_stress_strain.png")]
+    out = [save_figure(fig4_stress_strain(h5), rdir / "fig04_stress_strain.png")]
     if _has_states(h5):
-        out += [fig5_stress_maps(h5, rdir / "fig05_stress_maps.png"),
-                fig6_damage_map(h5, rdir / "fig06_damage.png")]
+        out += [save_figure(fig5_stress_maps(h5), rdir / "fig05_stress_maps.png"),
+                save_figure(fig6_damage_map(h5), rdir / "fig06_damage.png")]
     return out
 
 
@@ -81,11 +84,8 @@ def fig15(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     The maps of panels (a, b) are Figures 5 and 6 of the same run (its last state).
     """
     import h5py
-    import matplotlib.pyplot as plt
-    import numpy as np
 
-    from .. import damage
-    from . import save_figure
+    from .loading import fig15_damage_anisotropy
 
     h5 = require_file(run_dir / "loading.h5", "cemgran load")
     pk = run_dir / "packing.h5"
@@ -103,31 +103,7 @@ def fig15(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     states = [s for s in states if s[0] > 0]
     if not states:
         return []
-    fig, (c, d) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for strain, integral in states:
-        h = damage.damage_angle_histogram(angles, integral, bins=18)
-        c.plot(np.degrees(h["centres"]), h["sum"], "o-", ms=3,
-               label=f"{100 * strain:.2f} %")
-    c.set_xlabel("bond angle θ (deg, mod 180; x-bonds at 0)")
-    c.set_ylabel(r"$\int d$ over the bonds of the bin (mm²)")
-    c.set_title("(c) damage against bond orientation", fontsize=10)
-    c.legend(fontsize=7, title=r"$\varepsilon_{macro}$", title_fontsize=7)
-    xs, dx, dy = [], [], []
-    for strain, integral in states:
-        a = float(np.interp(strain, strain_curve, area_curve))
-        x, y = damage.class_damage(integral, angles, a)
-        xs.append(100 * strain)
-        dx.append(100 * x)
-        dy.append(100 * y)
-    d.plot(xs, dx, "o-", color="tab:red", label="x-bonds [−π/6, π/6]")
-    d.plot(xs, dy, "s-", color="tab:blue", label="y-bonds [π/3, 2π/3]")
-    d.set_xlabel(r"$\varepsilon_{macro}$ (%)")
-    d.set_ylabel(r"$d_{ave}$ of the class (%)")
-    d.set_title(f"(d) compression along {cfg.loading.axis}", fontsize=10)
-    d.legend(fontsize=8)
-    for ax in (c, d):
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig = fig15_damage_anisotropy(angles, states, strain_curve, area_curve, cfg.loading.axis)
     return [save_figure(fig, rdir / "fig15_damage_anisotropy.png")]
 
 
@@ -154,7 +130,7 @@ def fig9(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path
         return []
     from .probing import plot_snapshots
 
-    return [plot_snapshots(rows, rdir / "fig09_snapshots.png")]
+    return [save_figure(plot_snapshots(rows), rdir / "fig09_snapshots.png")]
 
 
 def fig10(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
@@ -164,7 +140,7 @@ def fig10(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
         return []
     from .probing import plot_gather
 
-    return [plot_gather(chosen[0]["path"], rdir / "fig10_gather.png")]
+    return [save_figure(plot_gather(chosen[0]["path"]), rdir / "fig10_gather.png")]
 
 
 def fig11(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
@@ -178,7 +154,8 @@ def fig11(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
         chosen = [chosen[i] for i in idx]
     from .probing import plot_receiver_states
 
-    return [plot_receiver_states([p["path"] for p in chosen], rdir / "fig11_receiver.png")]
+    fig = plot_receiver_states([p["path"] for p in chosen])
+    return [save_figure(fig, rdir / "fig11_receiver.png")]
 
 
 def _column(rows: list[dict], key: str) -> list[float]:
@@ -186,23 +163,25 @@ def _column(rows: list[dict], key: str) -> list[float]:
 
 
 def fig12_13(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
-    """Figures 12 and 13: V and d_macro against strain (lowest frequency, time of flight)."""
+    """Figures 12 and 13: V, with its spread over the receivers as error bars, and d_macro
+    against strain (lowest frequency, time of flight)."""
     rows = analysis.get("states", [])
     if len(rows) < 2:
         return []
-    from .dvv import fig12_velocity, fig13_d_macro
+    from ..measure import reference_velocities
+    from .dvv import fig12_velocity, fig13_d_macro, velocity_spread_mps
 
     strain = _column(rows, "strain")
     f = analysis.get("tof_frequency_MHz")
     meshes = [r.get("wave_mesh") for r in rows]
-    from ..measure import reference_velocities
-
-    out = [fig12_velocity(strain, _column(rows, "V_mps"), rdir / "fig12_velocity.png",
-                          frequency_MHz=f, wave_mesh=meshes,
-                          references=reference_velocities(rows))]
+    fig = fig12_velocity(strain, _column(rows, "V_mps"), error_mps=velocity_spread_mps(rows),
+                         frequency_MHz=f, wave_mesh=meshes,
+                         references=reference_velocities(rows))
+    out = [save_figure(fig, rdir / "fig12_velocity.png")]
     if all(r.get("d_macro") is not None for r in rows):
-        out.append(fig13_d_macro(strain, _column(rows, "d_macro"), rdir / "fig13_d_macro.png",
-                                 d_ave=_column(rows, "d_ave"), wave_mesh=meshes))
+        fig = fig13_d_macro(strain, _column(rows, "d_macro"), d_ave=_column(rows, "d_ave"),
+                            wave_mesh=meshes)
+        out.append(save_figure(fig, rdir / "fig13_d_macro.png"))
     return out
 
 
@@ -217,9 +196,9 @@ def fig14(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     states = analysis.get("states_doublet_frequency") or analysis.get("states", [])
     dbl = [dict(r, index=i) for i, r in enumerate(rows)]
     tof = {"strain": _column(states, "strain")}
-    return [fig14_doublet(dbl, rdir / "fig14_doublet.png",
-                          tof_stats=dict(tof, dv=_column(states, "dV_over_V_stats")),
-                          tof_summed=dict(tof, dv=_column(states, "dV_over_V")))]
+    fig = fig14_doublet(dbl, tof_stats=dict(tof, dv=_column(states, "dV_over_V_stats")),
+                        tof_summed=dict(tof, dv=_column(states, "dV_over_V")))
+    return [save_figure(fig, rdir / "fig14_doublet.png")]
 
 
 def fig16(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
@@ -229,10 +208,11 @@ def fig16(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
         return []
     from .dvv import fig16_anisotropy
 
-    return [fig16_anisotropy(_column(rows, "strain"), _column(rows, "dVx_over_Vx"),
-                             _column(rows, "dVy_over_Vy"), rdir / "fig16_anisotropy.png",
-                             wave_mesh_x=[r.get("wave_mesh_x") for r in rows],
-                             wave_mesh_y=[r.get("wave_mesh_y") for r in rows])]
+    fig = fig16_anisotropy(_column(rows, "strain"), _column(rows, "dVx_over_Vx"),
+                           _column(rows, "dVy_over_Vy"),
+                           wave_mesh_x=[r.get("wave_mesh_x") for r in rows],
+                           wave_mesh_y=[r.get("wave_mesh_y") for r in rows])
+    return [save_figure(fig, rdir / "fig16_anisotropy.png")]
 
 
 MAKERS = {
