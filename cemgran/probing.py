@@ -1109,7 +1109,8 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
         set_units(h["receiver_xy"], "mm")
         h["receiver_bead"] = res.receiver_bead
         h["receiver_region"] = res.receiver_region
-        for key in ("receiver_position", "receiver_xy", "receiver_bead", "receiver_region"):
+        # Not receiver_xy: netCDF readers refuse a variable with one named dimension of two.
+        for key in ("receiver_position", "receiver_bead", "receiver_region"):
             attach_axes(h[key], h["receiver"])
         if res.receiver_offset is not None:
             h["receiver_offset"] = res.receiver_offset
