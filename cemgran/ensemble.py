@@ -34,6 +34,7 @@ import sys
 import threading
 import time
 import tomllib
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -103,10 +104,10 @@ def parse_seeds(text: str) -> tuple[int, ...]:
         if hi - lo + 1 > MAX_MEMBERS:
             raise ConfigError("--seeds", text, f"at most {MAX_MEMBERS} seeds")
         seeds.extend(range(lo, hi + 1))
-    twice = sorted({s for s in seeds if seeds.count(s) > 1}) if len(seeds) < 10_000 else []
-    if twice or len(set(seeds)) != len(seeds):
-        raise ConfigError("--seeds", text, "each seed once (given twice: "
-                          f"{', '.join(map(str, twice)) or 'some'})")
+    twice = sorted(s for s, n in Counter(seeds).items() if n > 1)
+    if twice:
+        shown = ", ".join(map(str, twice[:10])) + (", ..." if len(twice) > 10 else "")
+        raise ConfigError("--seeds", text, f"each seed once (given twice: {shown})")
     return tuple(seeds)
 
 
@@ -556,11 +557,14 @@ def run_member(member: Member, root: str, resume: bool = False) -> dict:
                 status = run_pipeline(member.config, out, jobs=1, resume=resume,
                                       reporter=rep)
     except StageError as exc:
+        # "stage 'load' failed: <the cause>\n<where the run directory is, how to resume>"
         m = re.match(r"stage '(\w+)' failed: ", str(exc))
         stage = m.group(1) if m else (unfinished_stage(member.config, out) or "?")
-        reason = exc.__cause__ if exc.__cause__ is not None else str(exc)[m.end():] if m \
-            else str(exc)
-        raise MemberFailed(member.name, stage, _first_line(str(reason))) from None
+        if exc.__cause__ is not None:
+            reason = str(exc.__cause__)
+        else:
+            reason = str(exc)[m.end():] if m else str(exc)
+        raise MemberFailed(member.name, stage, _first_line(reason)) from None
     except RunDirError as exc:
         raise MemberFailed(member.name, "start", _first_line(str(exc))) from None
     except Exception as exc:  # noqa: BLE001 - any failure of a member is reported, not raised
@@ -686,9 +690,10 @@ def _client(scheduler: str | None, workers: int | None, processes: bool):
                           "distributed.scheduler.worker-saturation": 1.0}):
         # memory_limit 0: a member's memory is its FreeFEM processes', which the
         # configuration's estimate checks (config.estimated_sizes); the worker's own
-        # monitor would see the Python process only.
+        # monitor would see the Python process only. The scheduler's web server on a free
+        # port: two ensembles (or another Dask) on one machine do not clash.
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=processes,
-                               memory_limit=0, dashboard_address=None,
+                               memory_limit=0, dashboard_address=":0",
                                silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
