@@ -821,9 +821,10 @@ def _schedule(members: list[Member], root: Path, scheduler: str | None, workers:
                 entry.update(status="failed", stage=stage, reason=reason,
                              finished=round(time.time(), 1))
                 if attempt < MAX_ATTEMPTS:
+                    again_from = ", the loading from its checkpoint" if stage == "load" \
+                        else ""
                     progress.line(f"{m.name}: failed at stage {stage} ({reason}); "
-                                  f"attempt {attempt + 1} of {MAX_ATTEMPTS}, from its "
-                                  "checkpoint")
+                                  f"attempt {attempt + 1} of {MAX_ATTEMPTS}{again_from}")
                     again = client.submit(run_member, m, str(root), True, pure=False,
                                           key=f"member-{m.name}-{attempt + 1}")
                     futures[again.key] = (m, attempt + 1)
