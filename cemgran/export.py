@@ -95,15 +95,14 @@ def vertex_average(triangles: np.ndarray, n_vertices: int, corner_values: np.nda
     if vals.ndim == 1 or vals.shape[1] != 3:
         vals = np.repeat(vals[:, None], 3, axis=1)
     tail = vals.shape[2:]
-    w = np.asarray(areas, float)
-    num = np.zeros((n_vertices, *tail))
-    den = np.zeros(n_vertices)
-    wshape = (-1,) + (1,) * len(tail)
-    for j in range(3):
-        np.add.at(num, tri[:, j], vals[:, j] * w.reshape(wshape))
-        np.add.at(den, tri[:, j], w)
+    w = np.repeat(np.asarray(areas, float), 3)          # the weight of every corner
+    flat = vals.reshape(len(tri) * 3, -1)
+    num = np.column_stack([np.bincount(tri.ravel(), weights=w * flat[:, k],
+                                       minlength=n_vertices) for k in range(flat.shape[1])])
+    den = np.bincount(tri.ravel(), weights=w, minlength=n_vertices)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return num / np.where(den > 0, den, np.nan).reshape(wshape)
+        out = num / np.where(den > 0, den, np.nan)[:, None]
+    return out.reshape((n_vertices, *tail))
 
 
 @dataclass
