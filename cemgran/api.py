@@ -123,12 +123,16 @@ class Run:
 
     @property
     def curve(self) -> dict[str, Any]:
-        """The loading curve: ``strain``, ``stress`` (MPa, compression > 0), ``d_ave`` … as
+        """The loading curve: ``strain``, ``stress`` (MPa, tension > 0 as every stress of the
+        files), ``sigma_macro`` (the paper's F/L, MPa, compression > 0), ``d_ave`` … as
         numpy arrays (``loading.h5``'s ``curve`` group)."""
         import h5py
 
         with h5py.File(self._need("loading.h5", "load"), "r") as f:
-            return {k: f["curve"][k][()] for k in f["curve"]}
+            from .store import macro_stress
+
+            return {**{k: f["curve"][k][()] for k in f["curve"]},
+                    "sigma_macro": macro_stress(f)}
 
     @property
     def states(self) -> list[str]:
@@ -204,7 +208,7 @@ def plot_curve(run: Run, ax=None):
     """σ_macro (MPa) and d_ave (%) against ε_macro (%) of a run; returns the figure."""
     fig, ax = _axes(ax)
     c = run.curve
-    (line,) = ax.plot(100 * c["strain"], c["stress"], color="k", label="σ_macro")
+    (line,) = ax.plot(100 * c["strain"], c["sigma_macro"], color="k", label="σ_macro")
     ax.set_xlabel("ε_macro (%)")
     ax.set_ylabel("σ_macro (MPa)")
     right = ax.twinx()
@@ -218,12 +222,14 @@ def plot_curve(run: Run, ax=None):
 def plot_velocity(run: Run, ax=None):
     """V (m/s) by time of flight against ε_macro (%), with its spread over the receivers as
     error bars (V·σ_t/t); the analysis' own frequency and direction. Returns the figure."""
+    from .figures.dvv import velocity_spread_mps
+
     fig, ax = _axes(ax)
     a = run.analysis
     rows = sorted(a["states"], key=lambda r: r["strain"])
     v = [r["V_mps"] for r in rows]
-    err = [r["V_mps"] * r["tof_std_us"] / r["tof_us"] for r in rows]
-    ax.errorbar([100 * r["strain"] for r in rows], v, yerr=err, fmt="o-", capsize=3,
+    ax.errorbar([100 * r["strain"] for r in rows], v, yerr=velocity_spread_mps(rows),
+                fmt="o-", capsize=3,
                 label=f"{a['tof_frequency_MHz']:g} MHz along {a['direction']}")
     ax.set_xlabel("ε_macro (%)")
     ax.set_ylabel("V (m/s)")

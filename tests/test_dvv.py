@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -569,27 +568,26 @@ def test_no_warnings_on_clean_input(clean_pairs):
 
 def test_figures_are_written(tmp_path, clean_pairs):
     from cemgran.figures import dvv as figs
+    from cemgran.figures import save_figure
 
     e = np.array([0.0, 0.004, 0.008])
     v = np.array([2700.0, 2690.0, 2550.0])
-    paths = [figs.fig12_velocity(e, v, tmp_path / "f12.png", frequency_MHz=0.15),
-             figs.fig13_d_macro(e, 1 - (v / v[0]) ** 2 / (1 - e), tmp_path / "f13.png",
-                                d_ave=[0.0, 0.001, 0.003]),
-             figs.fig16_anisotropy(e, [0, -0.02, -0.07], [0, -0.01, -0.035], tmp_path / "f16.png")]
+    made = [figs.fig12_velocity(e, v, frequency_MHz=0.15),
+            figs.fig13_d_macro(e, 1 - (v / v[0]) ** 2 / (1 - e), d_ave=[0.0, 0.001, 0.003]),
+            figs.fig16_anisotropy(e, [0, -0.02, -0.07], [0, -0.01, -0.035])]
     rows = [{"index": i, "strain": s, "dl": -s, "dt": 0.01 * i, "dv": -s - 0.01 * i,
              "error": 1e-3 * i} for i, s in enumerate(e)]
-    paths.append(figs.fig14_doublet(rows, tmp_path / "f14.png",
-                                    tof_stats={"strain": e, "dv": [0, -0.012, -0.03]}))
+    made.append(figs.fig14_doublet(rows, tof_stats={"strain": e, "dv": [0, -0.012, -0.03]}))
     ref, cur = clean_pairs
-    paths.append(figs.mwcs_diagnostic(dvv.mwcs(ref[0], cur[0], FS, 4, 1, 0.75, 2.25, tmin=2,
-                                               tmax=40), tmp_path / "m.png"))
-    paths.append(figs.stretching_diagnostic(dvv.stretching(ref[0], cur[0], FS, tmin=2, tmax=40,
-                                                           max_stretch=0.01, n_stretch=101),
-                                            tmp_path / "s.png"))
-    for p in paths:
+    made.append(figs.mwcs_diagnostic(dvv.mwcs(ref[0], cur[0], FS, 4, 1, 0.75, 2.25, tmin=2,
+                                              tmax=40)))
+    made.append(figs.stretching_diagnostic(dvv.stretching(ref[0], cur[0], FS, tmin=2, tmax=40,
+                                                          max_stretch=0.01, n_stretch=101)))
+    for i, fig in enumerate(made):
+        p = save_figure(fig, tmp_path / f"f{i}.png")
         assert p.is_file() and p.stat().st_size > 5000
     with pytest.raises(ValueError, match="velocity_mps"):
-        figs.fig12_velocity(e, v[:2], tmp_path / "bad.png")
+        figs.fig12_velocity(e, v[:2])
 
 
 def test_states_on_another_wave_mesh_are_ringed():
@@ -632,18 +630,14 @@ def test_windowed_parabola_picker_ignores_numerical_ringing():
         dvv.first_peak_times(s, t, half_window_us=-1.0)
 
 
-def test_figure_16_rings_the_states_of_either_direction_probed_on_another_wave_mesh(
-        tmp_path, monkeypatch):
+def test_figure_16_rings_the_states_of_either_direction_probed_on_another_wave_mesh():
     from cemgran.figures import dvv as figs
 
-    saved = []
-    monkeypatch.setattr(figs, "_save", lambda fig, path: saved.append(fig) or Path(path))
     e = np.array([0.0, 0.004, 0.008, 0.012])
-    figs.fig16_anisotropy(e, [0, -0.004, -0.088, -0.096], [0, 0.004, -0.029, -0.042],
-                          tmp_path / "f16.png",
-                          wave_mesh_x=["graded", "graded", "uniform", "uniform"],
-                          wave_mesh_y=["graded", "graded", "uniform", "state"])
-    ax = saved[0].axes[0]
+    fig = figs.fig16_anisotropy(e, [0, -0.004, -0.088, -0.096], [0, 0.004, -0.029, -0.042],
+                                wave_mesh_x=["graded", "graded", "uniform", "uniform"],
+                                wave_mesh_y=["graded", "graded", "uniform", "state"])
+    ax = fig.axes[0]
     rings = [(ln.get_label(), list(np.round(ln.get_xdata(), 6)),
               list(np.round(ln.get_ydata(), 6))) for ln in ax.lines if ln.get_mfc() == "none"]
     uniform = "probed on a uniform re-mesh (bamg refused the graded one)"
@@ -653,30 +647,26 @@ def test_figure_16_rings_the_states_of_either_direction_probed_on_another_wave_m
     assert [t.get_text() for t in ax.get_legend().get_texts()] == [
         "$dV_x/V_x$", "$dV_y/V_y$", uniform, own]                # each label once
     with pytest.raises(ValueError, match="wave_mesh"):
-        figs.fig16_anisotropy(e, [0, 0, 0, 0], [0, 0, 0, 0], tmp_path / "bad.png",
-                              wave_mesh_y=["graded"] * 3)
+        figs.fig16_anisotropy(e, [0, 0, 0, 0], [0, 0, 0, 0], wave_mesh_y=["graded"] * 3)
 
 
-def test_figure_12_shows_the_initial_state_on_each_kind_of_mesh_used_as_a_reference(
-        tmp_path, monkeypatch):
+def test_figure_12_shows_the_initial_state_on_each_kind_of_mesh_used_as_a_reference():
     from cemgran.figures import dvv as figs
 
-    saved = []
-    monkeypatch.setattr(figs, "_save", lambda fig, path: saved.append(fig) or Path(path))
     e = np.array([0.0, 0.004, 0.008])
-    figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4], tmp_path / "f12.png",
-                        wave_mesh=["graded", "graded", "uniform"],
-                        references={"uniform": 2563.7})
-    ax, ax2 = saved[0].axes
+    fig = figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4],
+                              wave_mesh=["graded", "graded", "uniform"],
+                              references={"uniform": 2563.7})
+    ax, ax2 = fig.axes
     refs = [(ln.get_label(), list(ln.get_xdata()), list(ln.get_ydata())) for ln in ax.lines
             if "reference" in ln.get_label()]
     assert refs == [("initial state on a uniform re-mesh: 2564 m/s (their dV/V reference)",
                      [0.0], [2563.7])]
     assert refs[0][0] in [t.get_text() for t in ax.get_legend().get_texts()]
     assert ax2.get_ylabel() == "dV/V against the first state (%)"
-    figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4], tmp_path / "g12.png")
-    assert not [ln for ln in saved[1].axes[0].lines if "reference" in ln.get_label()]
-    assert saved[1].axes[1].get_ylabel() == "dV/V (%)"
+    plain = figs.fig12_velocity(e, [2615.3, 2605.9, 2384.4])
+    assert not [ln for ln in plain.axes[0].lines if "reference" in ln.get_label()]
+    assert plain.axes[1].get_ylabel() == "dV/V (%)"
 
 
 # ----------------------------------------------------------------------------- any pair of records

@@ -26,6 +26,7 @@ from cemgran.loading import (
     states_kept_on_resume,
 )
 from cemgran.probing import mesh_file_format, read_freefem_mesh
+from cemgran.store import macro_stress
 
 pytestmark = pytest.mark.freefem
 if shutil.which("FreeFem++") is None:
@@ -60,7 +61,7 @@ def test_block_follows_the_analytic_oedometer(block_run):
     b = cfg.bonds
     with h5py.File(path) as f:
         e = f["curve/strain"][:]
-        s = f["curve/stress"][:]
+        s = macro_stress(f)
         m0 = f.attrs["M0_GPa"] * 1e3
         first_pl = f.attrs["strain_first_plastic"]
         assert set(f["states"]) == {"initial", "e0.0300", "e0.0600"}
@@ -210,7 +211,7 @@ def two_bead_run(root: Path, h_fine: float) -> float:
     cfg = two_bead_case(d, h_fine)
     W = cfg.cell.width
     with h5py.File(load_stage(cfg, d)) as f:
-        stress = f["curve/stress"][:]
+        stress = macro_stress(f)
         n_pl = f["curve/n_plastic_bonds"][:]
     assert n_pl[-1] == 1, "the bond should have yielded"
     return float(stress[-1] * W)
@@ -235,7 +236,7 @@ def test_the_last_resort_commits_the_best_attempt_of_a_step_that_cannot_converge
 
     ref_cfg = two_bead_case(tmp_path / "ref", 0.04, **{"loading.tolerance": 1e-10})
     with h5py.File(load_stage(ref_cfg, tmp_path / "ref")) as f:
-        ref = f["curve/stress"][:]
+        ref = macro_stress(f)
         assert f["curve/n_plastic_bonds"][-1] == 1, "the bond should have yielded"
     over = {"loading.tolerance": 1e-300}
     cfg = two_bead_case(tmp_path / "stop", 0.04, **over)
@@ -262,7 +263,7 @@ def test_the_last_resort_commits_the_best_attempt_of_a_step_that_cannot_converge
     with h5py.File(path) as f:
         assert f.attrs["completed"] == 1
         assert f.attrs["program_unbalanced"] == len(committed) >= cfg.loading.n_steps
-        stress, res = f["curve/stress"][:], f["curve/residual"][:]
+        stress, res = macro_stress(f), f["curve/residual"][:]
         substeps = f["curve/substeps"][:]
     # a step is one increment where the full one was committed, two where the half was
     # (measured: always the half, whose round-off is the smaller)
@@ -397,7 +398,7 @@ def test_a_balancing_move_that_would_crush_the_new_mesh_is_committed_without_it(
     as_is = log.count("its stress is committed on the mesh as it is")
     with h5py.File(path) as f:
         unmoved = int(f.attrs["program_balances_unmoved"])
-        stress = f["curve/stress"][:]
+        stress = macro_stress(f)
     assert with_ale > 0 and as_is > 0
     assert unmoved == with_ale + as_is
     assert reached > 0.025
@@ -420,7 +421,7 @@ def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     with h5py.File(load_stage(cfg, tmp_path)) as f:
         assert f.attrs["completed"] == 1
         strain = f["curve/strain"][:]
-        stress = f["curve/stress"][:]
+        stress = macro_stress(f)
         d_ave = f["curve/d_ave"][:]
         n_dm = f["curve/n_damaged_bonds"][:]
         states = sorted(f["states"])

@@ -176,14 +176,15 @@ def test_bad_state_names_the_producer(block_run):
 
 
 def test_figures(block_run, tmp_path):
+    from cemgran.figures import save_figure
     from cemgran.figures.probing import plot_gather, plot_receiver_states, plot_snapshots
 
     cfg, out = block_run
     p0 = probe_stage(cfg, out, "initial", 1.5, "y", snapshots_us=(0.4,))
     p1 = probe_stage(cfg, out, "e0.0300", 1.5, "y", snapshots_us=(0.4,))
-    for f in (plot_snapshots([[p0, p1]], tmp_path / "f9.png", time_us=0.4),
-              plot_gather(p0, tmp_path / "f10.png"),
-              plot_receiver_states([p0, p1], tmp_path / "f11.png")):
+    for name, fig in (("f9", plot_snapshots([[p0, p1]], time_us=0.4)),
+                      ("f10", plot_gather(p0)), ("f11", plot_receiver_states([p0, p1]))):
+        f = save_figure(fig, tmp_path / f"{name}.png")
         assert f.is_file() and f.stat().st_size > 10_000
 
 

@@ -94,10 +94,10 @@ def test_summed_trace_and_bead_gathers(probe):
     assert bs[1].stats.cemgran.n_receivers == 2
 
 
-def test_asdf_like_round_trip_is_exact(probe, tmp_path):
+def test_asdf_round_trip_is_exact(probe, tmp_path):
     st = traces.probe_to_stream(probe)
-    path = traces.write_asdf_like(st, tmp_path / "w.h5")
-    back = traces.read_asdf_like(path)
+    path = traces.write_asdf(st, tmp_path / "w.h5")
+    back = traces.read_asdf(path)
     assert [tr.id for tr in back] == [tr.id for tr in st]
     for a, b in zip(st, back):
         np.testing.assert_array_equal(a.data, b.data)
@@ -106,7 +106,8 @@ def test_asdf_like_round_trip_is_exact(probe, tmp_path):
         assert dict(b.stats.cemgran) == pytest.approx(dict(a.stats.cemgran))
         assert b.stats.processing[:-1] == a.stats.processing
     with h5py.File(path) as h:
-        assert h.attrs["file_format"].startswith("ASDF-like") and "git_revision" in h.attrs
+        assert h.attrs["file_format"] == b"ASDF"
+    assert "git_revision" in traces.read_asdf_provenance(path)
 
 
 def test_rescaled_miniseed_round_trip_is_exact(probe, tmp_path):

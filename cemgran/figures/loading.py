@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 from matplotlib.layout_engine import ConstrainedLayoutEngine
 from matplotlib.tri import Triangulation
 
+from ..store import macro_stress
 from . import figure_and_panels
 
 PAPER_M0_GPA = 12.6
@@ -50,7 +51,7 @@ def fig4_stress_strain(h5: str | Path, axes: Sequence[Axes] | None = None) -> Fi
     """
     with h5py.File(h5, "r") as f:
         c = f["curve"]
-        e, s, d = c["strain"][:] * 100, c["stress"][:], c["d_ave"][:] * 100
+        e, s, d = c["strain"][:] * 100, macro_stress(f), c["d_ave"][:] * 100
         m0 = float(f.attrs["M0_GPa"])
         e_pl = float(f.attrs["strain_first_plastic"]) * 100
         e_dm = float(f.attrs["strain_first_damage"]) * 100
