@@ -57,6 +57,17 @@ WALL_TAGS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 INTERFACE_TAG = 5
 FREE_TAG = 6
 
+MENISCUS_ARC = 0.3
+"""A bond's meniscus has ``n_across`` elements per this arc (rad): the chords of the
+concave menisci add their segments to the bond, and at ``mesh.h_fine`` alone (menisci of
+radius 0.03-0.2 mm) they made the paper's meshed bond area 2.3 % too large; with 0.15 rad
+an element (2 across) 0.7 %. Tied to ``n_across`` so that one setting refines both."""
+
+MENISCUS_GRADING = 0.5
+"""Growth of the size away from a meniscus (into its bond, and on its beads away from the
+contact lines): the meniscus spacing, finer than the bond's, would otherwise meet much
+larger elements at once (min SICN 0.25 on a 2-µm bond)."""
+
 MESH_SMOOTHING = 5
 """Smoothing passes of gmsh after the 2D mesh (``Mesh.Smoothing``): 5 instead of gmsh's 1
 raised the worst triangle of the ``paper`` loading mesh (seed 1, one flat triangle in a
@@ -254,8 +265,9 @@ class Geometry:
     bead_curves : list of int
         gmsh curves bounding beads (bead peripheries are fine too).
     owner : dict
-        ``(dim, gmsh tag)`` → ``("bead", i)`` or ``("bond", j)``: the body a surface is,
-        or the body whose size rule a curve follows (interfaces and menisci: their bond).
+        ``(dim, gmsh tag)`` → ``("bead", i)``, ``("bond", j)`` or ``("meniscus", j)``:
+        the body a surface is, or the body whose size rule a curve follows (interfaces:
+        their bond; a bond's free surfaces: ``"meniscus"``).
     """
 
     regions: dict[int, list[int]]
@@ -433,8 +445,10 @@ def build_packing_geo(gmsh, pk) -> Geometry:
         loop = geo.addCurveLoop([l1, -arc_b, l2, -arc_a])
         regions[BOND_TAG0 + j] = [geo.addPlaneSurface([loop])]
         bond_curves.extend([l1, l2, arc_a, arc_b])
-        for c in (l1, l2, arc_a, arc_b):
+        for c in (arc_a, arc_b):
             owner[(1, c)] = ("bond", j)
+        for c in (l1, l2):
+            owner[(1, c)] = ("meniscus", j)
         owner[(2, regions[BOND_TAG0 + j][0])] = ("bond", j)
     geo.synchronize()
     return Geometry(regions=regions, curves=curves, bond_curves=sorted(bond_curves),
@@ -467,7 +481,9 @@ class SizeRule:
     size inside a bead grows from what its bond needs at the contact arc, and from
     ``h_surface`` on its free surface, at the rate ``slope`` up to ``h_far``. Inside bead
     a, ``G_j`` is the distance to bead b, so the size also grows at ``1/n_across``
-    away from a thin neck. Curves follow their bond (interfaces, menisci) or their bead.
+    away from a thin neck. Curves follow their bond (interfaces, menisci) or their bead;
+    a meniscus arc (radius ρ, the sharpest curve of the sample) also has ``n_across``
+    elements per :data:`MENISCUS_ARC` of arc.
 
     Attributes
     ----------
@@ -507,21 +523,31 @@ class _SizeField:
             ax, ay, ra = self.bead[a]
             bx, by, rb = self.bead[b]
             g = float(gap[j])
-            self.bond.append((ax, ay, ra, bx, by, rb, g))
+            rho = float(shape["rho"][j])
+            h_men = MENISCUS_ARC / rule.n_across * rho
+            centres = (tuple(float(v) for v in shape["centre_plus"][j]),
+                       tuple(float(v) for v in shape["centre_minus"][j]))
+            self.bond.append((ax, ay, ra, bx, by, rb, g, rho, h_men, centres))
             phi = float(shape["phi"][j])
             for me, other, ang, psi in ((a, b, phi, shape["psi"][j, 0]),
                                         (b, a, phi + math.pi, shape["psi"][j, 1])):
                 mx, my, mr = self.bead[me]
                 ends = [(mx + mr * math.cos(ang + s * psi), my + mr * math.sin(ang + s * psi))
                         for s in (-1.0, 1.0)]
-                self.on_bead[me].append((*self.bead[other], g, ang, float(psi), ends))
+                self.on_bead[me].append((*self.bead[other], g, ang, float(psi), ends, h_men))
         self.calls = 0
 
-    def bond_size(self, j: int, x: float, y: float) -> float:
-        ax, ay, ra, bx, by, rb, g = self.bond[j]
+    def bond_size(self, j: int, x: float, y: float, on_meniscus: bool = False) -> float:
+        rule = self.rule
+        ax, ay, ra, bx, by, rb, g, rho, h_men, centres = self.bond[j]
         t = (max(math.hypot(x - ax, y - ay) - ra, 0.0)
              + max(math.hypot(x - bx, y - by) - rb, 0.0))
-        return min(self.rule.h_bond, max(t, g) / self.rule.n_across)
+        h = min(rule.h_bond, max(t, g) / rule.n_across)
+        if on_meniscus:
+            return min(h, h_men)
+        # grow from the meniscus spacing into the bond
+        dm = min(math.hypot(x - cx, y - cy) for cx, cy in centres) - rho
+        return min(h, h_men + MENISCUS_GRADING * max(dm, 0.0))
 
     def bead_size(self, i: int, x: float, y: float) -> float:
         rule = self.rule
@@ -529,17 +555,16 @@ class _SizeField:
         rr = math.hypot(x - cx, y - cy)
         h = min(rule.h_far, rule.h_surface + rule.slope * max(r - rr, 0.0))
         ang = math.atan2(y - cy, x - cx)
-        for ox, oy, orr, g, phi, psi, ends in self.on_bead[i]:
+        for ox, oy, orr, g, phi, psi, ends, h_men in self.on_bead[i]:
             t = max(math.hypot(x - ox, y - oy) - orr, 0.0) + max(rr - r, 0.0)
             base = min(rule.h_bond, max(t, g) / rule.n_across)
-            if base >= h:
+            if min(base, h_men) >= h:
                 continue
+            d_end = min(math.hypot(x - ex, y - ey) for ex, ey in ends)
+            # the contact lines, where a meniscus meets the bead, keep its spacing
+            h = min(h, h_men + MENISCUS_GRADING * d_end)
             dlt = (ang - phi + math.pi) % (2 * math.pi) - math.pi
-            if abs(dlt) <= psi:
-                dist = abs(r - rr)
-            else:
-                ex, ey = ends[1] if dlt > 0 else ends[0]
-                dist = math.hypot(x - ex, y - ey)
+            dist = abs(r - rr) if abs(dlt) <= psi else d_end
             h = min(h, base + rule.slope * dist)
         return h
 
@@ -548,6 +573,8 @@ class _SizeField:
         kind, idx = self.owner.get((dim, tag), ("", -1))
         if kind == "bond":
             return self.bond_size(idx, x, y)
+        if kind == "meniscus":
+            return self.bond_size(idx, x, y, on_meniscus=True)
         if kind == "bead":
             return self.bead_size(idx, x, y)
         return min(lc, self.rule.h_far) if lc > 0 else self.rule.h_far

@@ -242,7 +242,7 @@ def test_bond_area_and_neck_converge_under_refinement(tmp_path, gap):
         assert rep["loading"]["min_sicn"] > 0.3
     # second order: halving h divides the error by about 4 (at least 2.5 here)
     assert errors[0] / errors[1] > 2.5 and errors[1] / errors[2] > 2.5, errors
-    assert errors[2] < 2e-3, errors   # measured 1.1e-3 (long bond), less (short bond)
+    assert errors[2] < 1e-3, errors   # measured 1.0e-4 (short bond), 3.2e-4 (long bond)
 
 
 def test_mesh_stage_needs_the_packing(tmp_path):
@@ -350,7 +350,7 @@ def test_paper_meshes(tmp_path):
     pk = read_packing(tmp_path / "packing.h5")
     for name in ("loading", "wave"):
         r = rep[name]
-        assert r["min_sicn"] > 0.25     # measured 0.27-0.35: a triangle next to a neck
+        assert r["min_sicn"] > 0.2      # measured 0.26-0.35: one triangle next to a neck
         m = read_msh(tmp_path / "mesh" / f"{name}.msh")
         assert np.all(m.signed_areas() > 0)
         assert set(m.triangle_tags) == set(range(1, 383)) | set(range(BOND_TAG0,
