@@ -946,9 +946,12 @@ def member_curves(out: Path) -> dict[CurveId, tuple[list[float], list[float]]]:
         with h5py.File(ld, "r") as f:
             c = f["curve"]
             strain = c["strain"][()].tolist()
-            for key, name in (("stress", "stress_MPa"), ("d_ave", "d_ave")):
-                if key in c:
-                    curves[(name, None, None)] = (strain, c[key][()].tolist())
+            from .store import macro_stress
+
+            if "stress" in c:       # σ_macro, compression positive, whatever the file's sign
+                curves[("stress_MPa", None, None)] = (strain, macro_stress(f).tolist())
+            if "d_ave" in c:
+                curves[("d_ave", None, None)] = (strain, c["d_ave"][()].tolist())
     a = _read_json(out / "analysis.json")
     axis = a.get("direction")
     for freq, rows in ((a.get("tof_frequency_MHz"), a.get("states", [])),

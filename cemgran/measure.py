@@ -170,6 +170,12 @@ class DoubletSkipped(ValueError):
     """The records are too short for one moving window: the run has no doublet."""
 
 
+# Largest |dv/v| between two consecutive states that the doublet's guide searches: the
+# paper's sample loses 7 % of its velocity over 1.58 %, several per cent of it between two
+# stored states at the onset of damage.
+DOUBLET_MAX_DVV = 0.25
+
+
 def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency: float
                   ) -> list[dict]:
     """The doublet (MWCS) δv = δl − δt series over consecutive states (Figure 14).
@@ -208,7 +214,7 @@ def doublet_table(cfg: RunConfig, probes: list[dict], direction: str, frequency:
         [p["strain"] for p in chosen], [float(r["attrs"]["thickness_mm"]) for r in recs],
         t, method="mwcs", window=window, step=step, fmin=fmin, fmax=fmax,
         smoothing=d.mwcs_smoothing, min_coherence=d.mwcs_min_coherence,
-        tmin=tmin, tmax=tmax)
+        tmin=tmin, tmax=tmax, max_dvv=DOUBLET_MAX_DVV)
     return [{"name": r["state"], "strain": r["strain"], "dl": r["dl"], "dt": r["dt"],
              "dv": r["dv"], "dv_linear": r["dv_linear"], "error": r["error"],
              "pair_dv": r["pair_dv"], "pair_error": r["pair_error"]} for r in rows]
@@ -261,8 +267,11 @@ def measure_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
     }
     try:
         result["doublet"] = doublet_table(cfg, probes, axis, f_hi)
-    except DoubletSkipped as exc:
-        result["doublet_skipped"] = str(exc)
+    except (DoubletSkipped, ValueError) as exc:
+        # a pair MWCS cannot measure (a change beyond its search, no coherent window)
+        # leaves the doublet out of the report, with the reason; the rest is measured
+        result["doublet_skipped"] = f"doublet at {f_hi:g} MHz skipped: {exc}" \
+            if not isinstance(exc, DoubletSkipped) else str(exc)
         if reporter is not None:
             reporter.info(f"measure: WARNING: {exc}")
     if {"x", "y"} <= set(dirs):

@@ -89,7 +89,9 @@ STAGE_SOURCES = {
               "edp/*.idp"),
     "measure": ("cemgran/measure.py", "cemgran/dvv.py", "cemgran/traces.py",
                 "cemgran/damage.py"),
-    "report": ("cemgran/report.py", "cemgran/figures/*.py"),
+    "report": ("cemgran/report.py", "cemgran/figures/__init__.py", "cemgran/figures/dvv.py",
+               "cemgran/figures/loading.py", "cemgran/figures/packing.py",
+               "cemgran/figures/probing.py", "cemgran/figures/report_figures.py"),
 }
 
 

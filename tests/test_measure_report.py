@@ -248,3 +248,18 @@ def test_without_its_reference_a_state_on_another_mesh_is_said_not_like_for_like
     md = report_stage(cfg, run_dir).read_text()
     assert "not like for like" in md
     assert "e0.0040 → e0.0080 (graded → uniform: not measured)" in md
+
+
+def test_a_pair_mwcs_cannot_measure_skips_the_doublet_not_the_run(run_dir, monkeypatch):
+    """MWCS refuses a change beyond its search (cemgran.dvv); the run keeps the rest."""
+    from cemgran import dvv
+
+    def beyond(*args, **kwargs):
+        assert kwargs["max_dvv"] >= 0.2      # consecutive states differ by several per cent
+        raise ValueError("mwcs: the global stretch of trace(s) [0] is at the bound")
+
+    monkeypatch.setattr(dvv, "doublet_series", beyond)
+    analysis = json.loads(measure_stage(load_config("small"), run_dir).read_text())
+    assert analysis["doublet"] == []
+    assert analysis["doublet_skipped"].startswith("doublet at 1.5 MHz skipped: mwcs:")
+    assert analysis["states"][2]["V_mps"] == pytest.approx(1e3 * SPEEDS[2], rel=2e-3)
