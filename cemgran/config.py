@@ -219,8 +219,8 @@ class MeshConfig:
         Loading mesh: least number of elements across a bond's local thickness, so across
         its thinnest section (the gap on its axis, down to ``packing.g_min``). 2 P2
         elements (5 nodes, a quadratic displacement twice over) keep the ``paper``
-        loading mesh near 1 M P2 dofs: 259k triangles / 1.07 M dofs with 2, 412k / 1.68 M
-        with 3 (seed 1, ``benchmarks/bench_pack_mesh.py``).
+        loading mesh near 1 M P2 dofs: 270k triangles / 1.12 M dofs with 2; 3 gave
+        412k / 1.68 M (seed 1, ``benchmarks/bench_pack_mesh.py``).
     wave_bond_elements_across : float
         Wave mesh: the same for the wave problem, where a bond only needs its area and
         its stiffness (waves are millimetres long): 1.
@@ -228,9 +228,9 @@ class MeshConfig:
     Notes
     -----
     The paper-scale defaults (seed 1, measured by ``benchmarks/bench_pack_mesh.py``):
-    loading mesh 259k triangles / 1.07 M P2 dofs (min SICN 0.34), wave mesh 169k
-    triangles / 706k P2 dofs (min SICN 0.27-0.35 from run to run: one triangle next to
-    a neck), both meshes about 25 s of CPU.
+    loading mesh 270k triangles / 1.12 M P2 dofs (min SICN 0.41), wave mesh 169k
+    triangles / 708k P2 dofs (min SICN 0.27: one triangle next to a neck), both meshes
+    about 35 s of CPU.
     """
 
     h_fine: float = 0.03

@@ -57,16 +57,17 @@ WALL_TAGS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 INTERFACE_TAG = 5
 FREE_TAG = 6
 
-MENISCUS_ARC = 0.3
-"""A bond's meniscus has ``n_across`` elements per this arc (rad): the chords of the
-concave menisci add their segments to the bond, and at ``mesh.h_fine`` alone (menisci of
-radius 0.03-0.2 mm) they made the paper's meshed bond area 2.3 % too large; with 0.15 rad
-an element (2 across) 0.7 %. Tied to ``n_across`` so that one setting refines both."""
+MENISCUS_ARC = 0.5
+"""A bond's meniscus has ``n_across`` elements per this arc (rad). The chords of the
+concave menisci add their segments to the bond: meshed at ``mesh.h_fine`` alone (menisci
+of radius 0.03-0.2 mm) they made the ``paper`` meshed bond area 2.3 % too large, at 0.25
+rad an element (2 across) 1.0 % (270k triangles instead of 259k; 0.15 rad: 0.6 %, 300k).
+Tied to ``n_across`` so that one setting refines both."""
 
-MENISCUS_GRADING = 0.5
-"""Growth of the size away from a meniscus (into its bond, and on its beads away from the
-contact lines): the meniscus spacing, finer than the bond's, would otherwise meet much
-larger elements at once (min SICN 0.25 on a 2-µm bond)."""
+MENISCUS_GRADING = 1.0
+"""Growth of the size away from a meniscus into its bond: the meniscus spacing, finer than
+the bond's, would otherwise meet much larger elements at once (min SICN 0.25 on a 2-µm
+bond meshed at 12 elements across)."""
 
 MESH_SMOOTHING = 5
 """Smoothing passes of gmsh after the 2D mesh (``Mesh.Smoothing``): 5 instead of gmsh's 1
@@ -534,7 +535,7 @@ class _SizeField:
                 mx, my, mr = self.bead[me]
                 ends = [(mx + mr * math.cos(ang + s * psi), my + mr * math.sin(ang + s * psi))
                         for s in (-1.0, 1.0)]
-                self.on_bead[me].append((*self.bead[other], g, ang, float(psi), ends, h_men))
+                self.on_bead[me].append((*self.bead[other], g, ang, float(psi), ends))
         self.calls = 0
 
     def bond_size(self, j: int, x: float, y: float, on_meniscus: bool = False) -> float:
@@ -555,16 +556,16 @@ class _SizeField:
         rr = math.hypot(x - cx, y - cy)
         h = min(rule.h_far, rule.h_surface + rule.slope * max(r - rr, 0.0))
         ang = math.atan2(y - cy, x - cx)
-        for ox, oy, orr, g, phi, psi, ends, h_men in self.on_bead[i]:
+        for ox, oy, orr, g, phi, psi, ends in self.on_bead[i]:
             t = max(math.hypot(x - ox, y - oy) - orr, 0.0) + max(rr - r, 0.0)
             base = min(rule.h_bond, max(t, g) / rule.n_across)
-            if min(base, h_men) >= h:
+            if base >= h:
                 continue
-            d_end = min(math.hypot(x - ex, y - ey) for ex, ey in ends)
-            # the contact lines, where a meniscus meets the bead, keep its spacing
-            h = min(h, h_men + MENISCUS_GRADING * d_end)
             dlt = (ang - phi + math.pi) % (2 * math.pi) - math.pi
-            dist = abs(r - rr) if abs(dlt) <= psi else d_end
+            if abs(dlt) <= psi:
+                dist = abs(r - rr)
+            else:
+                dist = min(math.hypot(x - ex, y - ey) for ex, ey in ends)
             h = min(h, base + rule.slope * dist)
         return h
 
