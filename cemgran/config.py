@@ -219,8 +219,8 @@ class MeshConfig:
         Loading mesh: least number of elements across a bond's local thickness, so across
         its thinnest section (the gap on its axis, down to ``packing.g_min``). 2 P2
         elements (5 nodes, a quadratic displacement twice over) keep the ``paper``
-        loading mesh near 1 M P2 dofs: 270k triangles / 1.12 M dofs with 2; 3 gave
-        412k / 1.68 M (seed 1, ``benchmarks/bench_pack_mesh.py``).
+        loading mesh near 1 M P2 dofs: 270k triangles / 1.12 M dofs with 2, 440k /
+        1.82 M with 3 (seed 1, ``benchmarks/bench_pack_mesh.py``).
     wave_bond_elements_across : float
         Wave mesh: the same for the wave problem, where a bond only needs its area and
         its stiffness (waves are millimetres long): 1.
