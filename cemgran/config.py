@@ -228,9 +228,8 @@ class MeshConfig:
     Notes
     -----
     The paper-scale defaults (seed 1, measured by ``benchmarks/bench_pack_mesh.py``):
-    loading mesh 270k triangles / 1.12 M P2 dofs (min SICN 0.41), wave mesh 169k
-    triangles / 708k P2 dofs (min SICN 0.27: one triangle next to a neck), both meshes
-    about 35 s of CPU.
+    loading mesh 270k triangles / 1.12 M P2 dofs (min SICN 0.41), wave mesh 189k
+    triangles / 796k P2 dofs (min SICN 0.40), both meshes about 35 s of CPU.
     """
 
     h_fine: float = 0.03

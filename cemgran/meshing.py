@@ -58,7 +58,7 @@ INTERFACE_TAG = 5
 FREE_TAG = 6
 
 MENISCUS_ARC = 0.5
-"""A bond's meniscus has ``n_across`` elements per this arc (rad). The chords of the
+"""A bond's meniscus has ``n_across`` elements (at least 2) per this arc (rad). The chords of the
 concave menisci add their segments to the bond: meshed at ``mesh.h_fine`` alone (menisci
 of radius 0.03-0.2 mm) they made the ``paper`` meshed bond area 2.3 % too large, at 0.25
 rad an element (2 across) 1.0 % (270k triangles instead of 259k; 0.15 rad: 0.6 %, 300k).
@@ -484,7 +484,7 @@ class SizeRule:
     a, ``G_j`` is the distance to bead b, so the size also grows at ``1/n_across``
     away from a thin neck. Curves follow their bond (interfaces, menisci) or their bead;
     a meniscus arc (radius ρ, the sharpest curve of the sample) also has ``n_across``
-    elements per :data:`MENISCUS_ARC` of arc.
+    elements (at least 2) per :data:`MENISCUS_ARC` of arc.
 
     Attributes
     ----------
@@ -525,7 +525,7 @@ class _SizeField:
             bx, by, rb = self.bead[b]
             g = float(gap[j])
             rho = float(shape["rho"][j])
-            h_men = MENISCUS_ARC / rule.n_across * rho
+            h_men = MENISCUS_ARC / max(rule.n_across, 2.0) * rho
             centres = (tuple(float(v) for v in shape["centre_plus"][j]),
                        tuple(float(v) for v in shape["centre_minus"][j]))
             self.bond.append((ax, ay, ra, bx, by, rb, g, rho, h_men, centres))
