@@ -568,14 +568,14 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "cell.height": 3.0,
         "packing.n_beads": 21,
         "packing.n_bonds": 40,
-        "packing.g_min": 0.01,
+        # a 21-bead cell jams at the paper's 77.2 % only with target gaps up to 25 µm
+        # (24 seeds of 24 pack; with the paper's 60 µm, 4 of 11 seeds fail)
+        "packing.g_max": 0.025,
         "mesh.h_fine": 0.03,
         "mesh.h_coarse": 0.15,
         "mesh.h_wave": 0.08,
         "loading.n_steps": 40,
         "loading.states": (0.0, 0.002, 0.004, 0.008, 0.012, 0.0158),
-        # Re-mesh only a distorted mesh: the stress transfer of adaptmesh leaves the
-        # packing out of equilibrium and the next steps stop converging.
         "loading.adapt_every": 0,
         "loading.checkpoint_every": 5,
         "probe.n_receivers": 200,

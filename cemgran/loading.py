@@ -886,7 +886,7 @@ def explain_stop(reason: str, packing_file: str | Path | None) -> str:
             what = (f"the triangle is in bond {j}, between beads {a} and {b}, initial gap "
                     f"{1e3 * gap:.1f} µm: the bond is squeezed flat where neither the ALE "
                     "motion nor a re-mesh can follow it (thicker bonds, a larger "
-                    "packing.g_min, delay this)")
+                    "packing.g_min, the thinnest bond length, delay this)")
         elif 1 <= tag <= len(f["beads/radius"]):
             what = f"bead {tag - 1}"
         else:
