@@ -34,7 +34,7 @@ def pack_and_mesh(cfg, work: Path, threads: int = 1) -> dict:
     t_pack = time.perf_counter() - t0
     write_packing(pk, work / "packing.h5", cfg)
     t1 = time.perf_counter()
-    rep = mesh_stage(cfg, work, threads=threads, figures=False)
+    rep = mesh_stage(cfg, work, threads=threads)
     t_mesh = time.perf_counter() - t1
     return {"pack_s": t_pack, "mesh_s": t_mesh, "total_s": time.perf_counter() - t0,
             "rep": rep, "stats": fabric_statistics(pk)}

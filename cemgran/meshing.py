@@ -722,8 +722,8 @@ def _option(value: float | None, section, key: str, default: float) -> float:
 
 def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1,
                periphery_factor: float | None = None,
-               wave_bond_factor: float | None = None, wave_grading: float | None = None,
-               figures: bool = True) -> dict:
+               wave_bond_factor: float | None = None,
+               wave_grading: float | None = None) -> dict:
     """Build both meshes of a run: ``DIR/mesh/{loading,wave}.msh``, labels and report.
 
     Parameters
@@ -748,9 +748,6 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1
     wave_grading : float, optional
         Wave mesh: the bond size grows back to ``h_wave`` over this × ``h_wave``.
         Default: ``cfg.mesh.wave_grading`` or 1.
-    figures : bool
-        Also draw ``DIR/figures/fig3_loading_mesh.png`` and ``fig8_wave_mesh.png``
-        (a window of at most 4 × 2.5 mm in the middle of the cell, as Figures 3 and 8).
 
     Returns
     -------
@@ -814,18 +811,6 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1
             report[key]["size_rule"] = dataclasses.asdict(rule)
     for key in ("loading", "wave"):
         _summarise_areas(report[key], lab["beads"], lab["bonds"], bead_exact, bond_exact)
-    if figures:
-        from .figures.packing import plot_mesh
-
-        tf = time.perf_counter()
-        wx, wy = min(4.0, W), min(2.5, H)
-        window = (W / 2 - wx / 2, W / 2 + wx / 2, H / 2 - wy / 2, H / 2 + wy / 2)
-        for key, fig in (("loading", "fig3_loading_mesh.png"), ("wave", "fig8_wave_mesh.png")):
-            rep = report[key]
-            plot_mesh(mesh_dir / f"{key}.msh", out_dir / "figures" / fig, window=window,
-                      title=f"{key} mesh (window): {rep['triangles']} triangles, "
-                            f"{rep['nodes']} nodes, min SICN {rep['min_sicn']:.2f}")
-        report["figure_time_s"] = round(time.perf_counter() - tf, 3)
     report["total_time_s"] = round(time.perf_counter() - t0, 3)
     atomic_write_text(mesh_dir / "labels.json", json.dumps(lab, indent=1) + "\n")
     atomic_write_text(mesh_dir / "report.json", json.dumps(report, indent=1) + "\n")

@@ -1342,14 +1342,11 @@ def read_packing(path: str | Path) -> Packing:
 
 
 def pack_stage(cfg, out_dir: str | Path) -> Path:
-    """Generate the packing, write ``DIR/packing.h5`` and ``DIR/figures/fig2_packing.png``
-    (and ``.pdf``), print a one-line summary; return the path of ``packing.h5``."""
+    """Generate the packing, write ``DIR/packing.h5``, print a one-line summary; return the
+    path of ``packing.h5`` (Figure 2 is the report's, ``DIR/report/fig02_packing.png``)."""
     out_dir = Path(out_dir)
     pk = generate_packing(cfg)
     path = write_packing(pk, out_dir / "packing.h5", cfg)
     stats = fabric_statistics(pk)
-    from .figures.packing import plot_packing_stats
-
-    plot_packing_stats(pk, out_dir / "figures" / "fig2_packing.png", stats=stats)
     print(summary_line(stats) + f" ({pk.info['total_time_s']:.1f} s) → {path}")
     return path

@@ -235,7 +235,7 @@ def test_bond_area_and_neck_converge_under_refinement(tmp_path, gap):
         d = tmp_path / f"h{h}"
         d.mkdir()
         write_packing(pk, d / "packing.h5", cfg)
-        rep = mesh_stage(cfg, d, figures=False)
+        rep = mesh_stage(cfg, d)
         m = read_msh(d / "mesh" / "loading.msh")
         errors.append(abs(rep["loading"]["bond_area_mesh_mm2"] / float(pk.area[0]) - 1))
         assert _triangles_across(m, pk, 0) >= n
@@ -314,13 +314,14 @@ def test_freefem_reads_the_block(block_run, tmp_path):
 
 
 def test_plot_mesh_and_zoom(small_run, tmp_path):
+    from cemgran.figures import save_figure
     from cemgran.figures.packing import plot_mesh
 
     _, out, _ = small_run
-    p = plot_mesh(out / "mesh" / "loading.msh", tmp_path / "fig3.png")
+    p = save_figure(plot_mesh(out / "mesh" / "loading.msh"), tmp_path / "fig3.png")
     assert p.stat().st_size > 20000 and p.with_suffix(".pdf").is_file()
-    z = plot_mesh(out / "mesh" / "wave.msh", tmp_path / "fig8.png", window=(1, 3, 0, 1.5))
-    assert z.is_file()
+    fig = plot_mesh(out / "mesh" / "wave.msh", window=(1, 3, 0, 1.5))
+    assert fig.axes[0].get_xlim() == (1, 3) and fig.axes[0].get_ylim() == (0, 1.5)
 
 
 def test_mesh_stage_runs_in_a_worker_thread(tmp_path):
@@ -331,7 +332,7 @@ def test_mesh_stage_runs_in_a_worker_thread(tmp_path):
 
     def work():
         try:
-            result["report"] = mesh_stage(preset("block"), tmp_path, figures=False)
+            result["report"] = mesh_stage(preset("block"), tmp_path)
         except Exception as exc:  # noqa: BLE001 - reported below
             result["error"] = exc
 
@@ -346,7 +347,7 @@ def test_mesh_stage_runs_in_a_worker_thread(tmp_path):
 def test_paper_meshes(tmp_path):
     cfg = preset("paper")
     pack_stage(cfg, tmp_path)
-    rep = mesh_stage(cfg, tmp_path, figures=False)
+    rep = mesh_stage(cfg, tmp_path)
     pk = read_packing(tmp_path / "packing.h5")
     for name in ("loading", "wave"):
         r = rep[name]

@@ -295,11 +295,10 @@ def test_h5_layout_and_round_trip(tmp_path):
     assert back.packing_fraction == pytest.approx(pk.packing_fraction, abs=1e-15)
 
 
-def test_pack_stage_writes_file_and_figure(tmp_path, capsys):
+def test_pack_stage_writes_the_packing_and_no_figure(tmp_path, capsys):
     path = pack_stage(_cfg(), tmp_path)
     assert path == tmp_path / "packing.h5" and path.is_file()
-    assert (tmp_path / "figures" / "fig2_packing.png").stat().st_size > 10000
-    assert (tmp_path / "figures" / "fig2_packing.pdf").is_file()
+    assert not (tmp_path / "figures").exists()       # Figure 2 is the report's
     out = capsys.readouterr().out
     assert "21 beads" in out and "40 bonds" in out
 

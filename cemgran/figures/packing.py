@@ -1,24 +1,27 @@
-"""Figures of the packing (Figure 2 of the paper) and of the meshes (Figures 3 and 8)."""
+"""Figures of the packing (Figure 2 of the paper) and of the meshes (Figures 3 and 8).
+
+Each function draws on the axes or figure given (or a new figure) and returns the figure
+(:mod:`cemgran.figures`); positions in mm, bond lengths in µm.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.colors import ListedColormap
+from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
+from matplotlib.ticker import MaxNLocator
 
-from . import save_figure
+from . import figure_and_axes, new_figure
 
 WALL_COLOURS = {1: "tab:blue", 2: "tab:green", 3: "tab:purple", 4: "tab:orange",
                 5: "tab:red", 6: "0.3"}
 WALL_NAMES = {1: "bottom wall", 2: "right wall", 3: "top wall", 4: "left wall",
               5: "bead/bond interface", 6: "free surface"}
-
-
-def _save(fig, out: str | Path) -> Path:
-    return save_figure(fig, out)
 
 
 def _draw_packing(ax, pk) -> None:
@@ -41,28 +44,34 @@ def _draw_packing(ax, pk) -> None:
     ax.set_ylabel("y (mm)")
 
 
-def plot_packing_stats(pk, out: str | Path, stats: dict | None = None) -> Path:
+def plot_packing_stats(pk, stats: dict | None = None, fig: Figure | None = None) -> Figure:
     """Figure 2: (a) bond length vs angle (polar), (b) polar density of the bond
     angles counted at θ and θ + π, (c) density of the bond lengths, plus the packing.
 
     Parameters
     ----------
     pk : Packing
-    out : path-like
-        PNG file; a PDF is written beside it.
     stats : dict, optional
         :func:`cemgran.packing.fabric_statistics` of ``pk`` (computed when omitted).
+    fig : Figure, optional
+        An empty figure to draw into; default a new one.
     """
     from ..packing import fabric_statistics
 
     st = stats if stats is not None else fabric_statistics(pk)
-    fig = plt.figure(figsize=(12, 7.5))
+    if fig is None:
+        fig = new_figure((12, 7.5))
     gs = fig.add_gridspec(2, 3, height_ratios=[1, 1.1])
     ax_a = fig.add_subplot(gs[0, 0], projection="polar")
     th, ln = st["angle"], st["length"]
     ax_a.scatter(np.concatenate([th, th + np.pi]), 1e3 * np.concatenate([ln, ln]), s=3,
                  c="tab:red", alpha=0.6)
-    ax_a.set_title("(a) bond length (µm) vs angle", fontsize=10)
+    # few radial labels, small, in the lower-right sector: the default 22.5° ray ran them
+    # into one another and into the 45° label
+    ax_a.yaxis.set_major_locator(MaxNLocator(4))
+    ax_a.set_rlabel_position(-67.5)
+    ax_a.tick_params(axis="y", labelsize=7)
+    ax_a.set_title("(a) bond length (µm) vs angle", fontsize=10, pad=12)
     ax_b = fig.add_subplot(gs[0, 1], projection="polar")
     pe, pd = st["polar_edges"], st["polar_density"]
     ax_b.bar(0.5 * (pe[1:] + pe[:-1]), pd, width=np.diff(pe), color="tab:blue",
@@ -90,28 +99,27 @@ def plot_packing_stats(pk, out: str | Path, stats: dict | None = None) -> Path:
                    f"{1e3 * st['cement_coat_mm']:.1f} µm, "
                    f"wall beads b/r/t/l {w['bottom']}/{w['right']}/{w['top']}/{w['left']}",
                    fontsize=10)
-    fig.tight_layout()
-    return _save(fig, out)
+    return fig
 
 
-def plot_mesh(path: str | Path, out: str | Path, window: tuple | None = None,
-              title: str | None = None) -> Path:
+def plot_mesh(path: str | Path, window: tuple | None = None, title: str | None = None,
+              ax: Axes | None = None) -> Figure:
     """Figures 3 / 8: a gmsh mesh with beads grey, bonds red, labelled curves coloured.
 
     Parameters
     ----------
     path : path-like
         An MSH 2.2 file from :func:`cemgran.meshing.mesh_stage`.
-    out : path-like
-        PNG file; a PDF is written beside it.
     window : (x0, x1, y0, y1), optional
         Zoom window in mm (the whole mesh when omitted).
     title : str, optional
+    ax : Axes, optional
+        Where to draw; default a new figure.
     """
     from ..meshing import BOND_TAG0, read_msh
 
     m = read_msh(path)
-    fig, ax = plt.subplots(figsize=(12, 4.8) if window is None else (8, 6))
+    fig, ax = figure_and_axes(ax, (12, 4.8) if window is None else (8, 6))
     tris, ttags, edges, etags = m.triangles, m.triangle_tags, m.edges, m.edge_tags
     if window is not None:
         # Draw only what the window shows (a paper-scale mesh has ~10⁵ triangles).
@@ -128,7 +136,7 @@ def plot_mesh(path: str | Path, out: str | Path, window: tuple | None = None,
         edges, etags = edges[keep], etags[keep]
     is_bond = ttags >= BOND_TAG0
     ax.tripcolor(m.nodes[:, 0], m.nodes[:, 1], tris, facecolors=is_bond.astype(float),
-                 cmap=plt.matplotlib.colors.ListedColormap(["0.85", "salmon"]),
+                 cmap=ListedColormap(["0.85", "salmon"]),
                  edgecolors="0.35", lw=0.1 if window is None else 0.3)
     for tag, colour in WALL_COLOURS.items():
         sel = etags == tag
@@ -145,5 +153,4 @@ def plot_mesh(path: str | Path, out: str | Path, window: tuple | None = None,
     ax.legend(loc="upper right", fontsize=7, framealpha=0.9)
     ax.set_title(title or f"{Path(path).name}: {len(m.triangles)} triangles, "
                  f"{len(m.nodes)} nodes", fontsize=10)
-    fig.tight_layout()
-    return _save(fig, out)
+    return fig

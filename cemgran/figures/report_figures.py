@@ -43,7 +43,7 @@ def fig2(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path
     from .packing import plot_packing_stats
 
     pk = read_packing(require_file(run_dir / "packing.h5", "cemgran pack"))
-    return [plot_packing_stats(pk, rdir / "fig02_packing.png")]
+    return [save_figure(plot_packing_stats(pk), rdir / "fig02_packing.png")]
 
 
 def fig3_8(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
@@ -55,7 +55,8 @@ def fig3_8(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pa
     out = []
     for fig, name, title in (("fig03", "loading", "loading mesh"), ("fig08", "wave", "wave mesh")):
         msh = require_file(run_dir / "mesh" / f"{name}.msh", "cemgran mesh")
-        out.append(plot_mesh(msh, rdir / f"{fig}_{name}_mesh.png", window=window, title=title))
+        out.append(save_figure(plot_mesh(msh, window=window, title=title),
+                               rdir / f"{fig}_{name}_mesh.png"))
     return out
 
 
