@@ -511,8 +511,11 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     # One thread per process: probes run side by side at the Python level instead.
     full_env.setdefault("OMP_NUM_THREADS", "1")
     if full_env.get("CEMGRAN_MALLOC") != "system":
+        # the project's allocator settings win over inherited ones (a Dask nanny sets its
+        # own MALLOC_TRIM_THRESHOLD_ for its workers); only ``env`` or
+        # CEMGRAN_MALLOC=system changes them
         for key, value in MALLOC_ENV.items():
-            full_env.setdefault(key, value)
+            full_env[key] = (env or {}).get(key, value)
     proc = subprocess.Popen(cmd, cwd=program.parent, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, bufsize=1, env=full_env,
                             start_new_session=True, preexec_fn=_die_with_parent)

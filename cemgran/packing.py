@@ -1321,6 +1321,15 @@ def write_packing(pk: Packing, path: str | Path, cfg) -> Path:
         s.attrs["wall_gap_min_mm_json"] = json.dumps(stats["wall_gap_min_mm"])
         s.attrs["units"] = ("polar_density 1/rad over [0, 2π) counting θ and θ+π; "
                             "length_density 1/mm; lengths mm")
+        # every dataset with a unit says it (docs/outputs.md)
+        for name, unit in (("beads/center", "mm"), ("beads/radius", "mm"),
+                           ("beads/area", "mm2"), ("bonds/area", "mm2"), ("bonds/angle", "rad"),
+                           ("bonds/length", "mm"), ("bonds/halfwidth", "mm"),
+                           ("bonds/meniscus_radius", "mm"), ("bonds/contact_half_angle", "rad"),
+                           ("bonds/neck_halfwidth", "mm"), ("stats/polar_edges", "rad"),
+                           ("stats/polar_density", "1/rad"), ("stats/length_edges", "mm"),
+                           ("stats/length_density", "1/mm"), ("stats/fabric_tensor", "1")):
+            f[name].attrs["units"] = unit
     return path
 
 

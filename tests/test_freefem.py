@@ -48,7 +48,10 @@ def test_run_uses_the_pref_fix_and_streams_progress(tmp_path):
 
 @needs_freefem
 @pytest.mark.freefem
-def test_freefem_runs_with_one_thread_and_the_projects_allocator_settings(tmp_path):
+def test_freefem_runs_with_one_thread_and_the_projects_allocator_settings(tmp_path,
+                                                                         monkeypatch):
+    # an inherited setting (a Dask nanny's for its workers) does not replace the project's
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
     prog = tmp_path / "p.edp"
     prog.write_text('exec("env > env.txt");\n')
 
@@ -63,8 +66,8 @@ def test_freefem_runs_with_one_thread_and_the_projects_allocator_settings(tmp_pa
         assert seen[key] == value
     assert freefem.MALLOC_ENV["MALLOC_MMAP_MAX_"] == "0"
     # glibc's own behaviour on request, and a caller's value wins
-    seen = environment_seen(env={"CEMGRAN_MALLOC": "system"})
-    assert not set(freefem.MALLOC_ENV) & set(seen)
+    seen = environment_seen(env={"CEMGRAN_MALLOC": "system"})     # the environment as is
+    assert "MALLOC_MMAP_MAX_" not in seen and seen["MALLOC_TRIM_THRESHOLD_"] == "65536"
     seen = environment_seen(env={"MALLOC_MMAP_MAX_": "7"})
     assert seen["MALLOC_MMAP_MAX_"] == "7"
 

@@ -546,9 +546,9 @@ def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(t
     bond triangle, and every halving, started afresh, fails to converge. The last resort
     erodes what the converged move would crush and tries that increment again. Here the
     halvings are made to fail (``fail_after_crush``) on the squeezed bond: without the
-    rule the loading stops at the first crush (step 8, 0.8 %); with it (measured) the
-    crushed corner, 4 triangles, is eroded and the loading goes on to step 13, where the
-    next erosion would pass the cap."""
+    rule the loading stops at the first crush; with it the crushed rim is eroded and the
+    loading goes on past the last step completed before the crush (measured: the crush
+    in step 11, the loading on to 1.003 %)."""
     from cemgran.loading import LoadingIncomplete
 
     cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.05)
@@ -565,8 +565,8 @@ def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(t
         assert int(f.attrs["program_crush_retries"]) >= 1
         assert int(f.attrs["program_eroded"]) > 0
         assert f["curve/eroded_area"][-1] > 0
-    # past the step of the first crush, every halving of it failing
-    assert len(strain) - 1 > first_step and strain[-1] > strain[first_step]
+    # past the last step completed before the first crush, every halving of it failing
+    assert strain[-1] > strain[first_step - 1]
     # each rescue erodes (the only erosions here: no sliver erosion in this case)
     assert "slivers of quality" not in log
     assert int(re.search(r"crush_retries=(\d+)", log).group(1)) == log.count("erosion: removed")

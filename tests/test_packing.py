@@ -363,3 +363,19 @@ def test_paper_beads_near_the_walls_sit_at_gaps_down_to_microns(paper_packings):
 def test_paper_bonds_overlap_no_third_body(paper_packings):
     pk = paper_packings[2]
     _check_geometry(pk, with_value(preset("paper"), "packing.seed", 2))
+
+
+def test_every_dataset_of_packing_h5_with_a_unit_says_it(tmp_path):
+    from cemgran.config import load_config
+    from cemgran.packing import pack_stage
+
+    path = pack_stage(load_config("small"), tmp_path)
+    missing = []
+    with h5py.File(path) as f:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset) and obj.dtype.kind == "f" \
+                    and "units" not in obj.attrs:
+                missing.append(name)
+        f.visititems(visit)
+        assert f["bonds/length"].attrs["units"] == "mm"
+    assert missing == []

@@ -115,8 +115,7 @@ def test_a_run_goes_end_to_end_in_a_directory_with_spaces_quotes_and_accents(tmp
     args = ["run", "--preset", "small", "--out", str(out),
             "--set", "loading.final_strain=0.002", "--set", "loading.n_steps=4",
             "--set", "loading.states=[0.0, 0.002]", "--set", "loading.checkpoint_every=2",
-            "--set", "probe.frequencies_MHz=[1.5]", "--set", "probe.n_receivers=20",
-            "--set", "probe.snapshots_us=[]"]
+            "--set", "probe.frequencies_MHz=[1.5]", "--set", "probe.snapshots_us=[]"]
     cwd = os.getcwd()
     os.chdir(tmp_path)
     try:
