@@ -56,6 +56,7 @@ from .config import (
     validate,
     with_value,
 )
+from .pipeline import read_json
 from .rundir import RunDirError, RunLock, config_differences
 from .store import atomic_write_text
 
@@ -418,18 +419,15 @@ def unfinished_stage(cfg: RunConfig, out: Path) -> str | None:
     """The first stage of the run in ``out`` that is not up to date, or None when every one
     is: recorded in ``stages.json`` with ``cfg``'s current key and outputs unchanged (what
     :func:`cemgran.pipeline.run_pipeline` would skip)."""
-    from .pipeline import STAGES, outputs_changed, stage_keys
+    from .pipeline import STAGES, outputs_changed, read_stage_records, stage_keys
 
-    try:
-        done = json.loads((out / "stages.json").read_text())
-    except (OSError, ValueError):
-        done = {}
+    done = read_stage_records(out)
     keys = stage_keys(cfg)
     for stage in STAGES:
         if stage.name == "pack" and cfg.packing.kind == "block":
             continue
         record = done.get(stage.name)
-        if not isinstance(record, dict) or record.get("key") != keys[stage.name] \
+        if record is None or record.get("key") != keys[stage.name] \
                 or outputs_changed(stage, out, record) is not None:
             return stage.name
     return None
@@ -916,13 +914,6 @@ def _loading_grid(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray
     return np.linspace(0.0, top, CURVE_POINTS) if top > 0 else np.zeros(1)
 
 
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
 # Curves of a member: (quantity, frequency MHz or None, direction or None) → (strain, value).
 CurveId = tuple[str, float | None, str | None]
 # What each curve quantity is, with its unit in the CSV and ensemble.json.
@@ -952,7 +943,7 @@ def member_curves(out: Path) -> dict[CurveId, tuple[list[float], list[float]]]:
                 curves[("stress_MPa", None, None)] = (strain, macro_stress(f).tolist())
             if "d_ave" in c:
                 curves[("d_ave", None, None)] = (strain, c["d_ave"][()].tolist())
-    a = _read_json(out / "analysis.json")
+    a = read_json(out / "analysis.json")
     axis = a.get("direction")
     for freq, rows in ((a.get("tof_frequency_MHz"), a.get("states", [])),
                        (a.get("doublet_frequency_MHz"), a.get("states_doublet_frequency", []))):
@@ -982,7 +973,7 @@ def gather_member(root: Path, m: Member, status: dict) -> dict:
     """One member's record for the report: its seed, sweep values, status and, where its
     report stage finished, its summary and curves."""
     out = member_dir(root, m.name)
-    summ = _read_json(out / "report" / "summary.json")
+    summ = read_json(out / "report" / "summary.json")
     rec: dict[str, Any] = {"name": m.name, "seed": m.seed, "sweep": dict(m.sweep),
                            "case": m.case, "status": status.get("status"),
                            "attempts": status.get("attempts"),

@@ -123,7 +123,7 @@ def stage_keys(cfg: RunConfig) -> dict[str, str]:
     return keys
 
 
-def _read_json(path: Path) -> dict:
+def read_json(path: Path) -> dict:
     """A JSON table of the run directory; empty when missing or cut by a kill."""
     if not path.is_file():
         return {}
@@ -142,9 +142,9 @@ def file_fingerprint(path: Path) -> dict:
     return {"size": path.stat().st_size, "sha256": h.hexdigest()}
 
 
-def _read_done(out: Path) -> dict[str, dict]:
+def read_stage_records(out: Path) -> dict[str, dict]:
     """``DIR/stages.json``: stage -> ``{"key": ..., "outputs": {file: fingerprint}}``."""
-    table = _read_json(out / "stages.json")
+    table = read_json(out / "stages.json")
     # a table written before outputs were fingerprinted holds the key alone
     return {k: ({"key": v, "outputs": None} if isinstance(v, str) else v)
             for k, v in table.items() if isinstance(v, (str, dict))}
@@ -250,7 +250,7 @@ def _run_locked(cfg: RunConfig, out: Path, jobs: int, resume: bool,
         atomic_write_text(out / "config.toml", cfg.to_toml())
     _report_blas(rep)
     keys = stage_keys(cfg)
-    done = _read_done(out)
+    done = read_stage_records(out)
     status: dict[str, str] = {}
     wanted = stages or STAGE_NAMES
     t_run = time.monotonic()
@@ -321,7 +321,7 @@ def read_resources(out: str | Path) -> dict[str, dict]:
     """``DIR/resources.json``: stage → its last run's :class:`StageResources` (as a dict),
     ``attempts`` and ``finished`` (epoch s); stages never run here are absent. Under
     ``UNFINISHED``, if any, the attempts of stages interrupted or failed since."""
-    return _read_json(Path(out) / "resources.json")
+    return read_json(Path(out) / "resources.json")
 
 
 # The key of resources.json under which interrupted or failed attempts wait for the
