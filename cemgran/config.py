@@ -783,18 +783,19 @@ def machine_memory_bytes() -> float:
         return 16 * 2.0**30
 
 
-def _leaves(obj: Any, prefix: str = ""):
+def leaves(obj: Any, prefix: str = ""):
+    """Every leaf of a configuration tree: ``(dotted key, value)`` pairs, in field order."""
     for f in fields(obj):
         value = getattr(obj, f.name)
         if is_dataclass(value):
-            yield from _leaves(value, f"{prefix}{f.name}.")
+            yield from leaves(value, f"{prefix}{f.name}.")
         else:
             yield f"{prefix}{f.name}", value
 
 
 def _check_values(cfg: RunConfig) -> None:
     """Every real finite, every integer within 64 bits, every string printable ASCII."""
-    for key, value in _leaves(cfg):
+    for key, value in leaves(cfg):
         for v in (value if isinstance(value, tuple) else (value,)):
             if isinstance(v, float):
                 _check(math.isfinite(v), key, value, "a finite number")

@@ -25,7 +25,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from .config import RunConfig, from_dict, merge_tables, to_dict
+from .config import RunConfig, from_dict, leaves, merge_tables, to_dict
 
 LOGGER = logging.getLogger("cemgran")
 
@@ -137,19 +137,9 @@ def read_run_config(run_dir: str | Path) -> RunConfig | None:
     return from_dict(RunConfig, base)
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_differences(old: RunConfig, new: RunConfig) -> list[tuple[str, object, object]]:
     """The dotted keys whose values differ, with the old and the new value."""
-    a, b = _flatten(to_dict(old)), _flatten(to_dict(new))
+    a, b = dict(leaves(old)), dict(leaves(new))
     return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
