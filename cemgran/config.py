@@ -392,8 +392,8 @@ class LoadingConfig:
     axis: str = "y"
     final_strain: float = 0.0158
     n_steps: int = 79
-    states: tuple[float, ...] = (0.0, 0.002, 0.004, 0.0051, 0.0054, 0.0065, 0.0084,
-                                 0.01, 0.012, 0.014, 0.0158)
+    states: tuple[float, ...] = (0.0, 0.0005, 0.001, 0.0015, 0.002, 0.004, 0.0051, 0.0054,
+                                 0.0065, 0.0084, 0.01, 0.012, 0.014, 0.0158)
     von_mises: str = "sqrt3/2"
     viscosity_MPa: float = 0.1
     adapt_every: int = 0
@@ -524,10 +524,13 @@ class RunConfig:
 # ----------------------------------------------------------------------------- presets
 
 PAPER_X_STATES = (0.0, 0.004, 0.008, 0.012, 0.0165, 0.0217)
+# adaptmesh on |D^p| every 20 load steps (0.4 % of strain at the paper's increment): four
+# to five re-meshes over a paper loading, each after the plastic zones have moved on.
+PAPER_ADAPT_EVERY = 20
 
 PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     # Every value the paper gives (Table 1, sections 2.1-2.3, 3.1).
-    "paper": {},
+    "paper": {"loading.adapt_every": PAPER_ADAPT_EVERY},
     # Section 4: compression along x to 2.17 %, probed along x and y at six steps.
     "paper-x": {
         "name": "paper-x",
@@ -535,26 +538,7 @@ PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "loading.final_strain": 0.0217,
         "loading.n_steps": 109,
         "loading.states": PAPER_X_STATES,
-        "loading.sliver_quality": 1e-3,
-        # slivers mended by flips (eroding one leaves a void the material goes through)
-        # and stalled increments cut early: see LoadingConfig for the measured effect
-        "loading.stall_iterations": 8,
-        "loading.sliver_flips": True,
-        # step 95 passes with the pairs next to bond-bead junctions left out (without, it
-        # fails with every contact tangent and lock); a step whose every halving still
-        # fails is committed at its best attempt if that is balanced to 1e-2 (counted),
-        # rather than stopping the run
-        "loading.contact_skip_junction": True,
-        "loading.unbalanced_residual": 1e-2,
-        # step 95 stays at a residual of 0.0084 through six halvings: committed once
-        # halving stops helping
-        "loading.unbalanced_stagnation": 0.95,
-        # but not below 2.5e-3: step 36, at 1.33e-3 after one halving, converges when
-        # halved on, and committing it there leads the loading to stop at 1.732 %
-        "loading.unbalanced_stagnation_floor": 2.5e-3,
-        # at 1.911 % the erosion of a crushed triangle breaks bond 100610 through; a bond
-        # may be so if no body is set free
-        "loading.erosion_cut_bridges": True,
+        "loading.adapt_every": PAPER_ADAPT_EVERY,
         # the loading took 2 h 36 min wall on a 2-core machine (docs/performance.md), and
         # longer beside other jobs: the default 4-hour limit leaves too little margin
         "loading.timeout_s": 12 * 3600.0,
