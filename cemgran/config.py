@@ -266,6 +266,34 @@ class LoadingConfig:
         79 (Δε = 2e-4; each step halves itself where it must).
     states : tuple of float
         Strains at which snapshots (mesh, damage, plastic strain, stress) are kept.
+    cycles : tuple of float
+        Strains (fractions, increasing, in (0, ``final_strain``]) at which the piston
+        unloads and reloads (``docs/cycles.md``): the state at the strain is committed as
+        on a monotonic loading, then the wall moves back in ``cycle_unload_steps`` equal
+        steps and forward in ``cycle_reload_steps`` to the same strain, on the same mesh,
+        and the loading goes on. Each cycle strain falls on the load step nearest to it,
+        one step per cycle at most. Empty, the default: a monotonic loading, as the paper's.
+    cycle_unload_fraction : float
+        How far a cycle unloads, as the fraction of the macroscopic stress at its start
+        left at its bottom (0 <= value < 1; 0 unloads to zero stress). The depth is set
+        from the slope of one trial increment of a load step back, so the bottom's stress
+        is near this fraction, not exactly at it (the curve holds it). The default 0.5
+        keeps the bottom in compression, away from the grain-wall contacts that open near
+        zero stress, while the branch spans half the stress: enough rows for the slope.
+    cycle_unload_strain : float
+        A cap on the depth of a cycle, as a strain amount (fraction, >= 0, below the
+        smallest cycle strain); the cycle stops at whichever of this and
+        ``cycle_unload_fraction`` it meets first. 0, the default: no cap.
+    cycle_unload_steps : int
+        Equal steps down to the bottom of a cycle (2 to 100). The default 6: the unloading
+        modulus is fitted to the upper half of the branch (``cemgran.cycles``), three rows.
+    cycle_reload_steps : int
+        Equal steps back up to the cycle strain (1 to 100); the default 6 is the
+        unloading's.
+    cycle_bottom_states : bool
+        Also store the state at the bottom of every cycle, named
+        ``<cycle state>-bottom`` (e.g. ``e0.0080-bottom``), so it is probed like the
+        others. False, the default: each one is a probe more per frequency and direction.
     von_mises : str
         ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|) or ``"sqrt2/3"`` (as printed).
     viscosity_MPa : float
@@ -394,6 +422,12 @@ class LoadingConfig:
     n_steps: int = 79
     states: tuple[float, ...] = (0.0, 0.0005, 0.001, 0.0015, 0.002, 0.004, 0.0051, 0.0054,
                                  0.0065, 0.0084, 0.01, 0.012, 0.014, 0.0158)
+    cycles: tuple[float, ...] = ()
+    cycle_unload_fraction: float = 0.5
+    cycle_unload_strain: float = 0.0
+    cycle_unload_steps: int = 6
+    cycle_reload_steps: int = 6
+    cycle_bottom_states: bool = False
     von_mises: str = "sqrt3/2"
     viscosity_MPa: float = 0.1
     adapt_every: int = 0
@@ -729,6 +763,29 @@ def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
         raise ConfigError(key, value, allowed)
 
 
+def _validate_cycles(ld: LoadingConfig) -> None:
+    """The unload-reload cycles: strains on distinct load steps, a bottom above zero."""
+    inc = ld.final_strain / ld.n_steps
+    for c in ld.cycles:
+        _check(0 < c <= ld.final_strain + 1e-12, "loading.cycles", list(ld.cycles),
+               f"strains in (0, final_strain = {ld.final_strain}]")
+    _check(list(ld.cycles) == sorted(set(ld.cycles)), "loading.cycles", list(ld.cycles),
+           "increasing, without repeats")
+    steps = [max(1, round(c / inc)) for c in ld.cycles]
+    _check(len(set(steps)) == len(steps), "loading.cycles", list(ld.cycles),
+           f"strains at least one load increment ({inc:.6g}) apart")
+    _check(0 <= ld.cycle_unload_fraction < 1, "loading.cycle_unload_fraction",
+           ld.cycle_unload_fraction, "0 <= value < 1")
+    smallest = min(ld.cycles, default=ld.final_strain)
+    _check(0 <= ld.cycle_unload_strain < smallest, "loading.cycle_unload_strain",
+           ld.cycle_unload_strain, f"0 (no cap) <= value < the smallest cycle strain "
+           f"({smallest})")
+    _check(2 <= ld.cycle_unload_steps <= 100, "loading.cycle_unload_steps",
+           ld.cycle_unload_steps, "2 to 100")
+    _check(1 <= ld.cycle_reload_steps <= 100, "loading.cycle_reload_steps",
+           ld.cycle_reload_steps, "1 to 100")
+
+
 def _validate_material(m: Material, key: str) -> None:
     _check(m.rho > 0, f"{key}.rho", m.rho, "> 0 kg/m³")
     _check(m.E_GPa > 0, f"{key}.E_GPa", m.E_GPa, "> 0 GPa")
@@ -1003,6 +1060,7 @@ def validate(cfg: RunConfig) -> RunConfig:
                f"strains in [0, final_strain = {ld.final_strain}]")
     _check(list(ld.states) == sorted(set(ld.states)), "loading.states", list(ld.states),
            "increasing, without repeats")
+    _validate_cycles(ld)
     _check(ld.von_mises in ("sqrt3/2", "sqrt2/3"), "loading.von_mises", ld.von_mises,
            '"sqrt3/2" or "sqrt2/3"')
     _check(ld.viscosity_MPa >= 0, "loading.viscosity_MPa", ld.viscosity_MPa,
