@@ -247,55 +247,30 @@ class MeshConfig:
 class LoadingConfig:
     """Quasi-static oedometric compression.
 
-    The ``paper-x`` figures quoted for the step-control settings were measured on the
-    sample of its reference results (``docs/results.md``: seed 1, ``packing.g_min``
-    0.03 mm; on another sample the steps and bonds named differ): a whole loading with the
-    setting changed (``--set loading.<name>=<value>``), or the loading program restarted
-    from one of its checkpoints with the setting changed on its command line
-    (``FreeFem++ -nw quasistatic.edp -restart <step> -<option> <value>`` in a copy of the
-    run's ``loading/``, where the step is named).
+    The step control keeps every setting the same in every step: a step is halved where
+    it does not converge or where its move would crush the mesh, re-meshed where halving
+    does not help, and stops (keeping what it reached) past ``max_cuts`` halvings. The
+    erosion of crushed cement is the one safeguard that changes the sample, counted in
+    ``loading.h5`` and in the run's summary.
 
     Attributes
     ----------
     axis : str
         ``"y"`` (top wall moves down) or ``"x"`` (right wall moves left).
     final_strain : float
-        Δl / l0 at the end of loading.
+        Δl / l0 at the end of loading (fraction). The default 1.58 % is the end of the
+        paper's Figure 4.
     n_steps : int
-        Number of load steps from 0 to ``final_strain`` (uniform increments). ``paper``:
-        79 (Δε = 2e-4; each step halves itself where it must).
+        Number of load steps from 0 to ``final_strain`` (uniform increments). The default
+        79 gives the increment Δε = 2e-4, fine enough that the states of the paper's
+        Figure 11 (0.51 %, 0.54 %, 0.84 %) fall on load steps; each step halves itself
+        where it must.
     states : tuple of float
-        Strains at which snapshots (mesh, damage, plastic strain, stress) are kept.
-    cycles : tuple of float
-        Strains (fractions, increasing, in (0, ``final_strain``]) at which the piston
-        unloads and reloads (``docs/cycles.md``): the state at the strain is committed as
-        on a monotonic loading, then the wall moves back in ``cycle_unload_steps`` equal
-        steps and forward in ``cycle_reload_steps`` to the same strain, on the same mesh,
-        and the loading goes on. Each cycle strain falls on the load step nearest to it,
-        one step per cycle at most. Empty, the default: a monotonic loading, as the paper's.
-    cycle_unload_fraction : float
-        How far a cycle unloads, as the fraction of the macroscopic stress at its start
-        left at its bottom (0 <= value < 1; 0 unloads to zero stress). The depth is set
-        from the slope of one trial increment of a load step back, so the bottom's stress
-        is near this fraction, not exactly at it (the curve holds it). The default 0.5
-        keeps the bottom in compression, away from the grain-wall contacts that open near
-        zero stress, while the branch spans half the stress: enough rows for the slope.
-    cycle_unload_strain : float
-        A cap on the depth of a cycle, as a strain amount (fraction, >= 0, below the
-        smallest cycle strain); the cycle stops at whichever of this and
-        ``cycle_unload_fraction`` it meets first. 0, the default: no cap.
-    cycle_unload_steps : int
-        Equal steps down to the bottom of a cycle (2 to 100). The default 6: the unloading
-        modulus is fitted to the upper half of the branch (``cemgran.cycles``), three rows.
-    cycle_reload_steps : int
-        Equal steps back up to the cycle strain (1 to 100); the default 6 is the
-        unloading's.
-    cycle_bottom_states : bool
-        Also store the state at the bottom of every cycle, named
-        ``<cycle state>-bottom`` (e.g. ``e0.0080-bottom``), so it is probed like the
-        others. False, the default: each one is a probe more per frequency and direction.
+        Strains (fractions) at which snapshots (mesh, damage, plastic strain, stress) are
+        kept for the wave probing: by default those of the paper's Figures 9-16.
     von_mises : str
-        ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|) or ``"sqrt2/3"`` (as printed).
+        ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|, the default) or ``"sqrt2/3"`` (as
+        printed in the paper's Appendix).
     viscosity_MPa : float
         Viscous regularisation η of the bonds' plastic flow, MPa: the stress may exceed
         the yield radius by (1−d)·η·dγ/dε_macro (pseudo-time = macroscopic strain).
@@ -303,118 +278,39 @@ class LoadingConfig:
         stress of the ``small`` preset by 7 % and lets Newton converge past it (a bead
         hanging on fully plastic bonds is otherwise a mechanism).
     adapt_every : int
-        Re-mesh with ``adaptmesh`` on |Dᵖ| every this many steps (0: only when a move
-        would distort the mesh, the default; every 10 steps took ``paper`` to 650k dofs
-        and 56 CPU-s per step by 0.8 %, against a median of 12.4 CPU-s a step without:
-        ``docs/performance.md``).
+        Re-mesh with ``adaptmesh`` on |Dᵖ| every this many load steps. 0, the default:
+        only where a move would distort the mesh even with the ALE motion and two
+        halvings, so a run's mesh changes only where it must. The ``paper`` presets set
+        20 (``PAPER_ADAPT_EVERY``), the paper's refinement following the plastic zones.
     adapt_ratio : float
-        Fine / coarse size ratio of the adapted mesh (the paper's 1/4).
+        Fine / coarse size ratio of the adapted mesh (fraction); the default 1/4 is the
+        paper's (section 2.4).
     erosion_max_fraction : float
         Cap on the area of crushed cement the loading may remove, as a fraction of the
-        initial bond area (``edp/erosion.idp``): where every halving of a step still
-        inverts bond triangles, those are removed instead of stopping the run. 0 turns
-        erosion off (the run then stops there, naming the bond).
-    erosion_cut_bridges : bool
-        Let the erosion break a bond through (its cement crushed from one body to the
-        other; what is left of it on each side kept, the beads then in contact there) as
-        long as no body is set free: the kept mesh in no more pieces, joined by edges,
-        than before (``edp/erosion.idp``, ``erodeCutBridges``). False, the default: such
-        an erosion is refused and the run stops there, naming the bond. ``paper-x`` sets
-        it: without it its loading stopped at 1.911 %, on a crushed triangle whose
-        erosion would break bond 100610 through.
-    sliver_quality : float
-        A bond triangle whose quality ``2 A / P²`` (equilateral 0.096) is below this is
-        eroded, within the same cap: at the start of every load step, and when the ALE
-        motion of an increment would turn it over (instead of the increment being halved
-        step after step). 0 (the default): erosion only as the last resort. ``paper-x``
-        sets 1e-3: its loading program restarted from the same checkpoints with
-        ``-sliver-quality 1e-3`` instead of 0 passes step 36 without a re-mesh (511k dofs
-        kept instead of 693k) and takes 14, 13, 6, 6 Newton iterations for steps 58-61
-        instead of 18, 22, 28, 38 (see also ``slivers_before``). On the
-        two-bead squeezed bond of the tests it stops the loading at 2.4-2.6 % instead of
-        reaching 3 %.
-    stall_iterations : int
-        An increment is cut when this many Newton iterations have not brought its
-        residual 10 % below its best while it is above 1e-3, whatever the iteration
-        matrix (0, the default: only the elastic fallback's own rule, 20 iterations).
-        ``paper-x`` sets 8: its loading restarted from the checkpoint of step 30 then
-        takes 68 and 117 iterations for steps 35-36 instead of 119 and 153, to the same
-        states.
-    slivers_before : bool
-        Also erode the bond slivers below ``sliver_quality`` at the start of every load
-        step (False, the default: only those an ALE motion would turn over). On
-        ``paper-x`` restarted from the checkpoint of step 30 it makes step 36 take 7
-        iterations instead of 153, but a whole ``paper-x`` loading with it stopped at
-        1.37 %, on a balance that failed after such an erosion: no preset sets it.
-    sliver_flips : bool
-        Repair a bond sliver below ``sliver_quality`` by flipping its longest edge with
-        the neighbouring triangle of the same bond (``edp/flip.idp``) before any erosion
-        of it, at the start of a step (with ``slivers_before``) and when an ALE motion
-        would turn it over; the slivers a flip cannot mend are eroded. An eroded
-        sliver leaves a void the material then goes through (on ``paper-x`` with
-        ``slivers_before``, 2.5e-4 mm² folded over after 1.6e-6 mm² had been eroded from
-        bond 100366). False, the default; ``paper-x`` sets it, without
-        ``slivers_before``: its loadings with ``slivers_before`` stopped at 1.37-1.39 %, and
-        with the flips (and the contact and last-resort settings below off) it flipped 38
-        slivers and eroded none up to 1.59 %.
-    contact_geometric : int
-        The body-to-body contact pairs' tangent (``edp/contact.idp``): 0 (the default) the
-        frozen one, ``kPen l_s c cᵀ``, the pair's normal and projection held within an
-        iteration; 1 the full one, differentiated by central differences of a pair's
-        force; 2 the frozen one until the relative residual is below 1e-2, then the full
-        one. On ``paper-x`` without ``contact_skip_junction``, restarted from the
-        checkpoint of step 90, 2 passes step 94 in 106 iterations and 2 cuts where 0 stops
-        after 7 cuts; 1 takes more iterations than 0 in step 35. With
-        ``contact_skip_junction`` the frozen tangent, which needs no differencing, passes
-        there.
-    contact_lock : bool
-        Where the active body-contact pairs change from one Newton iteration to the next
-        and back and the increment stalls, solve it for the set of pairs active then,
-        each a linear spring whatever the sign of its gap, and update the set once
-        converged until it no longer changes (``edp/contact.idp``, ``ContactLock``; at
-        most 8 updates) instead of cutting the increment. False, the default.
-    contact_skip_junction : bool
-        Where a bond meets a bead, do not pair a free-surface midpoint next to the
-        junction with the other body's segments from that junction (``edp/contact.idp``,
-        ``contactSkipJunction``): as the cement is squeezed out along the bead the two
-        surfaces leave the junction at a closing angle, and such a node is within the
-        clearance of the other segment by geometry alone. False, the default; ``paper-x``
-        sets it: restarted from the same state at step 94, its step 95 passes in 54
-        iterations without a cut (11 active pairs instead of 24), where it fails without
-        it with every variant of ``contact_lock`` and ``contact_geometric``.
-    unbalanced_residual : float
-        The last resort before the loading stops on an increment halved ``max_cuts``
-        times: when its attempt at the smallest increment does not converge either, the
-        best-balanced iterate of all the increment's attempts is committed, with that
-        attempt's increment, if its relative residual is below this, and the next
-        step's iterations carry the imbalance (counted as
-        ``program_unbalanced``; the curve's ``residual`` column holds it). 0, the
-        default: never, the run stops there.
-    unbalanced_stagnation : float
-        With ``unbalanced_residual``: when a halving of the increment does not bring the
-        best residual of its attempt below this fraction of the kept attempt's (that of a
-        larger increment), the halvings are not helping: the kept attempt is committed
-        then, if balanced below ``unbalanced_residual``, rather than after ``max_cuts``
-        halvings (counted as ``program_unbalanced_stagnant``). 0, the default: off.
-        ``paper-x`` sets 0.95: without it, its step 95 was halved six times at best
-        residuals 0.00864, 0.00852, 0.00846, 0.00843, 0.00841, 0.00840, and then every
-        1/64 of the step was committed unbalanced, at 0.0084, one after the other.
-    unbalanced_stagnation_floor : float
-        With ``unbalanced_stagnation``: halvings count as not helping only while the kept
-        attempt's residual is at least this; below it the increment is halved on, as
-        without the rule. 0, the default: no floor. ``paper-x`` sets 2.5e-3: with the
-        rule and no floor its step 36 was committed after one halving at 1.33e-3, where
-        without the rule it converges after five cuts, and the loading then stopped at
-        1.732 %; the commits that take it to 2.17 % (steps 95-108) are at 0.0049-0.0092,
-        above the floor.
+        initial bond area (``edp/erosion.idp``): where a move still inverts bond
+        triangles after the ALE motion, a re-mesh and ``max_cuts`` halvings, those are
+        removed instead of stopping the run. A safeguard, meant never to act on a sample
+        whose bonds are meshed to follow their flow (the eroded area and triangles are
+        counted in ``loading.h5``, ``curve/eroded_area`` and ``program_eroded``, and in
+        the summary). The default 1e-3 bounds what it may change to a thousandth of the
+        cement; 0 turns it off (the run then stops there, naming the bond).
     max_iterations : int
-        Newton iterations per step before the step is cut.
+        Newton iterations of an increment before it is halved. The default 25 leaves a
+        consistent-tangent Newton (4-10 iterations where the active contact pairs and
+        plastic points settle) room for a change of the active set, and an iteration
+        that stalls is not repeated past it.
     tolerance : float
-        Relative residual tolerance of the equilibrium iterations.
+        Relative residual (free dofs' out-of-balance force over the internal force, a
+        fraction) below which an increment has converged. The default 1e-6 keeps the
+        analytic oedometer and contact verifications (``docs/verification.md``) within
+        their tolerances.
     checkpoint_every : int
-        Steps between checkpoints (resume points).
+        Load steps between checkpoints (resume points of ``cemgran load --resume``). The
+        default 5 costs one state written every five steps and loses at most five steps
+        to an interruption.
     timeout_s : float
-        Wall-clock limit of the FreeFEM program, s.
+        Wall-clock limit of the FreeFEM program, s. The default 4 h covers the ``paper``
+        loading (about 1 h on 2 cores, ``docs/performance.md``) with margin.
     """
 
     axis: str = "y"
@@ -433,17 +329,6 @@ class LoadingConfig:
     adapt_every: int = 0
     adapt_ratio: float = 0.25
     erosion_max_fraction: float = 1e-3
-    erosion_cut_bridges: bool = False
-    sliver_quality: float = 0.0
-    stall_iterations: int = 0
-    slivers_before: bool = False
-    sliver_flips: bool = False
-    contact_geometric: int = 0
-    contact_lock: bool = False
-    contact_skip_junction: bool = False
-    unbalanced_residual: float = 0.0
-    unbalanced_stagnation: float = 0.0
-    unbalanced_stagnation_floor: float = 0.0
     max_iterations: int = 25
     tolerance: float = 1e-6
     checkpoint_every: int = 5
@@ -946,8 +831,6 @@ def _check_bounds(cfg: RunConfig) -> None:
            f"<= loading.n_steps = {ld.n_steps}")
     _check(ld.max_iterations <= 10_000, "loading.max_iterations", ld.max_iterations,
            "<= 10000")
-    _check(ld.stall_iterations <= ld.max_iterations, "loading.stall_iterations",
-           ld.stall_iterations, f"<= loading.max_iterations = {ld.max_iterations}")
     _check(ld.checkpoint_every <= ld.n_steps, "loading.checkpoint_every",
            ld.checkpoint_every, f"<= loading.n_steps = {ld.n_steps}")
     for key, sec in (("loading", ld), ("probe", cfg.probe)):
@@ -1069,25 +952,6 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(0 < ld.adapt_ratio <= 1, "loading.adapt_ratio", ld.adapt_ratio, "0 < value <= 1")
     _check(0 <= ld.erosion_max_fraction < 0.1, "loading.erosion_max_fraction",
            ld.erosion_max_fraction, "0 <= value < 0.1")
-    _check(0 <= ld.sliver_quality < 0.05, "loading.sliver_quality", ld.sliver_quality,
-           "0 <= value < 0.05 (an equilateral triangle is 0.096)")
-    _check(ld.stall_iterations >= 0, "loading.stall_iterations", ld.stall_iterations,
-           ">= 0 (0: off)")
-    _check(ld.contact_geometric in (0, 1, 2), "loading.contact_geometric",
-           ld.contact_geometric, "0 (frozen), 1 (full) or 2 (full below a residual of 1e-2)")
-    _check(0 <= ld.unbalanced_residual < 1, "loading.unbalanced_residual",
-           ld.unbalanced_residual, "0 (never) <= value < 1")
-    _check(0 <= ld.unbalanced_stagnation <= 1, "loading.unbalanced_stagnation",
-           ld.unbalanced_stagnation, "0 (off) <= value <= 1")
-    _check(ld.unbalanced_stagnation_floor >= 0
-           and (ld.unbalanced_residual == 0
-                or ld.unbalanced_stagnation_floor < ld.unbalanced_residual),
-           "loading.unbalanced_stagnation_floor", ld.unbalanced_stagnation_floor,
-           "0 (none) <= value < loading.unbalanced_residual")
-    # a floor only qualifies the stagnation rule: without the rule it would do nothing
-    _check(ld.unbalanced_stagnation_floor == 0 or ld.unbalanced_stagnation > 0,
-           "loading.unbalanced_stagnation_floor", ld.unbalanced_stagnation_floor,
-           "0 while loading.unbalanced_stagnation is 0 (the rule off)")
     _check(ld.max_iterations >= 1, "loading.max_iterations", ld.max_iterations, ">= 1")
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")

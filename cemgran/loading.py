@@ -195,7 +195,9 @@ def state_steps(cfg: RunConfig) -> list[tuple[int, str, float]]:
 
     A state is stored at the load step nearest to its strain (the steps are uniform,
     ``final_strain / n_steps``); the state keeps the configured name and strain, and
-    ``states/<name>`` records the step's own strain as ``step_strain``.
+    ``states/<name>`` records the step's own strain as ``step_strain``. The step is the
+    program's (:func:`program_step`): with cycles, their steps are counted in; a state at
+    a cycle strain is the one committed before the cycle unloads.
     """
     ld = cfg.loading
     inc = ld.final_strain / ld.n_steps
@@ -209,7 +211,104 @@ def state_steps(cfg: RunConfig) -> list[tuple[int, str, float]]:
                              f"load step (increment {inc:.6g}); allowed: states at least one "
                              "increment apart (or more loading.n_steps)")
         out.append((step, state_name(s), s))
+    # Numbered as the program numbers its steps: the cycles' steps come in between.
+    return [(program_step(cfg, step), name, s) for step, name, s in out]
+
+
+# ----------------------------------------------------------------------------- cycles
+
+# The branch codes of the curve's ``branch`` column (loading/curve.txt, curve/branch).
+BRANCH_LOADING, BRANCH_UNLOADING, BRANCH_RELOADING = 0, 1, 2
+BRANCHES = ("loading", "unloading", "reloading")
+BOTTOM_SUFFIX = "-bottom"
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """One unload-reload cycle of the loading program's step schedule.
+
+    Attributes
+    ----------
+    index : int
+        Its number, from 0, in ``loading.cycles`` order.
+    strain : float
+        The configured cycle strain (fraction).
+    load_step : int
+        The load step (1 to ``n_steps``) after which the cycle runs: the one nearest to
+        ``strain``, as for a state.
+    start : int
+        The program step of that load step: its row and its state are those of a
+        monotonic loading, committed before the wall moves back.
+    bottom : int
+        The program step of the last unloading step (the bottom of the cycle).
+    end : int
+        The program step of the last reloading step, back at the cycle's wall position.
+    """
+
+    index: int
+    strain: float
+    load_step: int
+    start: int
+    bottom: int
+    end: int
+
+    @property
+    def bottom_state(self) -> str:
+        """The name of the state stored at the bottom (``e0.0080-bottom``)."""
+        return state_name(self.strain) + BOTTOM_SUFFIX
+
+
+def cycle_schedule(cfg: RunConfig) -> list[Cycle]:
+    """The cycles of ``loading.cycles`` placed in the program's step numbering.
+
+    The program numbers every step it takes, load steps and cycle steps alike (the curve's
+    ``step`` column, the checkpoints): a cycle after load step k takes the program steps
+    right after k's, ``cycle_unload_steps`` down and ``cycle_reload_steps`` up.
+    """
+    ld = cfg.loading
+    inc = ld.final_strain / ld.n_steps
+    n_cycle = ld.cycle_unload_steps + ld.cycle_reload_steps
+    out = []
+    for i, c in enumerate(ld.cycles):
+        k = min(ld.n_steps, max(1, int(round(c / inc))))
+        start = k + i * n_cycle
+        out.append(Cycle(i, float(c), k, start, start + ld.cycle_unload_steps,
+                         start + n_cycle))
     return out
+
+
+def program_step(cfg: RunConfig, load_step: int) -> int:
+    """The program step of load step ``load_step`` (0 to ``n_steps``): the load step plus
+    the cycle steps taken before it."""
+    n_cycle = cfg.loading.cycle_unload_steps + cfg.loading.cycle_reload_steps
+    return load_step + n_cycle * sum(c.load_step < load_step for c in cycle_schedule(cfg))
+
+
+def program_step_count(cfg: RunConfig) -> int:
+    """How many steps the loading program takes: the load steps and every cycle's."""
+    ld = cfg.loading
+    return ld.n_steps + len(ld.cycles) * (ld.cycle_unload_steps + ld.cycle_reload_steps)
+
+
+def step_branches(cfg: RunConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Branch code and cycle index of every program step, indexed by the step (0 to the
+    last; step 0 is the initial state): ``(branch, cycle)``, cycle −1 off the cycles."""
+    n = program_step_count(cfg)
+    branch = np.zeros(n + 1, dtype=np.int64)
+    cycle = np.full(n + 1, -1, dtype=np.int64)
+    for c in cycle_schedule(cfg):
+        branch[c.start + 1:c.bottom + 1] = BRANCH_UNLOADING
+        branch[c.bottom + 1:c.end + 1] = BRANCH_RELOADING
+        cycle[c.start:c.end + 1] = c.index
+    return branch, cycle
+
+
+def bottom_states(cfg: RunConfig) -> list[tuple[int, str, Cycle]]:
+    """The states stored at the bottoms of the cycles, ``(program step, name, cycle)``;
+    none unless ``loading.cycle_bottom_states``."""
+    if not cfg.loading.cycle_bottom_states:
+        return []
+    return [(c.bottom, c.bottom_state, c) for c in cycle_schedule(cfg)]
 
 
 def _labels(run_dir: Path) -> dict:
@@ -234,13 +333,6 @@ CONTACT_MAX_DEPTH_MM = 0.0
 # checkpoint of step 40 (the loading program's -restart 40, -contact-predict 4 or 0), steps
 # 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
 CONTACT_PREDICT_PASSES = 4
-# The contact pairs' tangent (edp/contact.idp's contactGeometric): 0 the frozen one, kPen
-# l_s c c^T; 1 the full one, by central differences of a pair's force; 2 the frozen one
-# until the residual is below 1e-2, then the full one. On paper-x restarted from the
-# checkpoint of step 35, an attempt of step 36 with 3 active pairs took 31 iterations
-# frozen, 15 with 2 (the residual falling by 0.14 an iteration below 1e-2 instead of 0.7);
-# 1 took more iterations than 0 in step 35.
-# The configuration's loading.contact_geometric sets it; an argument overrides that.
 
 
 def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
@@ -250,10 +342,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
                      contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
                      contact_max_depth: float = CONTACT_MAX_DEPTH_MM,
                      contact_predict_passes: int = CONTACT_PREDICT_PASSES,
-                     contact_geometric: int | None = None, transfer: str = "l2",
-                     erosion_max_events: int = 10,
-                     sliver_quality: float | None = None,
-                     fail_after_crush: bool = False, tangent_plugin: bool = True) -> dict:
+                     transfer: str = "l2", erosion_max_events: int = 10,
+                     tangent_plugin: bool = True, initial_damage: float = 0.0) -> dict:
     """Every value the quasi-static template bakes in, from the configuration.
 
     Parameters
@@ -300,11 +390,6 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         How many times a Newton correction that would close open contact pairs is solved
         again with those pairs in the tangent and their force extended linearly
         (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never.
-    contact_geometric : int
-        The contact pairs' tangent: 0 the frozen ``kPen l_s c cᵀ``; 1 the full one, their
-        normal and projection turning with the segment (central differences of the pair's
-        force, ``edp/contact.idp``); 2 the frozen one until the relative residual is below
-        1e-2, then the full one. None (the default): ``loading.contact_geometric``.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -314,21 +399,19 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         Erosions of crushed cement (``edp/erosion.idp``) allowed in one load step before
         the step stops as a distorted mesh; their total area is capped by
         ``loading.erosion_max_fraction``.
-    sliver_quality : float, optional
-        Overrides ``loading.sliver_quality`` (the erosion of a sliver in the way of the ALE
-        mesh motion; 0: erosion only as the last resort).
-    fail_after_crush : bool
-        Testing: every attempt of a step after one whose converged move would crush the
-        mesh fails to converge, as the halvings of a hard ``paper-x`` step can (its step 98
-        converged whole but inverted a bond triangle, then no halving converged); the
-        last resort then erodes what that move crushes (``quasistatic.edp.j2``,
-        ``crushLevel``).
     tangent_plugin : bool
         The tangent refilled in place by the project's plugin while the mesh topology
         stays (``edp/tangent.idp``), True, the default; False: FreeFEM's varf assembles
         it every time, equal to round-off and 1.86 times slower on the ``small`` loading
         (``benchmarks/bench_loading.py --modes consistent,varf``), for comparisons.
+    initial_damage : float
+        Testing: a uniform damage, 0 <= d < 1, given to every bond triangle before the
+        first step (0, the default: the undamaged sample), so a homogeneous block's
+        unloading modulus can be checked against (1 − d)(λ + 2μ).
     """
+    if not 0 <= initial_damage < 1:
+        raise ValueError(f"initial_damage = {initial_damage!r} is invalid; allowed: "
+                         "0 <= value < 1")
     if tangent not in ("consistent", "newton", "elastic"):
         raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
                          "'newton' or 'elastic'")
@@ -347,26 +430,16 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
     if not (isinstance(contact_predict_passes, int) and 0 <= contact_predict_passes <= 10):
         raise ValueError(f"contact_predict_passes = {contact_predict_passes!r} is invalid; "
                          "allowed: an integer from 0 to 10")
-    if contact_geometric is None:
-        contact_geometric = cfg.loading.contact_geometric
-    if contact_geometric not in (0, 1, 2):
-        raise ValueError(f"contact_geometric = {contact_geometric!r} is invalid; allowed: "
-                         "0, 1 or 2")
     if not contact_delta > 0:
         raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
     if not 0 < distort_ratio < 1:
         raise ValueError(f"distort_ratio = {distort_ratio!r} is invalid; allowed: 0 < value < 1")
-    if sliver_quality is None:
-        sliver_quality = cfg.loading.sliver_quality
-    if not 0 <= sliver_quality < 0.05:
-        raise ValueError(f"sliver_quality = {sliver_quality!r} is invalid; allowed: 0 <= "
-                         "value < 0.05 (an equilateral triangle is 0.096)")
     if not erosion_max_events >= 0:
         raise ValueError(f"erosion_max_events = {erosion_max_events!r} is invalid; allowed: "
                          ">= 0")
     run_dir = Path(run_dir).resolve()
     ld, b, g = cfg.loading, cfg.bonds, cfg.beads
-    steps = state_steps(cfg)
+    steps = state_steps(cfg) + [(step, name, c.strain) for step, name, c in bottom_states(cfg)]
     labels = _labels(run_dir)
     return dict(
         run_name=cfg.name,
@@ -396,24 +469,35 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         body_contact=bool(body_contact), contact_delta=float(contact_delta),
         contact_band=float(contact_band), contact_max_depth=float(contact_max_depth),
         contact_predict_passes=int(contact_predict_passes),
-        contact_geometric=int(contact_geometric),
         transfer_l2=int(transfer == "l2"),
         erosion_max_fraction=float(ld.erosion_max_fraction),
-        erosion_cut_bridges=int(ld.erosion_cut_bridges),
         erosion_max_events=int(erosion_max_events),
-        sliver_quality=float(sliver_quality),
-        stall_iterations=int(ld.stall_iterations),
-        slivers_before=int(ld.slivers_before),
-        sliver_flips=int(ld.sliver_flips),
-        contact_lock=int(ld.contact_lock),
-        contact_skip_junction=int(ld.contact_skip_junction),
-        unbalanced_residual=float(ld.unbalanced_residual),
-        unbalanced_stagnation=float(ld.unbalanced_stagnation),
-        unbalanced_stagnation_floor=float(ld.unbalanced_stagnation_floor),
-        fail_after_crush=bool(fail_after_crush),
         tangent_plugin=int(bool(tangent_plugin)),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
+        initial_damage=float(initial_damage),
+        **cycle_context(cfg),
+    )
+
+
+def cycle_context(cfg: RunConfig) -> dict:
+    """The template's values of the step schedule: the program's step count, every step's
+    branch code and cycle, and how a cycle unloads (``templates/quasistatic.edp.j2``)."""
+    ld = cfg.loading
+    branch, cycle = step_branches(cfg)
+    # A step's rank within its branch (1 = the first unloading or reloading step).
+    rank = np.zeros_like(branch)
+    for c in cycle_schedule(cfg):
+        rank[c.start + 1:c.bottom + 1] = np.arange(1, ld.cycle_unload_steps + 1)
+        rank[c.bottom + 1:c.end + 1] = np.arange(1, ld.cycle_reload_steps + 1)
+    return dict(
+        n_program_steps=program_step_count(cfg),
+        step_branch=[int(v) for v in branch], step_cycle=[int(v) for v in cycle],
+        step_rank=[int(v) for v in rank],
+        cycle_unload_fraction=float(ld.cycle_unload_fraction),
+        cycle_unload_strain=float(ld.cycle_unload_strain),
+        cycle_unload_steps=int(ld.cycle_unload_steps),
+        cycle_reload_steps=int(ld.cycle_reload_steps),
     )
 
 

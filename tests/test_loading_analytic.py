@@ -1,7 +1,6 @@
 """The analytic plane-strain oedometer and the loading stage's pure helpers (no FreeFEM)."""
 
 import math
-import re
 
 import numpy as np
 import pytest
@@ -174,63 +173,31 @@ def test_program_options_are_checked_and_reach_the_program(tmp_path):
     for bad in (-1, 11, 1.5):
         with pytest.raises(ValueError, match="contact_predict_passes"):
             template_context(cfg, tmp_path, contact_predict_passes=bad)
-    for bad in (3, -1, "full"):
-        with pytest.raises(ValueError, match="contact_geometric"):
-            template_context(cfg, tmp_path, contact_geometric=bad)
-    for bad in (-1e-3, 0.05):
-        with pytest.raises(ValueError, match="sliver_quality"):
-            template_context(cfg, tmp_path, sliver_quality=bad)
-    assert template_context(cfg, tmp_path)["sliver_quality"] == 0.0
-    assert template_context(preset("paper-x"), tmp_path)["sliver_quality"] == 1e-3
-    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3, contact_geometric=2,
-                             sliver_quality=2e-3)
+    prog, _ = render_program(cfg, tmp_path, contact_predict_passes=3)
     text = prog.read_text()
     assert 'contactPredictPasses = getARGV("-contact-predict", 3);' in text
-    assert 'contactGeometric = getARGV("-contact-geometric", 2);' in text
-    assert 'sliverQuality = getARGV("-sliver-quality", 0.002);' in text
-    assert 'stallAnyIters = getARGV("-stall-iterations", 0);' in text
-    assert template_context(preset("paper-x"), tmp_path)["stall_iterations"] == 8
-    assert template_context(preset("paper-x"), tmp_path)["slivers_before"] == 0
-    assert 'sliversBefore = getARGV("-slivers-before", 0);' in text
-    cfg_on = with_value(cfg, "loading.slivers_before", True)
-    assert template_context(cfg_on, tmp_path)["slivers_before"] == 1
-    # the sliver flip (edp/flip.idp): off unless asked for (paper-x asks), then rendered on
-    assert template_context(preset("small"), tmp_path)["sliver_flips"] == 0
-    assert template_context(preset("paper-x"), tmp_path)["sliver_flips"] == 1
-    assert 'sliverFlips = getARGV("-sliver-flips", 0);' in text
-    cfg_flip = with_value(cfg, "loading.sliver_flips", True)
-    prog_flip, _ = render_program(cfg_flip, tmp_path / "flip")
-    assert 'sliverFlips = getARGV("-sliver-flips", 1);' in prog_flip.read_text()
-    assert 'include "flip.idp"' in prog_flip.read_text()
-    # the contact pairs' tangent: the configuration's key, an argument overriding it
-    assert template_context(cfg, tmp_path)["contact_geometric"] == 0
-    cfg_geo = with_value(cfg, "loading.contact_geometric", 2)
-    assert template_context(cfg_geo, tmp_path)["contact_geometric"] == 2
-    assert template_context(cfg_geo, tmp_path, contact_geometric=0)["contact_geometric"] == 0
-    prog_geo, _ = render_program(cfg_geo, tmp_path / "geo")
-    assert 'contactGeometric = getARGV("-contact-geometric", 2);' in prog_geo.read_text()
-    # the locked contact set: off unless asked for, then rendered on
-    assert 'contactLockOn = getARGV("-contact-lock", 0);' in text
-    prog_lock, _ = render_program(with_value(cfg, "loading.contact_lock", True), tmp_path / "lk")
-    assert 'contactLockOn = getARGV("-contact-lock", 1);' in prog_lock.read_text()
-    # the pairs next to bond-bead junctions: kept unless asked for (paper-x leaves them out)
-    assert 'contactSkipJunction = getARGV("-contact-skip-junction", 0);' in text
-    prog_px, _ = render_program(preset("paper-x"), tmp_path / "px")
-    assert 'contactSkipJunction = getARGV("-contact-skip-junction", 1);' in prog_px.read_text()
-    assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.01);' in prog_px.read_text()
-    # a bond broken through by an erosion that sets no body free: paper-x only
-    assert 'erodeCutBridges = getARGV("-erosion-cut-bridges", 0);' in text
-    assert 'erodeCutBridges = getARGV("-erosion-cut-bridges", 1);' in prog_px.read_text()
-    # the last resort before a stop on too many cuts: off unless asked for
-    assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.0);' in text
-    cfg_unb = with_value(cfg, "loading.unbalanced_residual", 1e-3)
-    prog_unb, _ = render_program(cfg_unb, tmp_path / "unb")
-    assert 'unbalancedRes = getARGV("-unbalanced-residual", 0.001);' in prog_unb.read_text()
-    # halvings that stop helping end at once: paper-x only
-    stag = re.compile(r'unbalancedStagnation = getARGV\("-unbalanced-stagnation",\s*(\S+)\);')
-    assert stag.search(text).group(1) == "0.0"
-    assert stag.search(prog_px.read_text()).group(1) == "0.95"
-    floor = re.compile(r'unbalancedStagnationFloor = getARGV\("-unbalanced-stagnation-floor",'
-                       r'\s*(\S+)\);')
-    assert floor.search(text).group(1) == "0.0"
-    assert floor.search(prog_px.read_text()).group(1) == "0.0025"
+
+
+REMOVED_PROGRAM_OPTIONS = ("-unbalanced-residual", "-unbalanced-stagnation", "-sliver-quality",
+                           "-slivers-before", "-sliver-flips", "-stall-iterations",
+                           "-contact-geometric", "-contact-lock", "-contact-skip-junction",
+                           "-erosion-cut-bridges")
+
+
+@pytest.mark.parametrize("name", ["small", "paper", "paper-x", "block"])
+def test_every_preset_renders_one_step_control_without_path_specific_rules(tmp_path, name):
+    """The loading program of every preset halves, re-meshes and erodes by the same rules:
+    no option of a rule that commits a step unbalanced, cuts a stalled increment early,
+    mends or erodes slivers, locks or thins the contact pairs or retries a crushed move."""
+    text = render_program(preset(name), tmp_path)[0].read_text()
+    for opt in REMOVED_PROGRAM_OPTIONS:
+        assert opt not in text, opt
+    for name_ in ("crushLevel", "include \"flip.idp\"", "contact_lock_hooks.idp", "duKeep"):
+        assert name_ not in text, name_
+    # what stays: halving to max_cuts, the erosion safeguard with its cap, the contact
+    assert "int maxCuts = 6;" in text
+    assert "real erodeMaxFraction = 0.001;" in text
+    assert 'include "erosion.idp"' in text and 'include "contact.idp"' in text
+    for removed in ("sliver_quality", "contact_geometric", "fail_after_crush"):
+        with pytest.raises(TypeError, match=removed):
+            template_context(preset(name), tmp_path, **{removed: 0})
