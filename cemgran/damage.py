@@ -23,7 +23,7 @@ import numpy as np
 __all__ = [
     "BOND_CLASSES", "bond_angles", "bond_class", "bond_damage_integrals", "class_damage",
     "class_damage_table", "d_ave", "d_macro", "d_macro_error", "damage_angle_histogram",
-    "damage_ratio", "fold_angle",
+    "damage_ratio", "d_macro_shear", "fold_angle",
 ]
 
 BOND_CLASSES = ("x", "y", "other")
@@ -52,6 +52,26 @@ def d_macro(v: Any, v0: float, strain: Any) -> np.ndarray | float:
         raise ValueError(f"strain = {strain!r} is invalid; allowed: finite, < 1")
     d = 1.0 - (v / v0) ** 2 / (1.0 - eps)
     return float(d) if d.ndim == 0 else d
+
+
+def d_macro_shear(vs: Any, vs0: float, strain: Any) -> np.ndarray | float:
+    """Shear macroscopic damage ``1 - μ/μ0 = 1 - (Vs/Vs0)² / (1 - ε)``.
+
+    Eq. (1) written for the shear modulus μ = ρ Vs² instead of the P-wave modulus
+    M = ρ V², with the same density raised by the compaction, ρ0 = (1 - ε) ρ*, so that the
+    two damages of a state compare (``docs/shear-waves.md``).
+
+    Parameters
+    ----------
+    vs : float or array
+        S velocity at the damaged state (any unit, same as ``vs0``).
+    vs0 : float
+        S velocity of the initial state.
+    strain : float or array
+        Macroscopic strain ε* (fraction, compression positive), < 1; 0 leaves out the
+        density change.
+    """
+    return d_macro(vs, vs0, strain)
 
 
 def d_macro_error(v: Any, v0: float, strain: Any, v_err: Any, v0_err: float = 0.0

@@ -12,7 +12,13 @@ writes ``DIR/analysis.json``:
 - ``doublet``: the δv = δl − δt series at the highest frequency (the paper's 1.5 MHz)
   over consecutive states, accumulated back to the initial state (Figure 14);
 - ``anisotropy``: when both directions were probed, Vx, Vy and the average damage of the
-  x-bonds and y-bonds (section 4, Figures 15d and 16).
+  x-bonds and y-bonds (section 4, Figures 15d and 16);
+- ``shear``: when S probes were run (``probe.polarisations``), per state, direction and
+  frequency: Vs by the S picker (:func:`shear_time_of_flight`), Vp of the P probe beside
+  it, Vp/Vs, and the shear macroscopic damage d_macro,S = 1 − μ/μ0 (:func:`shear_table`,
+  ``docs/shear-waves.md``).
+
+Only P probes enter ``states``, ``doublet`` and ``anisotropy``.
 """
 
 from __future__ import annotations
@@ -41,17 +47,21 @@ def discover_probes(out: Path) -> list[dict]:
             found.append({"path": path, "state": str(a["state"]),
                           "frequency_MHz": float(a["frequency_MHz"]),
                           "direction": str(a["direction"]), "strain": float(a["strain"]),
+                          "polarisation": str(a.get("polarisation", "P")),
                           "reference": reference_label(path)})
     return found
 
 
 def select_probes(probes: list[dict], direction: str | None = None,
-                  frequency: float | None = None, references: bool = False) -> list[dict]:
-    """The probes along ``direction`` at ``frequency`` (None: any), in loading order: those
-    of the states, or with ``references`` the reference probes of the initial state."""
+                  frequency: float | None = None, references: bool = False,
+                  polarisation: str = "P") -> list[dict]:
+    """The probes along ``direction`` at ``frequency`` (None: any) of ``polarisation``
+    (``"P"`` or ``"S"``), in loading order: those of the states, or with ``references`` the
+    reference probes of the initial state."""
     return sorted((p for p in probes
                    if (direction is None or p["direction"] == direction)
                    and (frequency is None or math.isclose(p["frequency_MHz"], frequency))
+                   and p.get("polarisation", "P") == polarisation
                    and (p.get("reference") is not None) == references),
                   key=lambda p: p["strain"])
 
@@ -243,15 +253,225 @@ def anisotropy_table(cfg: RunConfig, probes: list[dict], info: dict, out: Path,
     return rows
 
 
+# ----------------------------------------------------------------------------- shear waves
+
+# The S picker searches from this many pulse periods after the P-converted arrival's first
+# peak: past the end of that lobe (a quarter period), so that a precursor of the source's
+# polarity is not picked, while an S arrival that follows the P one by more than a quarter
+# period stays in the search (on the paper's 10 mm at 0.15 MHz, Vp/Vs ≈ 1.7 puts them
+# 0.4 period apart).
+SHEAR_GUARD_PERIODS = 0.25
+
+
+def shear_time_of_flight(trace, time_us, source, frequency_MHz: float,
+                         p_tof_us: float | None = None, threshold: float = 0.5,
+                         half_window: float = 0.125,
+                         guard_periods: float = SHEAR_GUARD_PERIODS) -> dict:
+    """Time of flight of the S arrival on a σ_xy trace, robust to a P-converted precursor.
+
+    In a heterogeneous sample part of the S pulse converts to P at the interfaces and
+    arrives first, at the P speed. The S arrival is picked as:
+
+    1. the search starts at t_src + ``p_tof_us`` + ``guard_periods``/f, t_src the source's
+       first peak: after the first lobe of a precursor travelling at the P speed (with no
+       ``p_tof_us``, at the start of the record);
+    2. the first local maximum of sign(source) · trace there, i.e. a lobe of the source's
+       polarity (a direct S wave arrives on the clamped wall with the polarity of the
+       source), whose amplitude reaches ``threshold`` times the largest such lobe of the
+       search;
+    3. refined by a least-squares parabola over ±``half_window`` periods, on the trace
+       itself (not cut at the search's start);
+    4. minus t_src.
+
+    A precursor lobe of the source's polarity that peaks before the search starts is left
+    out whatever its amplitude; an opposite-polarity precursor is left out by its sign, its
+    second lobe (of the source's polarity, half a period later) by the threshold as long
+    as it is below ``threshold`` times the S arrival. The S arrival must peak after the
+    search starts: tof_S − tof_P > ``guard_periods``/f.
+
+    Parameters
+    ----------
+    trace : array (nt,)
+        σ_xy received (e.g. the summed trace of an S probe), MPa.
+    time_us : array (nt,)
+        Uniform sample times, µs.
+    source : array (nt,)
+        The applied σ_xy, MPa, on the same time axis.
+    frequency_MHz : float
+        Pulse frequency f, MHz.
+    p_tof_us : float, optional
+        P time of flight of the same state, direction and frequency, µs.
+    threshold : float
+        In (0, 1]: fraction of the largest same-polarity lobe of the search.
+    half_window : float
+        Half-width of the refining parabola, pulse periods.
+    guard_periods : float
+        >= 0: where the search starts after the P arrival, pulse periods.
+
+    Returns
+    -------
+    dict
+        ``tof_us`` (the S time of flight), ``search_start_us`` (lapse time where the
+        search started), ``amplitude`` (the picked lobe, MPa, signed as the source).
+
+    Raises
+    ------
+    ValueError
+        For a bad parameter, or when the trace holds no lobe of the source's polarity
+        after the search's start.
+    """
+    t = np.asarray(time_us, float)
+    x = np.asarray(trace, float)
+    src = np.asarray(source, float)
+    if x.shape != t.shape or src.shape != t.shape or t.ndim != 1 or len(t) < 3:
+        raise ValueError(f"trace {x.shape}, source {src.shape}, time_us {t.shape}: expected "
+                         "three equal 1-D arrays of at least 3 samples")
+    if not (frequency_MHz > 0 and math.isfinite(frequency_MHz)):
+        raise ValueError(f"frequency_MHz = {frequency_MHz!r} is invalid; allowed: > 0 MHz")
+    if not 0 < threshold <= 1:
+        raise ValueError(f"threshold = {threshold!r} is invalid; allowed: 0 < threshold <= 1")
+    if not guard_periods >= 0:
+        raise ValueError(f"guard_periods = {guard_periods!r} is invalid; allowed: >= 0")
+    if p_tof_us is not None and not (math.isfinite(p_tof_us) and p_tof_us > 0):
+        raise ValueError(f"p_tof_us = {p_tof_us!r} is invalid; allowed: > 0 µs, or None")
+    f = float(frequency_MHz)
+    hw = half_window / f
+    t_src = float(dvv.first_peak_times(src, t, threshold, hw)[0])
+    if not math.isfinite(t_src):
+        raise ValueError("source is identically zero: no first peak")
+    sign = float(np.sign(src[int(np.argmin(np.abs(t - t_src)))])) or 1.0
+    start = t_src + p_tof_us + guard_periods / f if p_tof_us is not None else float(t[0])
+    y = sign * x
+    search = t >= start
+    top = float(y[search].max()) if search.any() else 0.0
+    if not top > 0:
+        raise ValueError(f"no arrival of the source's polarity after {start:.4g} µs (the "
+                         f"record ends at {t[-1]:.4g} µs)")
+    peak = np.zeros(len(y), dtype=bool)
+    peak[1:-1] = (y[1:-1] >= y[:-2]) & (y[1:-1] > y[2:])
+    cand = np.flatnonzero(peak & search & (y >= threshold * top))
+    i = int(cand[0]) if len(cand) else int(np.flatnonzero(search)[np.argmax(y[search])])
+    tc = float(t[i])
+    for _ in range(3):
+        m = np.abs(t - tc) <= max(hw, 1.5 * (t[1] - t[0]))
+        a2, a1, _a0 = np.polyfit(t[m] - tc, y[m], 2)
+        if a2 >= 0:             # no maximum to refine (a flat top): keep the sample
+            break
+        tc = tc - a1 / (2 * a2)
+    return {"tof_us": tc - t_src, "search_start_us": start, "amplitude": sign * float(y[i])}
+
+
+def shear_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
+                frequency: float) -> list[dict]:
+    """Per state, the S probe along ``direction`` at ``frequency`` beside its P probe.
+
+    Vs is the sample's thickness over the S time of flight of the summed σ_xy trace
+    (:func:`shear_time_of_flight`, searched after the P arrival of the P probe of the same
+    state when there is one); Vp that of :func:`velocity_table`. The shear macroscopic
+    damage is eq. (1) written for μ = ρ Vs² (:func:`cemgran.damage.d_macro_shear`),
+    against the initial state's S probe on the same kind of wave mesh.
+
+    Returns
+    -------
+    list of dict
+        ``name``, ``strain``, ``direction``, ``frequency_MHz``, ``thickness_mm``,
+        ``tof_S_us``, ``search_start_us``, ``Vs_mps``, ``Vs0_mps``, ``dVs_over_Vs``,
+        ``d_macro_S``, ``Vp_mps``, ``d_macro`` (P, eq. 1), ``Vp_over_Vs`` (None without a
+        P probe), ``d_ave``, ``wave_mesh``, ``reference_wave_mesh``.
+    """
+    p_rows = {r["name"]: r for r in velocity_table(cfg, probes, info, direction, frequency)}
+    d = cfg.dvv
+    rows = []
+
+    def measure(p: dict) -> dict:
+        rec = read_probe(p["path"])
+        th = float(rec["attrs"]["thickness_mm"])
+        prow = p_rows.get(p["state"]) if p.get("reference") is None else None
+        ptof = prow["tof_us"] if prow else None
+        pick = shear_time_of_flight(summed_trace(rec["traces"], rec["receiver_region"]),
+                                    rec["time"], rec["source"], frequency, ptof,
+                                    d.tof_threshold, d.tof_half_window)
+        return {"thickness_mm": th, "tof_S_us": pick["tof_us"],
+                "search_start_us": pick["search_start_us"],
+                "Vs_mps": 1e3 * dvv.velocity(th, pick["tof_us"]),
+                "wave_mesh": wave_mesh_label(rec["attrs"]), "P": prow}
+
+    for p in select_probes(probes, direction, frequency, polarisation="S"):
+        m = measure(p)
+        prow = m.pop("P")
+        row = {"name": p["state"], "strain": p["strain"], "direction": direction,
+               "frequency_MHz": float(frequency), "d_ave": d_ave_at(info, p["strain"]), **m,
+               "Vp_mps": prow["V_mps"] if prow else None,
+               "d_macro": prow.get("d_macro") if prow else None}
+        row["Vp_over_Vs"] = row["Vp_mps"] / row["Vs_mps"] if prow else None
+        rows.append(row)
+    if rows and rows[0]["strain"] == 0:
+        initial = {rows[0]["wave_mesh"]: rows[0]["Vs_mps"]}
+        for p in select_probes(probes, direction, frequency, references=True,
+                               polarisation="S"):
+            initial.setdefault(p["reference"], measure(p)["Vs_mps"])
+        along = direction == cfg.loading.axis
+        for r in rows:
+            kind = r["wave_mesh"] if r["wave_mesh"] in initial else rows[0]["wave_mesh"]
+            r["Vs0_mps"], r["reference_wave_mesh"] = initial[kind], kind
+            r["dVs_over_Vs"] = r["Vs_mps"] / r["Vs0_mps"] - 1
+            # the density rule of the P table's eq. (1), so that the two damages compare
+            r["d_macro_S"] = float(damage.d_macro_shear(r["Vs_mps"], r["Vs0_mps"],
+                                                        r["strain"] if along else 0.0))
+    return rows
+
+
+# Units of the shear rows' numbers (:func:`shear_summary`); the others are fractions.
+SHEAR_UNITS = {"strain": "1", "frequency_MHz": "MHz", "thickness_mm": "mm", "tof_S_us": "us",
+               "Vs_mps": "m/s", "Vs0_mps": "m/s", "Vp_mps": "m/s", "Vp_over_Vs": "1",
+               "dVs_over_Vs": "1", "d_macro_S": "1", "d_macro": "1", "d_ave": "1"}
+
+
+def shear_summary(analysis: dict) -> dict | None:
+    """The shear-wave part of ``summary.json``: ``rows`` (per state, direction and
+    frequency: Vs, Vp, Vp/Vs, d_macro,S beside d_macro and d_ave) and ``units``; None when
+    the run has no S probe."""
+    rows = analysis.get("shear") or []
+    if not rows:
+        return None
+    keys = ("name", "direction", "frequency_MHz", "strain", "Vs_mps", "Vp_mps", "Vp_over_Vs",
+            "dVs_over_Vs", "d_macro_S", "d_macro", "d_ave", "wave_mesh")
+    return {"rows": [{k: r.get(k) for k in keys} for r in rows],
+            "units": {k: SHEAR_UNITS[k] for k in keys if k in SHEAR_UNITS}}
+
+
+def shear_markdown(analysis: dict) -> str:
+    """The shear-wave table of the report (Markdown), empty without S probes."""
+    rows = analysis.get("shear") or []
+    if not rows:
+        return ""
+
+    def num(v, fmt: str, scale: float = 1.0) -> str:
+        return "—" if v is None else format(scale * v, fmt)
+
+    out = ["## Shear waves (Vs by the S picker, Vp/Vs, d_macro,S = 1 − μ/μ0)", "",
+           "| state | direction | f (MHz) | strain (%) | Vs (m/s) | Vp (m/s) | Vp/Vs | "
+           "dVs/Vs (%) | d_macro,S (%) | d_macro (%) | d_ave (%) |",
+           "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        out.append(f"| {r['name']} | {r['direction']} | {r['frequency_MHz']:g} | "
+                   f"{100 * r['strain']:.3f} | {r['Vs_mps']:.1f} | {num(r['Vp_mps'], '.1f')} | "
+                   f"{num(r['Vp_over_Vs'], '.4f')} | {num(r.get('dVs_over_Vs'), '.3f', 100)} | "
+                   f"{num(r.get('d_macro_S'), '.3f', 100)} | "
+                   f"{num(r.get('d_macro'), '.3f', 100)} | {num(r['d_ave'], '.3f', 100)} |")
+    return "\n".join(out) + "\n"
+
+
 def measure_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
     """Measure every probe of the run and write ``DIR/analysis.json``."""
     out = Path(out)
     probes = discover_probes(out)
-    if not probes:
-        raise FileNotFoundError(f"no probe in {out / 'probes'}: run `cemgran probe` first")
+    if not any(p["polarisation"] == "P" for p in probes):
+        raise FileNotFoundError(f"no P probe in {out / 'probes'}: run `cemgran probe` first "
+                                "(probe.polarisations must hold \"P\")")
     info = _loading_info(out)
-    freqs = sorted({p["frequency_MHz"] for p in probes})
-    dirs = sorted({p["direction"] for p in probes})
+    freqs = sorted({p["frequency_MHz"] for p in probes if p["polarisation"] == "P"})
+    dirs = sorted({p["direction"] for p in probes if p["polarisation"] == "P"})
     axis = cfg.loading.axis if cfg.loading.axis in dirs else dirs[0]
     f_lo, f_hi = freqs[0], freqs[-1]
     result = {
@@ -276,6 +496,10 @@ def measure_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             reporter.info(f"measure: WARNING: {exc}")
     if {"x", "y"} <= set(dirs):
         result["anisotropy"] = anisotropy_table(cfg, probes, info, out, f_lo)
+    shear = sorted({(p["direction"], p["frequency_MHz"]) for p in probes
+                    if p["polarisation"] == "S" and p["reference"] is None})
+    if shear:
+        result["shear"] = [r for d, f in shear for r in shear_table(cfg, probes, info, d, f)]
     if reporter is not None:
         for r in result["states"]:
             reporter.info(f"measure: {r['name']:>8} strain={100 * r['strain']:.3f}% "

@@ -29,11 +29,21 @@ whatever the contact's penetration; one over a void records zero (region 0) and 
 out of the summed trace. A probe whose receivers record no signal is an error
 (:class:`NoSignalError`, :func:`check_signal`), not a velocity.
 
-Sign convention: continuum mechanics, tension positive. The source is the applied normal
-stress σ_nn on the emitting wall; with A > 0 its first lobe is tensile, and the direct
-wave arrives on the rigid receiving wall with the same polarity and twice the amplitude.
+Polarisation (``probe.polarisations``). The P probe above is the paper's. An S probe
+applies the same pulse as a tangential traction on the same contact segments (σ_xy = σ(t)
+on the emitting wall), holds both displacement components on the receiving wall (rigid,
+no slip, so that it carries σ_xy) and the displacement along the probing axis on the
+lateral walls (the normal one free), and records σ_xy = μ(∂_y u_x + ∂_x u_y) at the same
+receivers. In a homogeneous block a plane shear wave satisfies all of these exactly, so it
+travels at √(μ/ρ) (``docs/shear-waves.md``).
 
-Output: ``DIR/probes/<state>-<f>-<dir>/probe.h5`` (see :func:`probe_stage`).
+Sign convention: continuum mechanics, tension positive. The source is the applied normal
+stress σ_nn (S: σ_xy) on the emitting wall; with A > 0 its first lobe is positive, and the
+direct wave arrives on the rigid receiving wall with the same polarity and twice the
+amplitude.
+
+Output: ``DIR/probes/<state>-<f>-<dir>/probe.h5`` for a P probe,
+``DIR/probes/<state>-<f>-<dir>-S/probe.h5`` for an S probe (see :func:`probe_stage`).
 """
 
 from __future__ import annotations
@@ -61,6 +71,10 @@ BOND_TAG0 = 100001
 WALL_LABELS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 # direction → (emitting wall, receiving wall, lateral walls)
 DIRECTION_LABELS = {"y": (3, 1, (2, 4)), "x": (4, 2, (1, 3))}
+# "P": normal pulse, σ_nn recorded (the paper's); "S": tangential pulse, σ_xy recorded.
+POLARISATIONS = ("P", "S")
+# Suffix of an S probe's directory: a P probe keeps the paper's name <state>-<f>-<dir>.
+SHEAR_TAG = "-S"
 STEPS_PER_PERIOD = 40          # auto dt = 1/(40 f)
 # Element size in the bonds of a re-meshed state, relative to mesh.h_wave: the value of
 # cfg.mesh.wave_bond_factor when that key exists (the gmsh wave mesh uses the same factor).
@@ -130,7 +144,8 @@ def auto_dt(frequency_MHz: float) -> float:
 
 
 def auto_duration(thickness_mm: float, slowest_speed: float, frequency_MHz: float) -> float:
-    """Default record length: 3 transits at the slowest P speed plus the pulse, µs."""
+    """Default record length: 3 transits at ``slowest_speed`` (mm/µs; the slowest P speed of
+    the phases for a P probe, the slowest S speed for an S probe) plus the pulse, µs."""
     return TRANSITS * thickness_mm / slowest_speed + 1.0 / frequency_MHz
 
 
@@ -171,6 +186,23 @@ class WaveMaterials:
         """P speed of the undamaged bonds, mm/µs."""
         return math.sqrt((self.lambda_bond + 2 * self.mu_bond) / self.rho_bond)
 
+    @property
+    def cs_grain(self) -> float:
+        """S speed of the grains, √(μ/ρ), mm/µs."""
+        return math.sqrt(self.mu_grain / self.rho_grain)
+
+    @property
+    def cs_bond(self) -> float:
+        """S speed of the undamaged bonds, √(μ/ρ), mm/µs."""
+        return math.sqrt(self.mu_bond / self.rho_bond)
+
+    def slowest(self, polarisation: str = "P") -> float:
+        """The slowest speed of the two phases for ``polarisation`` (``"P"`` or ``"S"``),
+        mm/µs: what the automatic record length is made of."""
+        if polarisation == "S":
+            return min(self.cs_grain, self.cs_bond)
+        return min(self.cp_grain, self.cp_bond)
+
 
 @dataclass
 class WaveResult:
@@ -181,9 +213,9 @@ class WaveResult:
     time : (nt,) array
         Sample times, µs (t = 0 is the start of the pulse).
     source : (nt,) array
-        Applied normal stress on the emitting wall, MPa.
+        Applied stress on the emitting wall, MPa: σ_nn of a P probe, σ_xy of an S probe.
     traces : (n_receivers, nt) array
-        Normal stress at the receivers, MPa.
+        Stress at the receivers, MPa: σ_nn of a P probe, σ_xy of an S probe.
     receiver_position : (n_receivers,) array
         Position along the receiving wall from its lower/left end, mm.
     receiver_xy : (n_receivers, 2) array
@@ -199,7 +231,8 @@ class WaveResult:
     energy : (n, 2) array or None
         Time and discrete energy 1/2 v'Mv + 1/2 u'Ku (MPa mm²) when requested.
     snapshots : list of (t, values)
-        P0 normal-stress fields (one value per triangle of ``mesh_file``).
+        P0 fields of the recorded stress component (one value per triangle of the wave
+        mesh).
     work_dir : Path
         The directory of the run (program, inputs, raw outputs).
     program_sha256 : str
@@ -223,6 +256,11 @@ class WaveResult:
     def receiver_bead(self) -> np.ndarray:
         """Bead index (0-based, tag − 1) under each receiver; −1 on bonds and voids."""
         return receiver_bead(self.receiver_region)
+
+    @property
+    def polarisation(self) -> str:
+        """``"P"`` or ``"S"``, as the program wrote it (``"P"`` for an older program)."""
+        return str(self.summary.get("polarisation", "P"))
 
 
 def receiver_bead(region: np.ndarray, bond_tag0: int = BOND_TAG0) -> np.ndarray:
@@ -324,6 +362,11 @@ def _check_positive(name: str, value: float, unit: str) -> None:
         raise ConfigError(name, value, f"a finite number > 0 {unit}")
 
 
+def _check_polarisation(polarisation: str) -> None:
+    if polarisation not in POLARISATIONS:
+        raise ConfigError("polarisation", polarisation, '"P" or "S"')
+
+
 # A probe's time loop writes its state once a minute of CPU: one costs 1.2 CPU-s at the
 # 550k dofs of the paper's 1.5 MHz probes (bench_probe_checkpoint.py), 2 % of the loop, and
 # a probe stopped by a kill loses a minute of it at most (run_wave goes on from the last).
@@ -343,7 +386,8 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
                  bond_size_factor: float = 1.0, checkpoint_every: int = 0,
                  checkpoint_seconds: float = CHECKPOINT_SECONDS,
                  walls: tuple[float, float, float, float] | None = None,
-                 wall_tol_mm: float = WALL_CONTACT_TOL_MM) -> tuple[Path, str]:
+                 wall_tol_mm: float = WALL_CONTACT_TOL_MM,
+                 polarisation: str = "P") -> tuple[Path, str]:
     """Validate the inputs, copy them into ``work_dir`` and render ``wave.edp`` there.
 
     Parameters are those of :func:`run_wave` (without the run controls).
@@ -355,6 +399,7 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
     """
     if direction not in DIRECTION_LABELS:
         raise ConfigError("direction", direction, '"x" or "y"')
+    _check_polarisation(polarisation)
     _check_positive("frequency_MHz", frequency_MHz, "MHz")
     _check_positive("amplitude_MPa", amplitude_MPa, "MPa")
     if not isinstance(n_receivers, int) or n_receivers < 2:
@@ -374,8 +419,8 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
             if thickness_hint is None:
                 raise ConfigError("duration_us", duration_us,
                                   "> 0 µs, or give thickness_hint for the automatic length")
-            slowest = min(materials.cp_grain, materials.cp_bond)
-            duration_us = auto_duration(thickness_hint, slowest, frequency_MHz)
+            duration_us = auto_duration(thickness_hint, materials.slowest(polarisation),
+                                        frequency_MHz)
         _check_positive("duration_us", duration_us, "µs")
         nsteps = math.ceil(duration_us / dt - 1e-9)
     if nsteps < 1:
@@ -442,7 +487,7 @@ def prepare_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: Wave
         "checkpoint_seconds": float(checkpoint_seconds),
         "walls_given": 0 if walls is None else 1,
         "walls": [0.0, 0.0, 0.0, 0.0] if walls is None else list(walls),
-        "wall_tol_mm": float(wall_tol_mm),
+        "wall_tol_mm": float(wall_tol_mm), "polarisation": polarisation,
     }
     return render("wave.edp.j2", work / "wave.edp", **context)
 
@@ -520,7 +565,8 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
              bond_size_factor: float = 1.0, checkpoint_every: int = 0,
              checkpoint_seconds: float = CHECKPOINT_SECONDS,
              walls: tuple[float, float, float, float] | None = None,
-             wall_tol_mm: float = WALL_CONTACT_TOL_MM) -> WaveResult:
+             wall_tol_mm: float = WALL_CONTACT_TOL_MM,
+             polarisation: str = "P") -> WaveResult:
     """Render and run ``wave.edp.j2`` on one mesh; read its outputs back.
 
     A probe interrupted in its time loop (a kill, the end of a session) goes on from its
@@ -584,6 +630,10 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         else at the mesh's extent on that side.
     wall_tol_mm : float
         A free surface this near a wall's plane touches it (:data:`WALL_CONTACT_TOL_MM`).
+    polarisation : {"P", "S"}
+        ``P``: normal pulse, σ_nn recorded, frictionless walls (the paper's). ``S``:
+        tangential pulse, σ_xy recorded, the receiving wall holding both components and
+        the lateral walls the one along the probing axis (module docstring).
 
     Returns
     -------
@@ -597,7 +647,7 @@ def run_wave(work_dir: str | Path, mesh_file: str | Path, *, materials: WaveMate
         snapshot_steps=snapshot_steps, solver=solver, state=state,
         thickness_hint=thickness_hint, bond_size_factor=bond_size_factor,
         checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
-        walls=walls, wall_tol_mm=wall_tol_mm)
+        walls=walls, wall_tol_mm=wall_tol_mm, polarisation=polarisation)
     work = program.parent
     key = checkpoint_key(sha, work)
     resume = resumable_checkpoint(work, key)
@@ -894,9 +944,13 @@ def check_walls(res: WaveResult, *, state: str, walls: WallPlanes) -> None:
             "state's mesh was not made at the strain its fields.txt (or name) gives")
 
 
-def probe_dir(out_dir: str | Path, state: str, frequency_MHz: float, direction: str) -> Path:
-    """``DIR/probes/<state>-<f>-<dir>`` (f printed without trailing zeros, e.g. 0.15, 1.5)."""
-    return Path(out_dir) / "probes" / f"{state}-{frequency_MHz:g}-{direction}"
+def probe_dir(out_dir: str | Path, state: str, frequency_MHz: float, direction: str,
+              polarisation: str = "P") -> Path:
+    """``DIR/probes/<state>-<f>-<dir>`` for a P probe, ``...-<dir>-S`` for an S probe (f
+    printed without trailing zeros, e.g. 0.15, 1.5)."""
+    _check_polarisation(polarisation)
+    tag = SHEAR_TAG if polarisation == "S" else ""
+    return Path(out_dir) / "probes" / f"{state}-{frequency_MHz:g}-{direction}{tag}"
 
 
 def _thickness_hint(cfg: RunConfig, strain: float, direction: str) -> float:
@@ -906,7 +960,8 @@ def _thickness_hint(cfg: RunConfig, strain: float, direction: str) -> float:
 
 def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
                    frequency_MHz: float | None = None, direction: str | None = None,
-                   out: str | Path | None = None) -> tuple[Path, str]:
+                   out: str | Path | None = None, polarisation: str | None = None
+                   ) -> tuple[Path, str]:
     """Render the wave program of one probe without running it (``cemgran render``).
 
     The program and copies of its inputs go to ``out``'s directory (default: the probe's
@@ -919,8 +974,10 @@ def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
     """
     f = frequency_MHz if frequency_MHz is not None else cfg.probe.frequencies_MHz[0]
     d = direction or cfg.probe.directions[0]
-    work = probe_dir(run_dir, state, f, d) if out is None else Path(out).parent
-    program, sha = prepare_wave(work, **_stage_arguments(cfg, run_dir, state, f, d))
+    pol = polarisation or cfg.probe.polarisations[0]
+    work = probe_dir(run_dir, state, f, d, pol) if out is None else Path(out).parent
+    program, sha = prepare_wave(work, **_stage_arguments(cfg, run_dir, state, f, d,
+                                                         polarisation=pol))
     if out is not None and Path(out).resolve() != program.resolve():
         shutil.copyfile(program, out)
         program = Path(out)
@@ -930,14 +987,20 @@ def render_program(cfg: RunConfig, run_dir: str | Path, state: str = "initial",
 def _stage_arguments(cfg: RunConfig, run_dir: str | Path, state: str, f: float, d: str,
                      materials: WaveMaterials | None = None, mesh_source: str = "auto",
                      state_files: StateInput | None = None,
-                     bond_size_factor: float | None = None) -> dict:
-    """Keyword arguments of :func:`prepare_wave` for one probe of the run."""
+                     bond_size_factor: float | None = None, polarisation: str = "P") -> dict:
+    """Keyword arguments of :func:`prepare_wave` for one probe of the run.
+
+    ``polarisation`` is among them for an S probe only: a P probe's arguments, and so its
+    :func:`probe_key`, are what they were before S probes existed.
+    """
+    _check_polarisation(polarisation)
     si = state_files or state_input(cfg, run_dir, state, mesh_source)
     mats = materials or WaveMaterials.from_config(cfg)
     dt = cfg.probe.dt_us or auto_dt(f)
     hint = _thickness_hint(cfg, state_strain(cfg, state, run_dir), d)
-    duration = cfg.probe.duration_us or auto_duration(hint, min(mats.cp_grain, mats.cp_bond), f)
-    return {"mesh_file": si.mesh_file, "materials": mats, "frequency_MHz": float(f),
+    duration = cfg.probe.duration_us or auto_duration(hint, mats.slowest(polarisation), f)
+    shear = {"polarisation": "S"} if polarisation == "S" else {}
+    return {**shear,"mesh_file": si.mesh_file, "materials": mats, "frequency_MHz": float(f),
             "walls": state_walls(cfg, run_dir, state).as_tuple(),
             "direction": d, "dt_us": dt, "nsteps": math.ceil(duration / dt - 1e-9),
             "n_receivers": cfg.probe.n_receivers, "amplitude_MPa": cfg.probe.amplitude_MPa,
@@ -975,7 +1038,7 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
                 materials: WaveMaterials | None = None, mesh_source: str | None = None,
                 snapshots_us: tuple[float, ...] | None = None, energy_every: int = 0,
                 state_files: StateInput | None = None, tag: str = "",
-                bond_size_factor: float | None = None) -> Path:
+                bond_size_factor: float | None = None, polarisation: str = "P") -> Path:
     """Probe one state at one frequency along one axis; write ``probe.h5``.
 
     Parameters
@@ -1011,6 +1074,9 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         small sample a uniform adaptmesh at h_wave = 0.08 mm smears the thin bonds (bond
         area +2.7 %) and lowers V by 1.1 % against a converged mesh; 0.3 brings both
         within 0.1 % for 2.2 times the dofs.
+    polarisation : {"P", "S"}
+        ``P`` the paper's normal pulse (σ_nn recorded), ``S`` a tangential pulse (σ_xy
+        recorded; :func:`run_wave`). An S probe's directory ends in ``-S``.
 
     A ``probe.h5`` already there with the same :func:`probe_key` is kept (not recomputed).
 
@@ -1018,10 +1084,12 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     -------
     Path
         ``DIR/probes/<state>-<f>-<dir><tag>/probe.h5`` with datasets ``traces``
-        (n_receivers × nt, MPa), ``time`` (µs), ``receiver_position`` (mm along the wall),
+        (n_receivers × nt, MPa: σ_nn, or σ_xy for S), ``time`` (µs), ``receiver_position``
+        (mm along the wall),
         ``receiver_bead`` (bead index or −1), ``receiver_region``, ``source`` (MPa),
         optional ``energy`` and ``snapshots/``; attributes ``frequency_MHz``,
-        ``direction``, ``state``, ``strain``, ``thickness_mm``, sizes, timings, provenance.
+        ``direction``, ``polarisation``, ``state``, ``strain``, ``thickness_mm``, sizes,
+        timings, provenance.
 
     Raises
     ------
@@ -1041,13 +1109,14 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     if snapshots_us is None:
         snapshots_us = cfg.probe.snapshots_us
     kwargs = _stage_arguments(cfg, out_dir, state, f, direction, materials, mesh_source,
-                              state_files, bond_size_factor)
+                              state_files, bond_size_factor, polarisation)
     dt = kwargs["dt_us"]
     snap_steps = tuple(s for s in (round(t / dt) for t in snapshots_us)
                        if 0 < s <= kwargs["nsteps"])
-    pdir = probe_dir(out_dir, state, f, direction)
+    pdir = probe_dir(out_dir, state, f, direction, polarisation)
     pdir = pdir.with_name(pdir.name + tag)
-    label = {"state": state, "frequency": f"{f:g}", "direction": direction}
+    label = {"state": state, "frequency": f"{f:g}", "direction": direction,
+             **({"polarisation": "S"} if polarisation == "S" else {})}
     key = probe_key(kwargs, energy_every=energy_every, snapshot_steps=list(snap_steps))
     done = pdir / "probe.h5"
     if done.is_file():
@@ -1070,14 +1139,15 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     check_walls(res, state=state, walls=WallPlanes(*kwargs["walls"]))
     check_signal(res, state=state, frequency_MHz=f, direction=direction)
     return write_probe(pdir / "probe.h5", res, cfg=cfg, state=state, strain=strain,
-                       frequency_MHz=f, direction=direction, wall_s=wall, peak_rss_MiB=peak_rss,
+                       frequency_MHz=f, direction=direction, polarisation=polarisation,
+                       wall_s=wall, peak_rss_MiB=peak_rss,
                        mesh_source=mesh_source, state_mesh=str(kwargs["mesh_file"]),
                        probe_key=key)
 
 
 def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, state: str,
                 strain: float, frequency_MHz: float, direction: str, wall_s: float = float("nan"),
-                peak_rss_MiB: float = float("nan"), **extra) -> Path:
+                peak_rss_MiB: float = float("nan"), polarisation: str = "P", **extra) -> Path:
     """Write a :class:`WaveResult` as ``probe.h5`` (atomically, with provenance).
 
     Every dataset with a unit has a ``units`` attribute; ``traces`` has the dimension
@@ -1085,7 +1155,12 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
     attribute ``stress_sign`` is ``"tension positive"``. When the snapshots were stored and
     the wave mesh is beside the file, they are also written as the ParaView series
     ``snapshots.pvd`` (time in µs, :func:`cemgran.export.write_snapshot_series`).
+    The root attribute ``polarisation`` is ``"P"`` (``traces`` hold σ_nn) or ``"S"``
+    (σ_xy).
     """
+    _check_polarisation(polarisation)
+    component = "xy" if polarisation == "S" else 2 * direction
+    applied = "xy" if polarisation == "S" else "nn"
     s = res.summary
     prov = provenance(cfg, program_hash=res.program_sha256)
     path = Path(path)
@@ -1096,12 +1171,11 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
         h["receiver"].attrs["long_name"] = "receiver index"
         h.create_dataset("traces", data=res.traces.astype(np.float64), compression="gzip",
                          shuffle=True)
-        set_units(h["traces"], "MPa",
-                  quantity=f"sigma_{direction}{direction} (tension positive)")
+        set_units(h["traces"], "MPa", quantity=f"sigma_{component} (tension positive)")
         attach_axes(h["traces"], h["receiver"], h["time"])
         h["source"] = res.source
-        set_units(h["source"], "MPa", quantity="applied sigma_nn on the emitting wall "
-                  "(tension positive)")
+        set_units(h["source"], "MPa", quantity=f"applied sigma_{applied} on the emitting "
+                  "wall (tension positive)")
         attach_axes(h["source"], h["time"])
         h["receiver_position"] = res.receiver_position
         set_units(h["receiver_position"], "mm", long_name="position along the receiving wall")
@@ -1127,18 +1201,19 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
             for k, (t, vals) in enumerate(res.snapshots):
                 ds = g.create_dataset(f"{k}", data=vals, compression="gzip")
                 ds.attrs["t_us"] = t
-                set_units(ds, "MPa", quantity=f"P0 sigma_{direction}{direction} per triangle "
+                set_units(ds, "MPa", quantity=f"P0 sigma_{component} per triangle "
                           "(tension positive)")
         a = h.attrs
         a["frequency_MHz"] = float(frequency_MHz)
         a["direction"] = direction
+        a["polarisation"] = polarisation
         a["state"] = state
         a["strain"] = float(strain)
         a["thickness_mm"] = float(s.get("thickness_mm", float("nan")))
         a["dt_us"] = float(s.get("dt_us", res.time[1] - res.time[0]))
         a["n_receivers"] = int(res.traces.shape[0])
         a["stress_sign"] = STRESS_SIGN
-        a["sign_convention"] = "continuum mechanics: tension > 0; source = applied sigma_nn"
+        a["sign_convention"] = f"continuum mechanics: tension > 0; source = applied sigma_{applied}"
         a["wall_s"] = float(wall_s)
         a["peak_rss_MiB"] = float(peak_rss_MiB)
         for key, value in s.items():
@@ -1171,24 +1246,26 @@ def read_probe(path: str | Path) -> dict:
 # ----------------------------------------------------------------------------- many probes
 
 
-def probe_tasks(cfg: RunConfig, out_dir: str | Path) -> list[tuple[str, float, str]]:
-    """(state, frequency, direction) of every probe the configuration asks for.
+def probe_tasks(cfg: RunConfig, out_dir: str | Path) -> list[tuple[str, float, str, str]]:
+    """(state, frequency, direction, polarisation) of every probe the configuration asks for.
 
     ``probe.states`` empty means every stored loading state, plus ``initial`` (from
-    ``DIR/mesh/wave.msh``) when the loading stage stored none for strain 0.
+    ``DIR/mesh/wave.msh``) when the loading stage stored none for strain 0. The P probes
+    of a state come before its S probes.
     """
     states = list(cfg.probe.states)
     if not states:
         states = stored_states(out_dir)
         if "initial" not in states:
             states.insert(0, "initial")
-    return [(s, float(f), d) for s in states for f in cfg.probe.frequencies_MHz
-            for d in cfg.probe.directions]
+    return [(s, float(f), d, pol) for s in states for pol in cfg.probe.polarisations
+            for f in cfg.probe.frequencies_MHz for d in cfg.probe.directions]
 
 
 def _probe_worker(args) -> str:
-    cfg, out_dir, state, f, d = args
-    return str(probe_stage(cfg, out_dir, state, f, d, progress=_worker_progress))
+    cfg, out_dir, state, f, d, pol = args
+    return str(probe_stage(cfg, out_dir, state, f, d, progress=_worker_progress,
+                           polarisation=pol))
 
 
 # ------------------------------------------------------------- like-for-like references
@@ -1210,8 +1287,9 @@ def reference_tag(kind: int) -> str:
     return REFERENCE_TAG + WAVE_MESH_LABELS[kind]
 
 
-def reference_tasks(probe_files: list[str | Path]) -> list[tuple[float, str, int]]:
-    """The references a set of finished probes needs: ``(frequency, direction, kind)``.
+def reference_tasks(probe_files: list[str | Path]) -> list[tuple]:
+    """The references a set of finished probes needs: ``(frequency, direction, kind)`` for
+    P probes, ``(frequency, direction, kind, "S")`` for S probes.
 
     A state whose graded wave re-mesh bamg refused is probed on a coarser kind of mesh (a
     uniform re-mesh, or its own loading mesh), which alone shifts V: on the ``paper-x``
@@ -1223,8 +1301,8 @@ def reference_tasks(probe_files: list[str | Path]) -> list[tuple[float, str, int
     """
     import h5py
 
-    initial: dict[tuple[float, str], int] = {}
-    others: dict[tuple[float, str], set[int]] = {}
+    initial: dict[tuple, int] = {}
+    others: dict[tuple, set[int]] = {}
     for path in probe_files:
         if reference_label(path) is not None:
             continue
@@ -1233,25 +1311,29 @@ def reference_tasks(probe_files: list[str | Path]) -> list[tuple[float, str, int
             if "fem_wave_mesh_kind" not in a:
                 continue
             key = (round(float(a["frequency_MHz"]), 9), str(a["direction"]))
+            if str(a.get("polarisation", "P")) == "S":
+                key += ("S",)
             kind = int(a["fem_wave_mesh_kind"])
             if str(a["state"]) == "initial":
                 if str(a.get("mesh_source", "")) == "loading":
                     initial[key] = kind
             else:
                 others.setdefault(key, set()).add(kind)
-    return [(f, d, k) for (f, d), kinds in sorted(others.items()) if (f, d) in initial
-            for k in sorted(kinds) if k < initial[(f, d)]]
+    return [(*key[:2], k, *key[2:]) for key, kinds in sorted(others.items()) if key in initial
+            for k in sorted(kinds) if k < initial[key]]
 
 
 def reference_probe(cfg: RunConfig, out_dir: str | Path, frequency_MHz: float,
-                    direction: str, kind: int, progress: Progress | None = None) -> Path:
+                    direction: str, kind: int, progress: Progress | None = None,
+                    polarisation: str = "P") -> Path:
     """Probe the initial state on the kind of wave mesh ``kind`` (1 a uniform re-mesh at
     ``mesh.h_wave``, 0 its own loading mesh as is); see :func:`reference_tasks`.
 
     Returns
     -------
     Path
-        ``DIR/probes/initial-<f>-<dir>-ref-<kind label>/probe.h5``.
+        ``DIR/probes/initial-<f>-<dir>-ref-<kind label>/probe.h5`` (S:
+        ``initial-<f>-<dir>-S-ref-<kind label>``).
 
     Raises
     ------
@@ -1267,7 +1349,7 @@ def reference_probe(cfg: RunConfig, out_dir: str | Path, frequency_MHz: float,
         si = replace(si, remesh_h=0.0)
     path = probe_stage(cfg, out_dir, "initial", frequency_MHz, direction, progress,
                        mesh_source="loading", state_files=si, bond_size_factor=1.0,
-                       tag=reference_tag(kind))
+                       tag=reference_tag(kind), polarisation=polarisation)
     import h5py
 
     with h5py.File(path, "r") as h:
@@ -1284,13 +1366,15 @@ def _reference_or_none(args, progress: Progress | None = None) -> str | None:
     the report says so; the run goes on."""
     from .freefem import FreeFemError
 
-    cfg, out_dir, f, d, kind = args
+    cfg, out_dir, f, d, kind, *pol = args
+    pol = pol[0] if pol else "P"
     try:
-        return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress))
+        return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress,
+                                   polarisation=pol))
     except (FreeFemError, RuntimeError, OSError, ValueError) as exc:
-        pdir = probe_dir(out_dir, "initial", f, d)
+        pdir = probe_dir(out_dir, "initial", f, d, pol)
         (pdir.with_name(pdir.name + reference_tag(kind)) / "probe.h5").unlink(missing_ok=True)
-        print(f"cemgran: WARNING: no reference for {WAVE_MESH_KINDS[kind]} at {f:g} MHz "
+        print(f"cemgran: WARNING: no {pol} reference for {WAVE_MESH_KINDS[kind]} at {f:g} MHz "
               f"along {d}: {exc}", file=sys.stderr, flush=True)
         return None
 
@@ -1307,12 +1391,14 @@ def _worker_progress(fields: dict) -> None:
     # on the terminal they share with the parent.
     if "step" not in fields:
         return
-    key = (fields.get("state"), fields.get("frequency"), fields.get("direction"))
+    key = (fields.get("state"), fields.get("frequency"), fields.get("direction"),
+           fields.get("polarisation", "P"))
     decile = 10 * int(fields["step"]) // max(1, int(fields.get("nt", 1)))
     if decile > _LAST_DECILE.get(key, -1):
         _LAST_DECILE[key] = decile
-        print(f"probe {key[0]} {key[1]} MHz {key[2]}: step {fields['step']}/{fields.get('nt')} "
-              f"t={fields.get('t')} µs", flush=True)
+        pol = " S" if key[3] == "S" else ""
+        print(f"probe {key[0]} {key[1]} MHz {key[2]}{pol}: step {fields['step']}/"
+              f"{fields.get('nt')} t={fields.get('t')} µs", flush=True)
 
 
 def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
@@ -1340,15 +1426,18 @@ def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
         raise ConfigError("jobs", jobs, "an integer >= 1")
     tasks = probe_tasks(cfg, out_dir)
     paths = _run_tasks(
-        _probe_worker, lambda args: probe_stage(*args, progress=progress),
-        [((cfg, str(out_dir), s, f, d), {"state": s, "frequency": f"{f:g}", "direction": d})
-         for s, f, d in tasks], jobs, progress)
+        _probe_worker, lambda args: probe_stage(*args[:5], progress=progress,
+                                                polarisation=args[5]),
+        [((cfg, str(out_dir), s, f, d, pol),
+          {"state": s, "frequency": f"{f:g}", "direction": d, "polarisation": pol})
+         for s, f, d, pol in tasks], jobs, progress)
     refs = reference_tasks(paths)
     return paths + [r for r in _run_tasks(
         _reference_worker, lambda args: _reference_or_none(args, progress=progress),
-        [((cfg, str(out_dir), f, d, k), {"state": "initial" + reference_tag(k),
-                                         "frequency": f"{f:g}", "direction": d})
-         for f, d, k in refs],
+        [((cfg, str(out_dir), *ref), {"state": "initial" + reference_tag(ref[2]),
+                                      "frequency": f"{ref[0]:g}", "direction": ref[1],
+                                      "polarisation": ref[3] if len(ref) > 3 else "P"})
+         for ref in refs],
         jobs, progress) if r is not None]
 
 
