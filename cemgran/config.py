@@ -345,6 +345,13 @@ class ProbeConfig:
         Centre frequencies of the single-sine pulses.
     directions : tuple of str
         ``"y"`` (top → bottom) and/or ``"x"`` (left → right).
+    polarisations : tuple of str
+        ``"P"`` (the paper's normal pulse, σ_nn recorded) and/or ``"S"`` (a tangential
+        pulse, σ_xy recorded: Vs and Vp/Vs, ``docs/shear-waves.md``), each probed at every
+        state, frequency and direction. Default ``("P",)``: the paper's probes only, so a
+        preset probes what it did before and costs what it did; an S probe's record
+        covers 3 transits at the slowest S speed, about twice as many time steps as a P
+        probe's (the cement's S speed is half its P speed).
     states : tuple of str
         Names of states to probe; empty means every stored state.
     n_receivers : int
@@ -367,6 +374,7 @@ class ProbeConfig:
 
     frequencies_MHz: tuple[float, ...] = (0.15, 1.5)
     directions: tuple[str, ...] = ("y",)
+    polarisations: tuple[str, ...] = ("P",)
     states: tuple[str, ...] = ()
     n_receivers: int = 1000
     amplitude_MPa: float = 1.0
@@ -966,6 +974,13 @@ def validate(cfg: RunConfig) -> RunConfig:
     for d in pr.directions:
         _check(d in ("x", "y"), "probe.directions", list(pr.directions), '"x" and/or "y"')
     _check(len(pr.directions) >= 1, "probe.directions", list(pr.directions), "at least one")
+    for pol in pr.polarisations:
+        _check(pol in ("P", "S"), "probe.polarisations", list(pr.polarisations),
+               '"P" and/or "S"')
+    _check(len(pr.polarisations) >= 1, "probe.polarisations", list(pr.polarisations),
+           "at least one")
+    _check(len(set(pr.polarisations)) == len(pr.polarisations), "probe.polarisations",
+           list(pr.polarisations), "each at most once")
     _check(pr.n_receivers >= 2, "probe.n_receivers", pr.n_receivers, ">= 2")
     _check(pr.amplitude_MPa > 0, "probe.amplitude_MPa", pr.amplitude_MPa, "> 0 MPa")
     _check(pr.dt_us >= 0, "probe.dt_us", pr.dt_us, ">= 0 µs (0: automatic)")
