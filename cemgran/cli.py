@@ -127,7 +127,7 @@ def cmd_config(args) -> int:
 def cmd_pack(args) -> int:
     from .packing import pack_stage
 
-    with writing(args, creates=True) as cfg:
+    with writing(args, creates=True) as cfg, _reporter(args.out):
         path = pack_stage(cfg, args.out)
     print(f"packing written to {path}")
     return 0
@@ -136,7 +136,7 @@ def cmd_pack(args) -> int:
 def cmd_mesh(args) -> int:
     from .meshing import mesh_stage
 
-    with writing(args, creates=True) as cfg:
+    with writing(args, creates=True) as cfg, _reporter(args.out):
         mesh_stage(cfg, args.out)
     print(f"meshes written to {args.out / 'mesh'} (report: {args.out / 'mesh' / 'report.json'})")
     return 0

@@ -40,6 +40,7 @@ import contextlib
 import dataclasses
 import itertools
 import json
+import logging
 import math
 import signal
 import threading
@@ -51,6 +52,8 @@ from pathlib import Path
 import numpy as np
 
 from .store import atomic_write_text
+
+LOGGER = logging.getLogger(__name__)
 
 BOND_TAG0 = 100001
 WALL_TAGS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
@@ -815,7 +818,7 @@ def mesh_stage(cfg, out_dir: str | Path, verbose: bool = False, threads: int = 1
     atomic_write_text(mesh_dir / "labels.json", json.dumps(lab, indent=1) + "\n")
     atomic_write_text(mesh_dir / "report.json", json.dumps(report, indent=1) + "\n")
     lo, wv = report["loading"], report["wave"]
-    print(f"mesh: loading {lo['triangles']} triangles / {lo['nodes']} nodes "
+    LOGGER.info(f"mesh: loading {lo['triangles']} triangles / {lo['nodes']} nodes "
           f"(min SICN {lo['min_sicn']:.3f}), wave {wv['triangles']} triangles / "
           f"{wv['p2_nodes']} P2 nodes (min SICN {wv['min_sicn']:.3f}) "
           f"in {report['total_time_s']:.1f} s → {mesh_dir}")

@@ -48,6 +48,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -57,6 +58,8 @@ import h5py
 import numpy as np
 from scipy.optimize import brentq, minimize
 from scipy.spatial import cKDTree
+
+LOGGER = logging.getLogger(__name__)
 
 WALLS = ("bottom", "right", "top", "left")
 
@@ -1351,11 +1354,11 @@ def read_packing(path: str | Path) -> Packing:
 
 
 def pack_stage(cfg, out_dir: str | Path) -> Path:
-    """Generate the packing, write ``DIR/packing.h5``, print a one-line summary; return the
+    """Generate the packing, write ``DIR/packing.h5``, log a one-line summary; return the
     path of ``packing.h5`` (Figure 2 is the report's, ``DIR/report/fig02_packing.png``)."""
     out_dir = Path(out_dir)
     pk = generate_packing(cfg)
     path = write_packing(pk, out_dir / "packing.h5", cfg)
     stats = fabric_statistics(pk)
-    print(summary_line(stats) + f" ({pk.info['total_time_s']:.1f} s) → {path}")
+    LOGGER.info(summary_line(stats) + f" ({pk.info['total_time_s']:.1f} s) → {path}")
     return path

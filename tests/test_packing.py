@@ -1,5 +1,7 @@
 """The packing: fraction, counts, area ratio, gaps, walls, isotropy, reproducibility, files."""
 
+import logging
+
 import h5py
 import numpy as np
 import pytest
@@ -295,11 +297,12 @@ def test_h5_layout_and_round_trip(tmp_path):
     assert back.packing_fraction == pytest.approx(pk.packing_fraction, abs=1e-15)
 
 
-def test_pack_stage_writes_the_packing_and_no_figure(tmp_path, capsys):
-    path = pack_stage(_cfg(), tmp_path)
+def test_pack_stage_writes_the_packing_and_no_figure(tmp_path, caplog):
+    with caplog.at_level(logging.INFO, logger="cemgran"):
+        path = pack_stage(_cfg(), tmp_path)
     assert path == tmp_path / "packing.h5" and path.is_file()
     assert not (tmp_path / "figures").exists()       # Figure 2 is the report's
-    out = capsys.readouterr().out
+    out = caplog.text                                 # the summary is logged, not printed
     assert "21 beads" in out and "40 bonds" in out
 
 
