@@ -64,6 +64,10 @@ CURVE_COLUMNS = ("step", "strain", "stress", "d_ave", "packing_fraction", "n_pla
                  "d_int", "ep_max", "substeps", "wall_time", "body_contacts", "eroded_area")
 # Rows of older programs: without the body contacts and the eroded area, without the latter.
 _OLD_CURVE_WIDTHS = (len(CURVE_COLUMNS) - 2, len(CURVE_COLUMNS) - 1)
+# The column after them: the row's branch (BRANCH_LOADING, _UNLOADING, _RELOADING, the
+# unload-reload cycles). read_curve returns it as "branch"; a row without it (a program
+# before the cycles) is a loading row.
+CURVE_BRANCH = "branch"
 
 
 # ----------------------------------------------------------------------------- analytic
@@ -540,20 +544,25 @@ def place_input(src: Path, dest: Path) -> None:
 
 
 def read_curve(path: str | Path) -> dict[str, np.ndarray]:
-    """The curve rows written by the program; a repeated step keeps its last row."""
+    """The curve rows written by the program; a repeated step keeps its last row.
+
+    Returns the columns of ``CURVE_COLUMNS`` and ``CURVE_BRANCH``, the rows' branch codes.
+    """
     rows: dict[int, list[float]] = {}
     for line in Path(path).read_text().splitlines():
         if not line.strip() or line.startswith("#"):
             continue
         vals = [float(v) for v in line.split()]
+        branch = vals.pop() if len(vals) == len(CURVE_COLUMNS) + 1 else BRANCH_LOADING
         if len(vals) in _OLD_CURVE_WIDTHS:  # written before those columns existed
             vals += [float("nan")] * (len(CURVE_COLUMNS) - len(vals))
         if len(vals) != len(CURVE_COLUMNS):
             continue  # a row cut by a kill
-        rows[int(vals[0])] = vals
+        rows[int(vals[0])] = vals + [branch]
     steps = sorted(rows)
-    data = np.array([rows[s] for s in steps], dtype=float).reshape(-1, len(CURVE_COLUMNS))
-    return {name: data[:, i] for i, name in enumerate(CURVE_COLUMNS)}
+    names = (*CURVE_COLUMNS, CURVE_BRANCH)
+    data = np.array([rows[s] for s in steps], dtype=float).reshape(-1, len(names))
+    return {name: data[:, i] for i, name in enumerate(names)}
 
 
 def truncate_curve(path: Path, last_step: int) -> None:
@@ -566,7 +575,8 @@ def truncate_curve(path: Path, last_step: int) -> None:
             keep.append(line)
             continue
         parts = line.split()
-        if len(parts) == len(CURVE_COLUMNS) and int(float(parts[0])) <= last_step:
+        if len(parts) in (len(CURVE_COLUMNS), len(CURVE_COLUMNS) + 1) \
+                and int(float(parts[0])) <= last_step:
             keep.append(line)
     atomic_write_text(path, "\n".join(keep) + "\n")
 
@@ -639,7 +649,7 @@ def states_kept_on_resume(cfg: RunConfig, run_dir: str | Path) -> list[str]:
     start = checkpoint_to_resume(work, sha)
     if start is None:
         return []
-    return [name for step, name, _ in state_steps(cfg) if step <= start
+    return [name for step, name, _ in state_steps(cfg) + bottom_states(cfg) if step <= start
             and (work / "states" / name / "fields.txt").is_file()
             and (work / "states" / name / "mesh.msh").is_file()]
 
@@ -750,7 +760,7 @@ def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
     a configured one), their probes (``DIR/probes/<state>-*``) and its ``stop_state``: a
     resumed loading goes past them. Returns their names."""
     shutil.rmtree(work / STOP_STATE_DIR, ignore_errors=True)
-    configured = {n for _, n, _ in state_steps(cfg)} | {"initial"}
+    configured = {n for _, n, _ in state_steps(cfg) + bottom_states(cfg)} | {"initial"}
     removed = []
     root = work / "states"
     for p in sorted(root.iterdir()) if root.is_dir() else []:
@@ -788,6 +798,24 @@ def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
             rows = [r for r in rows if r["step"] < row["step"]]
         rows.append(row)
     return [r for r in rows if r["step"] <= last_step]
+
+
+def write_curve_branches(g, cfg: RunConfig, curve: dict[str, np.ndarray]) -> None:
+    """``curve/branch`` and ``curve/cycle`` beside the other rows (the initial state first):
+    each row's branch code (``BRANCHES``: 0 loading, 1 unloading, 2 reloading) and its cycle
+    (−1 off the cycles; a cycle's own start row, its state before unloading, counts as
+    that cycle's), so that a reader keeps ``branch == 0`` for the monotonic curve."""
+    _, cycle = step_branches(cfg)
+    steps = curve["step"].astype(np.int64)
+    inside = steps < len(cycle)
+    g["branch"] = np.concatenate([[BRANCH_LOADING], curve[CURVE_BRANCH]]).astype(np.int64)
+    g["branch"].attrs["long_name"] = "0 loading, 1 unloading, 2 reloading"
+    g["cycle"] = np.concatenate([[-1], np.where(inside, cycle[np.minimum(steps, len(cycle) - 1)],
+                                                -1)]).astype(np.int64)
+    g["cycle"].attrs["long_name"] = "index in loading.cycles of the row's cycle (-1: none)"
+    g["cycle"].attrs["cycle_strains"] = np.asarray(cfg.loading.cycles, dtype=float)
+    for key in ("branch", "cycle"):
+        attach_axes(g[key], g["strain"])
 
 
 def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
@@ -846,6 +874,7 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         for key in ("stress", "d_ave", "packing_fraction", "n_plastic_bonds",
                     "n_damaged_bonds", "area"):
             attach_axes(g[key], g["strain"])
+        write_curve_branches(g, cfg, curve)
         # Per load step (no row for the initial state): against the step number.
         g["step"] = curve["step"].astype(np.int64)
         for extra in ("nt", "ndof", "iterations", "residual", "remeshed", "contact_length",
@@ -869,6 +898,8 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         set_units(rg["residual"], "1")
         sg = f.create_group("states")
         stored = [(step, name, s, False) for step, name, s in state_steps(cfg)]
+        # A cycle's bottom is stored at the strain it reached (from its fields.txt).
+        stored += [(step, name, None, False) for step, name, _ in bottom_states(cfg)]
         if stop_state is not None:
             stored.append((int(curve["step"][-1]), stop_state, None, True))
         for step, name, s, stop in stored:
@@ -877,8 +908,12 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                 continue
             st = read_state_fields(fields)
             h = sg.create_group(name)
-            h.attrs["strain"] = st.strain if stop else s
+            h.attrs["strain"] = st.strain if stop or s is None else s
             h.attrs["step"] = step
+            branch, cycle = step_branches(cfg)
+            if step < len(branch):
+                h.attrs["branch"] = BRANCHES[branch[step]]
+                h.attrs["cycle"] = int(cycle[step])
             h.attrs["stop"] = int(stop)
             h.attrs["step_strain"] = st.strain
             h.attrs["width_mm"] = float(np.ptp(st.vertices[:, 0]))
