@@ -78,13 +78,8 @@ def test_overrides_are_typed_and_applied_in_order():
     ("packing.nonsense=1", "packing.nonsense", "a key among"),
     ("dvv.mwcs_fmin_MHz=3.0", "dvv.mwcs_fmin_MHz", "mwcs_fmax_MHz"),
     ("loading.erosion_max_fraction=0.5", "loading.erosion_max_fraction", "< 0.1"),
-    ("loading.sliver_quality=0.06", "loading.sliver_quality", "< 0.05"),
-    ("loading.stall_iterations=-1", "loading.stall_iterations", ">= 0"),
-    ("loading.contact_geometric=3", "loading.contact_geometric", "2 (full below"),
-    ("loading.unbalanced_residual=-1e-3", "loading.unbalanced_residual", "0 (never)"),
-    ("loading.unbalanced_stagnation=1.5", "loading.unbalanced_stagnation", "<= 1"),
-    ("loading.unbalanced_stagnation_floor=-1", "loading.unbalanced_stagnation_floor",
-     "0 (none)"),
+    ("loading.max_iterations=0", "loading.max_iterations", ">= 1"),
+    ("loading.tolerance=1.0", "loading.tolerance", "0 < value < 1"),
 ])
 def test_invalid_values_are_rejected_naming_key_value_and_range(override, key, fragment):
     with pytest.raises(ConfigError) as err:
@@ -94,25 +89,33 @@ def test_invalid_values_are_rejected_naming_key_value_and_range(override, key, f
     assert key in str(err.value)
 
 
-def test_a_stagnation_floor_above_the_unbalanced_residual_is_rejected():
-    # paper-x commits below 1e-2: a floor there would leave the rule nothing to act on
-    with pytest.raises(ConfigError) as err:
-        load_config("paper-x", overrides=["loading.unbalanced_stagnation_floor=0.02"])
-    assert err.value.key == "loading.unbalanced_stagnation_floor"
-    assert "< loading.unbalanced_residual" in str(err.value)
-    ok = load_config("paper-x", overrides=["loading.unbalanced_stagnation_floor=0.005"])
-    assert ok.loading.unbalanced_stagnation_floor == 0.005
+# The step-control options removed after 0.1.0 (docs/CHANGELOG.md): every preset runs without
+# them, and an old configuration that still sets one is refused, not silently ignored.
+REMOVED_LOADING_KEYS = ("unbalanced_residual", "unbalanced_stagnation",
+                        "unbalanced_stagnation_floor", "stall_iterations", "sliver_quality",
+                        "slivers_before", "sliver_flips", "contact_geometric", "contact_lock",
+                        "contact_skip_junction", "erosion_cut_bridges")
 
 
-def test_a_stagnation_floor_without_the_rule_is_rejected():
-    # paper-x has the rule on (0.95): switching it off leaves the floor without effect
+def test_an_old_config_file_with_a_removed_step_rule_is_refused_naming_the_key(tmp_path):
+    path = tmp_path / "old.toml"
+    path.write_text("[loading]\nn_steps = 79\nunbalanced_residual = 0.01\n")
     with pytest.raises(ConfigError) as err:
-        load_config("paper-x", overrides=["loading.unbalanced_stagnation=0"])
-    assert err.value.key == "loading.unbalanced_stagnation_floor"
-    assert "rule off" in str(err.value)
-    ok = load_config("paper-x", overrides=["loading.unbalanced_stagnation=0",
-                                           "loading.unbalanced_stagnation_floor=0"])
-    assert ok.loading.unbalanced_stagnation == 0
+        load_config(None, path)
+    assert err.value.key == "loading.unbalanced_residual"
+    message = str(err.value)
+    assert "loading.unbalanced_residual = 0.01" in message
+    # the message lists the keys that exist, the removed one not among them
+    assert "erosion_max_fraction" in message
+    assert "unbalanced_residual," not in message.split("allowed:")[1]
+
+
+@pytest.mark.parametrize("key", REMOVED_LOADING_KEYS)
+def test_no_removed_step_rule_is_a_loading_key(key):
+    with pytest.raises(ConfigError) as err:
+        load_config("paper-x", overrides=[f"loading.{key}=0"])
+    assert err.value.key == f"loading.{key}"
+    assert not hasattr(preset("paper-x").loading, key)
 
 
 def test_bad_files_and_syntax(tmp_path):
