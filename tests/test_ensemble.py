@@ -47,9 +47,10 @@ def test_seeds_ranges_lists_and_both():
 
 def test_sweep_values_are_read_as_toml():
     sw = ensemble.parse_sweep(["bonds.yield_MPa=120,135.5", "probe.frequencies_MHz=[0.75],"
-                               "[1.5, 3.0]", "loading.sliver_flips=true,false"])
+                               "[1.5, 3.0]", "bonds.damage=true,false",
+                               'loading.von_mises="sqrt3/2","sqrt2/3"'])
     assert sw == {"bonds.yield_MPa": (120, 135.5), "probe.frequencies_MHz": ([0.75], [1.5, 3.0]),
-                  "loading.sliver_flips": (True, False)}
+                  "bonds.damage": (True, False), "loading.von_mises": ("sqrt3/2", "sqrt2/3")}
     for bad, why in (("bonds.yield_MPa", "key=v1"), ("bonds.yield_MPa=1,,2", "single commas"),
                      ("packing.seed=1,2", "--seeds"), ("bonds.yield_MPa=1,1", "once")):
         with pytest.raises(ConfigError, match=why):
