@@ -396,10 +396,10 @@ def test_a_locked_contact_set_holds_its_pairs_as_springs_until_it_is_updated(tmp
 def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back_exactly(
         tmp_path):
     # Two bodies whose free surfaces overlap: savemesh (bamg) refuses the mesh, as it
-    # refused paper-x's last state. A patch of a paper-x state at step 40 (eroded with
-    # loading.slivers_before), a bond piece overlapping the rest of its bond across an
-    # eroded sliver's void: savemesh writes it without 19 of its 54 triangles (the whole
-    # state's savemesh file lost 8 so, and readmesh of that file crashed). A mesh of
+    # refused paper-x's last state. A patch of a paper-x state (tests/data), a bond piece
+    # overlapping the rest of its bond across an eroded sliver's void: savemesh writes it
+    # without 19 of its 54 triangles (the whole state's savemesh file lost 8 so, and
+    # readmesh of that file crashed). A mesh of
     # triangles below gmshload's area floor. WriteGmshMesh and ReadMeshAnyFormat give back
     # the same vertices, triangles, regions and edges.
     from cemgran.probing import mesh_file_format, read_freefem_mesh
@@ -483,7 +483,7 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     assert got["crush_marked"] == got["crush_bond_marked"] > 0 and got["crush_bead"] == 0
     assert got["crush_ok"] == 1 and got["crush_removed"] == got["crush_marked"]
     # a sliver in the bond and one in a bead (quality about 2.5e-4): the bond's is marked
-    # and removed, the bead's is left (MarkSlivers, the erosion of paper-x's slivers)
+    # and removed, the bead's is left (MarkSlivers)
     assert got["sliver_worst_q"] < 1e-3
     assert got["sliver_bond"] >= 1 and got["sliver_bead"] >= 1
     assert got["sliver_marked"] == got["sliver_marked_bond"] == got["sliver_bond"]
@@ -610,10 +610,9 @@ def test_a_locked_increment_converges_by_full_newton_to_the_unlocked_equilibrium
 def test_an_increment_stuck_above_1e_3_is_cut_after_stall_iterations(tmp_path):
     # Plain Newton on the step of the tests above never gets below 0.66; the elastic
     # fallback's own rule gives up after 20 iterations. mechanics.idp's stall rule for any
-    # iteration matrix (stallAnyIters, paper-x's loading.stall_iterations) gives up after
-    # 6: on paper-x's step 35 attempts sat at 0.05-0.9 for 28 and 39 iterations, the
-    # halved increment then converging in 5. A converging step (the predicted one: 0.66,
-    # 0.095, 2.8e-4, ...) is not touched, even with a rule of 3.
+    # iteration matrix (stallAnyIters, verify_contact.edp's -stall; the loading program
+    # leaves it off) gives up after 6. A converging step (the predicted one: 0.66, 0.095,
+    # 2.8e-4, ...) is not touched, even with a rule of 3.
     prog = _program(tmp_path, "verify_contact.edp")
     args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0"]
 
