@@ -1,0 +1,274 @@
+"""Unload-reload cycles: the static unloading modulus and the static damage it gives.
+
+With ``loading.cycles`` the loading program unloads the sample at each listed strain and
+reloads it (``docs/cycles.md``); the curve's ``branch`` (0 loading, 1 unloading,
+2 reloading) and ``cycle`` columns say which rows are which (``curve/branch``,
+``curve/cycle`` of ``loading.h5``). This module measures, per cycle:
+
+* ``M_unload``, MPa: the slope of the unloading branch, σ_macro against the logarithmic
+  strain ``e = -ln(1 - ε)``, fitted by least squares over the top of the branch
+  (:func:`unloading_modulus`);
+* ``d_static = 1 - M_unload / M0`` (:func:`static_damage`), ``M0`` the initial modulus in
+  the same strain measure (:func:`initial_log_modulus`);
+
+and joins them with ``d_ave`` (the bonds' average damage at the cycle's start) and
+``d_macro`` (eq. 1, from the waves of the state probed at the cycle's start) against the
+strain (:func:`cycle_table`): which damage does a wave measure?
+
+Why the logarithmic strain: the hypo-elastic law integrates the Jaumann rate, so an
+elastic branch of an oedometric block is linear in ``e``, with the slope (1 − d)(λ + 2μ)
+whatever the strain; against the engineering strain its slope is that over (1 − ε), a
+bias of ε on d_static (1.6 % at the paper's final strain, more than its d_ave).
+
+Stresses are σ_macro, MPa, compression positive (:func:`cemgran.store.macro_stress`);
+strains are fractions, compression positive.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import state_name
+from .loading import BRANCH_LOADING, BRANCH_RELOADING, BRANCH_UNLOADING, initial_modulus
+
+__all__ = ["CycleBranch", "cycle_branches", "cycle_table", "initial_log_modulus",
+           "log_strain", "read_cycle_curve", "static_damage", "unloading_modulus"]
+
+
+def log_strain(strain) -> np.ndarray:
+    """The logarithmic strain ``-ln(1 - ε)`` of engineering strains ε (fractions, < 1)."""
+    eps = np.asarray(strain, dtype=float)
+    if np.any(~np.isfinite(eps)) or np.any(eps >= 1):
+        raise ValueError(f"strain = {strain!r} is invalid; allowed: finite, < 1")
+    return -np.log1p(-eps)
+
+
+@dataclass(frozen=True)
+class CycleBranch:
+    """The rows of one cycle of a loading curve.
+
+    Attributes
+    ----------
+    index : int
+        The cycle's index in ``loading.cycles``.
+    start_strain, start_stress : float
+        The row the cycle starts from (committed before unloading): strain (fraction) and
+        σ_macro (MPa).
+    start_d_ave : float
+        d_ave of that row (fraction).
+    unload_strain, unload_stress : ndarray
+        The unloading rows, from the top down.
+    reload_strain, reload_stress : ndarray
+        The reloading rows, from the bottom up.
+    """
+
+    index: int
+    start_strain: float
+    start_stress: float
+    start_d_ave: float
+    unload_strain: np.ndarray
+    unload_stress: np.ndarray
+    reload_strain: np.ndarray
+    reload_stress: np.ndarray
+
+
+def cycle_branches(strain, stress, branch, cycle, d_ave=None) -> list[CycleBranch]:
+    """Split a loading curve into its cycles.
+
+    Parameters
+    ----------
+    strain, stress : array_like
+        The curve's rows: strain (fraction) and σ_macro (MPa, compression positive).
+    branch, cycle : array_like of int
+        Each row's branch code and cycle index (−1 off the cycles), as ``curve/branch``
+        and ``curve/cycle``.
+    d_ave : array_like, optional
+        The rows' average damage (fraction); NaN in the result without it.
+
+    Returns
+    -------
+    list of CycleBranch
+        One per cycle with a start row and at least one unloading row, in index order.
+    """
+    strain, stress = np.asarray(strain, float), np.asarray(stress, float)
+    branch, cycle = np.asarray(branch, int), np.asarray(cycle, int)
+    d_ave = np.full(len(strain), np.nan) if d_ave is None else np.asarray(d_ave, float)
+    if not (len(strain) == len(stress) == len(branch) == len(cycle) == len(d_ave)):
+        raise ValueError("strain, stress, branch, cycle and d_ave must have one value a row "
+                         f"(got {len(strain)}, {len(stress)}, {len(branch)}, {len(cycle)}, "
+                         f"{len(d_ave)})")
+    out = []
+    for i in sorted(set(cycle[cycle >= 0].tolist())):
+        start = np.nonzero((cycle == i) & (branch == BRANCH_LOADING))[0]
+        down = (cycle == i) & (branch == BRANCH_UNLOADING)
+        up = (cycle == i) & (branch == BRANCH_RELOADING)
+        if len(start) == 0 or not down.any():
+            continue            # a loading stopped before this cycle unloaded
+        k = start[-1]
+        out.append(CycleBranch(i, float(strain[k]), float(stress[k]), float(d_ave[k]),
+                               strain[down], stress[down], strain[up], stress[up]))
+    return out
+
+
+def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
+                      n_fit: int | None = None) -> float:
+    """The static unloading modulus M_unload, MPa, of one unloading branch.
+
+    The least-squares slope of σ_macro against the logarithmic strain over the cycle's
+    start and the first ``n_fit`` unloading rows: the top of the branch, where the
+    unloading is elastic. Lower down a granular sample's branch curves as grain-wall and
+    grain-grain contacts open and, near zero stress, as stressed bonds flow back; its
+    slope there is no longer the elastic modulus of the state the cycle started from.
+
+    Parameters
+    ----------
+    start_strain, start_stress : float
+        The row before unloading: strain (fraction) and σ_macro (MPa).
+    strain, stress : array_like
+        The unloading rows from the top down (fractions, MPa).
+    n_fit : int, optional
+        Unloading rows fitted, 1 to their number; default half of them, rounded up (the
+        upper half of the branch).
+
+    Returns
+    -------
+    float
+        M_unload, MPa.
+    """
+    strain, stress = np.asarray(strain, float), np.asarray(stress, float)
+    if len(strain) == 0 or len(strain) != len(stress):
+        raise ValueError(f"strain and stress must be unloading rows of equal length (got "
+                         f"{len(strain)} and {len(stress)})")
+    if n_fit is None:
+        n_fit = math.ceil(len(strain) / 2)
+    if not (isinstance(n_fit, (int, np.integer)) and 1 <= n_fit <= len(strain)):
+        raise ValueError(f"n_fit = {n_fit!r} is invalid; allowed: an integer from 1 to the "
+                         f"{len(strain)} unloading rows")
+    e = log_strain(np.concatenate([[start_strain], strain[:n_fit]]))
+    s = np.concatenate([[start_stress], stress[:n_fit]])
+    if np.ptp(e) <= 0:
+        raise ValueError(f"the unloading rows from strain {start_strain} do not move the "
+                         "strain: no slope")
+    return float(np.polyfit(e, s, 1)[0])
+
+
+def initial_log_modulus(strain, stress, n_plastic, branch=None, max_points: int = 10) -> float:
+    """M0, MPa: the slope through the origin of σ_macro against the logarithmic strain over
+    the elastic start of the loading rows (before the first plastic bond, at most
+    ``max_points``), as :func:`cemgran.loading.initial_modulus` does with ε.
+
+    Parameters
+    ----------
+    strain, stress, n_plastic : array_like
+        The curve's rows after the initial state (fractions, MPa, counts).
+    branch : array_like of int, optional
+        The rows' branch codes: only loading rows count.
+    max_points : int
+    """
+    strain, stress = np.asarray(strain, float), np.asarray(stress, float)
+    n_plastic = np.asarray(n_plastic, float)
+    if branch is not None:
+        keep = np.asarray(branch) == BRANCH_LOADING
+        strain, stress, n_plastic = strain[keep], stress[keep], n_plastic[keep]
+    keep = strain > 0
+    return initial_modulus(log_strain(strain[keep]), stress[keep], n_plastic[keep],
+                           max_points=max_points)
+
+
+def static_damage(m_unload, m0: float):
+    """``d_static = 1 - M_unload / M0`` (fraction).
+
+    Parameters
+    ----------
+    m_unload : float or array_like
+        Unloading moduli, MPa.
+    m0 : float
+        The initial modulus, MPa, > 0, in the same strain measure.
+    """
+    if not (math.isfinite(m0) and m0 > 0):
+        raise ValueError(f"m0 = {m0!r} is invalid; allowed: a positive modulus (MPa)")
+    d = 1.0 - np.asarray(m_unload, float) / m0
+    return float(d) if d.ndim == 0 else d
+
+
+def cycle_table(branches: Sequence[CycleBranch], m0: float,
+                velocity_rows: Iterable[dict] | None = None,
+                n_fit: int | None = None, strain_tol: float = 1e-9) -> list[dict]:
+    """One row per cycle: strain, M_unload, d_static, d_ave and d_macro.
+
+    Parameters
+    ----------
+    branches : sequence of CycleBranch
+        From :func:`cycle_branches`.
+    m0 : float
+        The initial modulus, MPa (:func:`initial_log_modulus`).
+    velocity_rows : iterable of dict, optional
+        Rows of :func:`cemgran.measure.velocity_table` (``name``, ``strain``,
+        ``d_macro``): the one of the state stored at the cycle's start (named as
+        :func:`cemgran.config.state_name` names the cycle strain) gives d_macro; None
+        where that state was not probed.
+    n_fit : int, optional
+        Unloading rows fitted (:func:`unloading_modulus`).
+    strain_tol : float
+        How close, as a fraction, a velocity row's strain must be to a cycle's to stand for
+        it when its name does not match.
+
+    Returns
+    -------
+    list of dict
+        ``cycle``, ``strain`` (the start row's, fraction), ``state`` (the name of the state
+        at the start), ``M_unload_MPa``, ``M0_MPa``, ``d_static``, ``d_ave``, ``d_macro``
+        (None unprobed), ``bottom_strain`` and ``bottom_stress_fraction`` (the bottom's
+        σ_macro over the start's), ``n_fit``.
+    """
+    rows = list(velocity_rows or [])
+    out = []
+    for b in branches:
+        m = unloading_modulus(b.start_strain, b.start_stress, b.unload_strain,
+                              b.unload_stress, n_fit=n_fit)
+        name = state_name(b.start_strain)
+        probed = [r for r in rows if r.get("name") == name
+                  or abs(float(r.get("strain", math.nan)) - b.start_strain) <= strain_tol]
+        d_macro = probed[0].get("d_macro") if probed else None
+        out.append({
+            "cycle": b.index, "strain": b.start_strain, "state": name,
+            "M_unload_MPa": m, "M0_MPa": float(m0), "d_static": static_damage(m, m0),
+            "d_ave": b.start_d_ave, "d_macro": None if d_macro is None else float(d_macro),
+            "bottom_strain": float(b.unload_strain[-1]),
+            "bottom_stress_fraction": (float(b.unload_stress[-1] / b.start_stress)
+                                       if b.start_stress else math.nan),
+            "n_fit": n_fit if n_fit is not None else math.ceil(len(b.unload_strain) / 2),
+        })
+    return out
+
+
+def read_cycle_curve(path: str | Path) -> dict[str, np.ndarray | float]:
+    """The arrays of ``loading.h5`` the cycles need (the one I/O function here).
+
+    Returns
+    -------
+    dict
+        ``strain``, ``stress`` (σ_macro, MPa, compression positive), ``d_ave``,
+        ``n_plastic_bonds``, ``branch``, ``cycle`` (one value a row, the initial state
+        first) and ``M0_MPa`` (:func:`initial_log_modulus`); a loading without cycles has
+        every branch 0 and every cycle −1.
+    """
+    import h5py
+
+    from .store import macro_stress
+
+    with h5py.File(path, "r") as f:
+        c = f["curve"]
+        strain = c["strain"][:]
+        out = {"strain": strain, "stress": macro_stress(f), "d_ave": c["d_ave"][:],
+               "n_plastic_bonds": c["n_plastic_bonds"][:],
+               "branch": c["branch"][:] if "branch" in c else np.zeros(len(strain), int),
+               "cycle": c["cycle"][:] if "cycle" in c else np.full(len(strain), -1)}
+    out["M0_MPa"] = initial_log_modulus(out["strain"][1:], out["stress"][1:],
+                                        out["n_plastic_bonds"][1:], out["branch"][1:])
+    return out

@@ -1,0 +1,257 @@
+"""Unload-reload cycles: the step schedule, the unloading modulus of a homogeneous block
+against (1 − d)(λ + 2μ), and d_static on the small sample."""
+
+import math
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from cemgran.config import ConfigError, preset, validate, with_value
+from cemgran.cycles import (
+    cycle_branches,
+    cycle_table,
+    initial_log_modulus,
+    read_cycle_curve,
+    static_damage,
+    unloading_modulus,
+)
+from cemgran.loading import (
+    BRANCH_LOADING,
+    BRANCH_RELOADING,
+    BRANCH_UNLOADING,
+    cycle_schedule,
+    program_step_count,
+    read_curve,
+    state_steps,
+    step_branches,
+)
+
+HAVE_FREEFEM = shutil.which("FreeFem++") is not None
+needs_freefem = pytest.mark.skipif(not HAVE_FREEFEM, reason="FreeFem++ is not installed")
+
+
+def with_values(cfg, values):
+    for k, v in values.items():
+        cfg = with_value(cfg, k, v)
+    return validate(cfg)
+
+
+# ----------------------------------------------------------------------------- settings
+
+
+def test_no_preset_cycles_unless_asked():
+    for name in ("small", "paper", "paper-x", "block"):
+        cfg = preset(name)
+        assert cfg.loading.cycles == ()
+        assert program_step_count(cfg) == cfg.loading.n_steps
+        assert cycle_schedule(cfg) == []
+
+
+@pytest.mark.parametrize("key, value, allowed", [
+    ("loading.cycles", (0.02,), "final_strain"),
+    ("loading.cycles", (0.0,), "final_strain"),
+    ("loading.cycles", (0.008, 0.004), "increasing"),
+    ("loading.cycles", (0.004, 0.0041), "one load increment"),
+    ("loading.cycle_unload_fraction", 1.0, "0 <= value < 1"),
+    ("loading.cycle_unload_fraction", -0.1, "0 <= value < 1"),
+    ("loading.cycle_unload_strain", 0.005, "smallest cycle strain"),
+    ("loading.cycle_unload_steps", 1, "2 to 100"),
+    ("loading.cycle_reload_steps", 0, "1 to 100"),
+])
+def test_bad_cycle_settings_are_refused_naming_the_key(key, value, allowed):
+    cfg = with_value(preset("small"), "loading.cycles", (0.004, 0.008))
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as exc:
+        validate(with_value(cfg, key, value))
+    assert allowed in str(exc.value)
+
+
+def test_the_schedule_puts_each_cycle_after_its_load_step():
+    cfg = with_values(preset("small"), {"loading.cycles": (0.004, 0.008),
+                                        "loading.cycle_unload_steps": 4,
+                                        "loading.cycle_reload_steps": 3})
+    inc = cfg.loading.final_strain / cfg.loading.n_steps
+    c0, c1 = cycle_schedule(cfg)
+    assert (c0.load_step, c0.start, c0.bottom, c0.end) == (10, 10, 14, 17)
+    assert (c1.load_step, c1.start, c1.bottom, c1.end) == (20, 27, 31, 34)
+    assert program_step_count(cfg) == cfg.loading.n_steps + 2 * 7
+    branch, cycle = step_branches(cfg)
+    assert len(branch) == program_step_count(cfg) + 1
+    # between its cycles the program counts load steps as before
+    loads = np.nonzero(branch == BRANCH_LOADING)[0]
+    assert len(loads) == cfg.loading.n_steps + 1
+    np.testing.assert_array_equal(branch[c0.start + 1:c0.bottom + 1], BRANCH_UNLOADING)
+    np.testing.assert_array_equal(branch[c0.bottom + 1:c0.end + 1], BRANCH_RELOADING)
+    assert set(cycle[c1.start:c1.end + 1]) == {1} and cycle[c1.end + 1] == -1
+    # a state at a cycle strain is the one before unloading, the others keep their strain
+    steps = {name: step for step, name, _ in state_steps(cfg)}
+    assert steps["e0.0040"] == c0.start and steps["e0.0080"] == c1.start
+    assert steps["e0.0120"] == round(0.012 / inc) + 14
+
+
+# ----------------------------------------------------------------------------- numerics
+
+
+def elastic_branch(m, e0, s0, n):
+    """An unloading branch linear in the logarithmic strain: slope m from (e0, s0)."""
+    eps = np.linspace(e0, e0 * 0.6, n + 1)[1:]
+    return eps, s0 - m * (-np.log1p(-e0) + np.log1p(-eps))
+
+
+def test_unloading_modulus_is_the_slope_in_log_strain():
+    eps, sig = elastic_branch(5000.0, 0.03, 120.0, 6)
+    assert unloading_modulus(0.03, 120.0, eps, sig) == pytest.approx(5000.0, rel=1e-12)
+    # the engineering-strain slope would be higher by about 1/(1 - eps)
+    eng = np.polyfit(np.r_[0.03, eps[:3]], np.r_[120.0, sig[:3]], 1)[0]
+    assert eng / 5000.0 - 1 > 0.02
+    # only the top of the branch counts: a bottom that curves leaves it alone
+    bent = sig.copy()
+    bent[3:] -= 10.0 * np.arange(1, 4)
+    assert unloading_modulus(0.03, 120.0, eps, bent) == pytest.approx(5000.0, rel=1e-12)
+    assert unloading_modulus(0.03, 120.0, eps, bent, n_fit=6) > 5000.0 * 1.05
+    with pytest.raises(ValueError, match="n_fit = 7"):
+        unloading_modulus(0.03, 120.0, eps, sig, n_fit=7)
+
+
+def test_static_damage_and_the_table_join_the_waves_of_the_start_state():
+    assert static_damage(9000.0, 10000.0) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="m0 = 0"):
+        static_damage(9000.0, 0.0)
+    m0 = 10000.0
+    strain, stress, branch, cycle, d_ave = [0.0], [0.0], [0], [-1], [0.0]
+    for i, (e0, m) in enumerate([(0.004, 9500.0), (0.008, 9000.0)]):
+        s0 = m0 * -math.log1p(-e0)
+        eps, sig = elastic_branch(m, e0, s0, 4)
+        strain += [e0, *eps, *eps[::-1][1:], e0]
+        stress += [s0, *sig, *sig[::-1][1:], s0]
+        branch += [0] + [1] * 4 + [2] * 4
+        cycle += [i] * 9
+        d_ave += [0.001 * (i + 1)] * 9
+    branches = cycle_branches(strain, stress, branch, cycle, d_ave)
+    assert [b.index for b in branches] == [0, 1]
+    waves = [{"name": "e0.0080", "strain": 0.008, "d_macro": 0.12}]
+    rows = cycle_table(branches, m0, waves)
+    assert [r["state"] for r in rows] == ["e0.0040", "e0.0080"]
+    np.testing.assert_allclose([r["d_static"] for r in rows], [0.05, 0.1], rtol=1e-9)
+    assert [r["d_macro"] for r in rows] == [None, 0.12]
+    assert [r["d_ave"] for r in rows] == [0.001, 0.002]
+    assert rows[1]["bottom_strain"] == pytest.approx(0.008 * 0.6)
+
+
+def test_initial_log_modulus_takes_the_elastic_loading_rows():
+    e = np.linspace(1e-4, 2e-3, 20)
+    s = 8000.0 * -np.log1p(-e)
+    n_pl = (e > 1e-3).astype(int)
+    branch = np.zeros(20, int)
+    branch[5:8] = BRANCH_UNLOADING
+    s_cyc = s.copy()
+    s_cyc[5:8] *= 0.5     # unloading rows: left out
+    assert initial_log_modulus(e, s_cyc, n_pl, branch) == pytest.approx(8000.0, rel=1e-12)
+
+
+# ----------------------------------------------------------------------------- block
+
+
+def run_block(d, cycles, initial_damage=0.0, **over):
+    from cemgran.loading import load_stage
+    from cemgran.meshing import mesh_stage
+
+    cfg = with_values(preset("block"), {"loading.cycles": cycles,
+                                         "loading.cycle_unload_steps": 4,
+                                         "loading.cycle_reload_steps": 2, **over})
+    mesh_stage(cfg, d)
+    return cfg, load_stage(cfg, d, initial_damage=initial_damage)
+
+
+@pytest.fixture(scope="module")
+def block_monotonic(tmp_path_factory):
+    return run_block(tmp_path_factory.mktemp("block_mono"), ())
+
+
+@needs_freefem
+@pytest.mark.freefem
+@pytest.mark.parametrize("damage", [0.0, 0.3])
+def test_block_unloads_with_the_damaged_p_wave_modulus(tmp_path, damage, block_monotonic):
+    """Plane-strain oedometric elastic unloading of a homogeneous block: M_unload =
+    (1 − d)(λ + 2μ), from the elastic branch (2 %) and from the plastic plateau (5.5 %,
+    yield at 5.0 %, damage from 7.8 %). Measured deviation 4e-6 (the equilibrium tolerance
+    of the steps, 1e-6, and the plateau's flow within the first unloading increment); the
+    bound 1e-4 is 200 times finer than the bias ε of a slope against the engineering
+    strain."""
+    b = preset("block").bonds
+    cfg, path = run_block(tmp_path, (0.02, 0.055), initial_damage=damage,
+                          **{"loading.cycle_bottom_states": True})
+    c = read_cycle_curve(path)
+    rows = cycle_table(cycle_branches(c["strain"], c["stress"], c["branch"], c["cycle"],
+                                      c["d_ave"]), c["M0_MPa"])
+    assert [r["strain"] for r in rows] == pytest.approx([0.02, 0.055], abs=1e-12)
+    expected = (1 - damage) * (b.lame_lambda + 2 * b.lame_mu)
+    for r in rows:
+        assert r["M_unload_MPa"] == pytest.approx(expected, rel=1e-4)
+        assert r["d_ave"] == pytest.approx(damage, abs=1e-12)
+        # the depth was set by the trial increment: the bottom near half the stress
+        assert r["bottom_stress_fraction"] == pytest.approx(0.5, abs=0.02)
+    with h5py.File(path) as f:
+        assert f.attrs["completed"] == 1 and f.attrs["n_remeshes"] == 0
+        bottom = f["states/e0.0200-bottom"]
+        assert bottom.attrs["branch"] == "unloading" and bottom.attrs["cycle"] == 0
+        assert bottom.attrs["strain"] == pytest.approx(rows[0]["bottom_strain"], rel=1e-12)
+        assert f["states/e0.0300"].attrs["branch"] == "loading"
+        ss = f["states/e0.0300/stress"][:]
+    text = read_curve(path.parent / "loading" / "curve.txt")
+    assert set(text["branch"]) == {BRANCH_LOADING, BRANCH_UNLOADING, BRANCH_RELOADING}
+    if damage == 0:
+        # The cycles leave the monotonic loading as it was: the same rows to the bit up to
+        # the first cycle; after a cycle the same within the steps' equilibrium tolerance
+        # (relative residual 1e-6; measured 7.5e-7 after the elastic cycle, 3.9e-6 after
+        # the plastic one), the state at 3 % too.
+        _, mono = block_monotonic
+        m = read_cycle_curve(mono)
+        load = c["branch"] == BRANCH_LOADING
+        np.testing.assert_allclose(c["strain"][load], m["strain"], rtol=0, atol=1e-14)
+        first = int(np.argmax(c["cycle"][load] == 0)) + 1
+        np.testing.assert_array_equal(c["stress"][load][:first], m["stress"][:first])
+        np.testing.assert_allclose(c["stress"][load], m["stress"], rtol=1e-5)
+        with h5py.File(mono) as f:
+            np.testing.assert_allclose(ss, f["states/e0.0300/stress"][:], rtol=1e-5,
+                                       atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- small
+
+
+@pytest.fixture(scope="module")
+def small_cycles(tmp_path_factory):
+    from cemgran.loading import load_stage
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    d = tmp_path_factory.mktemp("small_cycles")
+    cfg = with_values(preset("small"), {
+        "loading.final_strain": 0.012, "loading.n_steps": 15,
+        "loading.states": (0.0, 0.004, 0.008, 0.012),
+        "loading.cycles": (0.004, 0.008, 0.012),
+        "loading.cycle_unload_steps": 4, "loading.cycle_reload_steps": 2})
+    pack_stage(cfg, d)
+    mesh_stage(cfg, d)
+    return cfg, load_stage(cfg, d)
+
+
+@needs_freefem
+@pytest.mark.freefem
+@pytest.mark.slow
+def test_small_static_damage_grows_with_the_strain(small_cycles):
+    cfg, path = small_cycles
+    c = read_cycle_curve(path)
+    rows = cycle_table(cycle_branches(c["strain"], c["stress"], c["branch"], c["cycle"],
+                                      c["d_ave"]), c["M0_MPa"])
+    assert len(rows) == len(cfg.loading.cycles)
+    d_static = [r["d_static"] for r in rows]
+    assert np.all(np.diff(d_static) > 0), d_static
+    assert d_static[-1] > 0
+    # the damage the bonds carry grows too, and the loading went on after every cycle
+    assert np.all(np.diff([r["d_ave"] for r in rows]) > 0)
+    with h5py.File(path) as f:
+        assert f.attrs["completed"] == 1
+        assert float(f["curve/strain"][-1]) == pytest.approx(cfg.loading.final_strain)
