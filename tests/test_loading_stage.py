@@ -225,55 +225,29 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
 
 
-def test_the_last_resort_commits_the_best_attempt_of_a_step_that_cannot_converge(tmp_path):
-    """A tolerance no iterate reaches (1e-300) on the two-bead case: every attempt fails
-    and the loading stops after ``max_cuts`` halvings, unless ``loading.unbalanced_residual``
-    lets it commit the best-balanced iterate of the increment's attempts (the full one and
-    its halving here), with that attempt's increment. Those are balanced to round-off, so
-    the curve committed so must be the converged one (a step's first guess would not be:
-    the bond yields over these steps)."""
+def test_a_step_no_halving_converges_stops_the_loading_after_max_cuts(tmp_path):
+    """A tolerance no iterate reaches (1e-300) on the two-bead case: the increment is
+    halved ``max_cuts`` times, each attempt failing, and the loading then stops with the
+    program's ERROR line; no step is ever committed out of balance."""
     from cemgran.freefem import FreeFemError
 
-    ref_cfg = two_bead_case(tmp_path / "ref", 0.04, **{"loading.tolerance": 1e-10})
-    with h5py.File(load_stage(ref_cfg, tmp_path / "ref")) as f:
-        ref = macro_stress(f)
-        assert f["curve/n_plastic_bonds"][-1] == 1, "the bond should have yielded"
-    over = {"loading.tolerance": 1e-300}
-    cfg = two_bead_case(tmp_path / "stop", 0.04, **over)
-    with pytest.raises(FreeFemError, match=r"ERROR step=1 strain=0 residual=\S+ cuts=2"):
-        load_stage(cfg, tmp_path / "stop", max_cuts=1)
-    d = tmp_path / "commit"
-    cfg = two_bead_case(d, 0.04, **over, **{"loading.unbalanced_residual": 1e-9})
-    path = load_stage(cfg, d, max_cuts=1)
+    d = tmp_path / "stop"
+    cfg = two_bead_case(d, 0.04, **{"loading.tolerance": 1e-300})
+    with pytest.raises(FreeFemError, match=r"ERROR step=1 strain=0 residual=\S+ cuts=3"):
+        load_stage(cfg, d, max_cuts=2)
     log = (d / "loading" / "freefem.log").read_text()
-    # each committed increment: the best residuals of its two attempts, the one committed
-    best = re.compile(r"WARNING step \d+: .* best (\S+)\)")
-    chosen = re.compile(r"committed unbalanced: the attempt of level (\d) at residual (\S+)")
-    committed, attempts = [], []
-    for line in log.splitlines():
-        if m := best.search(line):
-            attempts.append(float(m.group(1)))
-        if m := chosen.search(line):
-            # two attempts, or one where the increment before kept the halved size
-            assert len(attempts) in (1, 2)
-            level, res = int(m.group(1)), float(m.group(2))
-            assert res == pytest.approx(min(attempts), rel=1e-5)
-            committed.append((level, res))
-            attempts = []
-    with h5py.File(path) as f:
-        assert f.attrs["completed"] == 1
-        assert f.attrs["program_unbalanced"] == len(committed) >= cfg.loading.n_steps
-        stress, res = macro_stress(f), f["curve/residual"][:]
-        substeps = f["curve/substeps"][:]
-    # a step is one increment where the full one was committed, two where the half was
-    # (measured: always the half, whose round-off is the smaller)
-    levels = [lv for lv, _ in committed]
-    assert levels.count(0) == list(substeps).count(1)
-    assert levels.count(1) == 2 * list(substeps).count(2) > 0
-    assert (res < 1e-9).all()
-    # the converged curve, up to the halved increments' own difference (measured 1.6e-4:
-    # the viscous overstress and the objective update depend on the increment)
-    np.testing.assert_allclose(stress, ref, rtol=1e-3)
+    cuts = re.findall(r"WARNING step 1: no convergence in (\d+) iterations \(residual \S+, "
+                      r"best (\S+)\), cutting the increment", log)
+    # the whole increment and its two halvings, each given its iterations
+    assert len(cuts) == 3
+    assert all(int(n) >= cfg.loading.max_iterations for n, _ in cuts)
+    # each attempt's best iterate balances to round-off, not to the impossible tolerance
+    assert all(0 < float(best) < 1e-9 for _, best in cuts)
+    assert "committed" not in log
+    # no row: the step never completed an increment
+    rows = [ln for ln in (d / "loading" / "curve.txt").read_text().splitlines()
+            if ln.strip() and not ln.startswith("#")]
+    assert rows == []
 
 
 def squeezed_bond_case(root):
@@ -448,128 +422,6 @@ def test_a_remesh_alone_keeps_the_damage(tmp_path):
     assert np.all(change < 0.01), change
     np.testing.assert_allclose(r["d_int_balanced"], r["d_int_transferred"], rtol=1e-12)
     assert np.all(np.diff(d_ave) >= -1e-12)
-
-
-def test_halvings_that_stop_helping_commit_the_larger_increment_at_once(tmp_path):
-    """With ``loading.unbalanced_stagnation``, an attempt after a halving that balances no
-    better than that fraction of the kept attempt's ends the halvings: the kept attempt,
-    of the larger increment, is committed at once. On the two-bead case at a tolerance no
-    iterate reaches, every halving balances only to round-off like the full increment;
-    with a fraction of 1e-30 no halving counts as helping, so every increment is
-    committed whole after one halving, however many ``max_cuts`` allows (six here, which
-    the last resort alone would go through at every increment)."""
-    d = tmp_path / "stagnant"
-    over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
-            "loading.unbalanced_stagnation": 1e-30}
-    cfg = two_bead_case(d, 0.04, **over)
-    path = load_stage(cfg, d, max_cuts=6)
-    log = (d / "loading" / "freefem.log").read_text()
-    tried = re.compile(r"WARNING step \d+: no convergence in \d+ iterations")
-    chosen = re.compile(r"committed unbalanced: the attempt of level (\d) at residual \S+"
-                        r" \(halving stopped helping\)")
-    attempts, levels = 0, []
-    for line in log.splitlines():
-        if tried.search(line):
-            attempts += 1
-        if m := chosen.search(line):
-            assert attempts == 2          # the whole increment and one halving
-            levels.append(int(m.group(1)))
-            attempts = 0
-    assert levels == [0] * cfg.loading.n_steps
-    with h5py.File(path) as f:
-        assert f.attrs["completed"] == 1
-        assert f.attrs["program_unbalanced"] == f.attrs["program_unbalanced_stagnant"] \
-            == cfg.loading.n_steps
-        assert (f["curve/substeps"][:] == 1).all()
-        assert (f["curve/residual"][:] < 1e-9).all()
-
-
-def test_halvings_below_the_stagnation_floor_go_on_to_the_last_cut(tmp_path):
-    """With ``loading.unbalanced_stagnation_floor`` above every residual the case reaches,
-    halvings never count as not helping: each increment goes through all ``max_cuts``
-    halvings, as without the rule, before the last resort commits it (the floor is there
-    because ``paper-x``'s step 36, committed after one halving at 1.33e-3 with no floor,
-    converges after five cuts). The same case as the test above, where every increment
-    stops after one."""
-    d = tmp_path / "floor"
-    over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
-            "loading.unbalanced_stagnation": 1e-30,
-            "loading.unbalanced_stagnation_floor": 5e-10}
-    cfg = two_bead_case(d, 0.04, **over)
-    path = load_stage(cfg, d, max_cuts=3)
-    log = (d / "loading" / "freefem.log").read_text()
-    tried = re.compile(r"WARNING step \d+: no convergence in \d+ iterations")
-    chosen = re.compile(r"committed unbalanced: the attempt of level (\d) at residual (\S+)")
-    attempts, commits = 0, 0
-    for line in log.splitlines():
-        if tried.search(line):
-            attempts += 1
-        if m := chosen.search(line):
-            assert "stopped helping" not in line
-            assert attempts == 4          # the whole increment and three halvings
-            assert float(m.group(2)) < 5e-10
-            commits += 1
-            attempts = 0
-    assert commits >= cfg.loading.n_steps
-    with h5py.File(path) as f:
-        assert f.attrs["completed"] == 1
-        assert f.attrs["program_unbalanced_stagnant"] == 0
-        assert f.attrs["program_unbalanced"] == commits
-
-
-def test_an_unbalanced_attempt_that_would_crush_the_mesh_is_not_committed_again(tmp_path):
-    """The last resort commits the kept attempt; when its move would distort the mesh the
-    increment is halved and tried again. The kept attempt must not come back at the end
-    of those halvings: kept, it would come back after the halvings of every retry, for
-    ever (``paper-x``'s step 98 with ``-unbalanced-residual 0.03``). Here every move
-    counts as distorting (a distortion ratio of 1 - 1e-6): the loading stops on the
-    cuts, no kept attempt committed twice."""
-    from cemgran.freefem import FreeFemError
-
-    d = tmp_path / "crush"
-    over = {"loading.tolerance": 1e-300, "loading.unbalanced_residual": 1e-9,
-            "loading.timeout_s": 60.0}
-    cfg = two_bead_case(d, 0.04, **over)
-    with pytest.raises(FreeFemError, match=r"ERROR step=1 "):
-        load_stage(cfg, d, max_cuts=2, distort_ratio=1 - 1e-6)
-    log = (d / "loading" / "freefem.log").read_text()
-    commits = re.findall(r"committed unbalanced: the attempt of level (\d) at residual (\S+)",
-                         log)
-    # measured: levels 1, 2, then 2 after a re-mesh, each its own attempt; without the
-    # rule the level-1 attempt came back 119 times in the 60 s before the timeout
-    assert 1 <= len(commits) == len(set(commits)) <= 4, commits
-    assert "the move would distort the mesh" in log
-
-
-def test_a_step_whose_halvings_all_fail_erodes_what_its_converged_move_crushed(tmp_path):
-    """As in ``paper-x``'s step 98, the whole increment converges but its move inverts a
-    bond triangle, and every halving, started afresh, fails to converge. The last resort
-    erodes what the converged move would crush and tries that increment again. Here the
-    halvings are made to fail (``fail_after_crush``) on the squeezed bond: without the
-    rule the loading stops at the first crush; with it the crushed rim is eroded and the
-    loading goes on past the last step completed before the crush (measured: the crush
-    in step 11, the loading on to 1.003 %)."""
-    from cemgran.loading import LoadingIncomplete
-
-    cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.05)
-    with pytest.raises(LoadingIncomplete) as info:
-        load_stage(cfg, tmp_path, body_contact=False, fail_after_crush=True)
-    log = (tmp_path / "loading" / "freefem.log").read_text()
-    first = re.search(r"WARNING step (\d+): the move would distort the mesh", log)
-    assert first, "the case should crush the bond"
-    first_step = int(first.group(1))
-    rescues = log.count("erosion: no halving converged; the converged attempt of level")
-    assert rescues >= 1
-    with h5py.File(info.value.path) as f:
-        strain = f["curve/strain"][:]
-        assert int(f.attrs["program_crush_retries"]) >= 1
-        assert int(f.attrs["program_eroded"]) > 0
-        assert f["curve/eroded_area"][-1] > 0
-    # past the last step completed before the first crush, every halving of it failing
-    assert strain[-1] > strain[first_step - 1]
-    # each rescue erodes (the only erosions here: no sliver erosion in this case)
-    assert "slivers of quality" not in log
-    assert int(re.search(r"crush_retries=(\d+)", log).group(1)) == log.count("erosion: removed")
 
 
 def test_a_resumed_loading_drops_the_states_and_probes_of_an_earlier_stop(tmp_path):
