@@ -18,6 +18,11 @@ through :func:`cemgran.freefem.run`, parses what it writes and stores ``DIR/load
     damage.txt}`` (the wave stage's input) and a binary ``state.vtu`` for ParaView, all
     of them in the series ``DIR/loading/states.pvd`` (time = the strain).
 
+``contact/first_step, bodies``
+    the pairs of bodies (region tags: beads from 1, bonds from 100001) that came into
+    contact, each once, from its first step; the root attributes ``contact_body_pairs``
+    (how many) and ``contact_bead_pairs`` (of them, bead against bead).
+
 Every dataset with a unit has a ``units`` attribute (``"1"``: a dimensionless fraction);
 the root attribute ``stress_sign`` says the convention (``"tension positive"``).
 
@@ -800,6 +805,58 @@ def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
     return [r for r in rows if r["step"] <= last_step]
 
 
+# The pairs of bodies that came into contact, one line each (edp/contact.idp,
+# ContactRecordBodies).
+CONTACT_BODIES_FILE = "contact_bodies.txt"
+
+
+def read_contact_bodies(path: Path, last_step: int) -> np.ndarray:
+    """The distinct pairs of bodies that came into contact, up to ``last_step``.
+
+    Each line of ``path`` is ``step tagA tagB`` (region tags, tagA < tagB: beads from 1,
+    bonds from 100001), written by the program the first time in its run that a node of
+    one body carries a contact force on the other's surface at the end of an accepted
+    increment. A resumed run writes again the pairs it meets anew: each pair is kept once,
+    at its first step. A line cut by a kill is skipped.
+
+    Parameters
+    ----------
+    path : Path
+        ``DIR/loading/contact_bodies.txt`` (missing: no contact, or no body contact).
+    last_step : int
+        The last step of the curve; later lines (of an attempt that went further before a
+        resume) are left out.
+
+    Returns
+    -------
+    ndarray
+        ``(n, 3)`` int64 rows ``(first_step, tagA, tagB)``, by first step then tags.
+    """
+    first: dict[tuple[int, int], int] = {}
+    if path.is_file():
+        for line in path.read_text(errors="replace").splitlines():
+            parts = line.split()
+            if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts):
+                continue
+            step, a, b = (int(p) for p in parts)
+            if step <= last_step:
+                key = (min(a, b), max(a, b))
+                first[key] = min(step, first.get(key, step))
+    rows = sorted((step, a, b) for (a, b), step in first.items())
+    return np.array(rows, dtype=np.int64).reshape(-1, 3)
+
+
+def truncate_contact_bodies(path: Path, last_step: int) -> None:
+    """Keep the lines of ``path`` of steps <= ``last_step`` (before a resume from that
+    step's checkpoint: the resumed run writes the pairs of the later steps again)."""
+    if not path.is_file():
+        return
+    keep = [ln for ln in path.read_text(errors="replace").splitlines()
+            if len(ln.split()) == 3 and ln.split()[0].isdigit()
+            and int(ln.split()[0]) <= last_step]
+    atomic_write_text(path, "".join(ln + "\n" for ln in keep))
+
+
 def write_curve_branches(g, cfg: RunConfig, curve: dict[str, np.ndarray]) -> None:
     """``curve/branch`` and ``curve/cycle`` beside the other rows (the initial state first):
     each row's branch code (``BRANCHES``: 0 loading, 1 unloading, 2 reloading) and its cycle
@@ -896,6 +953,17 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         for key in ("d_int_before", "d_int_transferred", "d_int_balanced"):
             set_units(rg[key], "mm2")
         set_units(rg["residual"], "1")
+        bodies = read_contact_bodies(work / CONTACT_BODIES_FILE, int(curve["step"][-1]))
+        cg = f.create_group("contact")
+        cg.attrs["description"] = ("one row per pair of bodies (region tags) that came into "
+                                   "contact: a node of one carrying a contact force on the "
+                                   "other's surface at the end of an accepted increment, "
+                                   "from its first step")
+        cg["first_step"] = bodies[:, 0]
+        cg["bodies"] = bodies[:, 1:]
+        bond_tag0 = int(_labels(run_dir).get("bond_tag0", BOND_TAG0))
+        f.attrs["contact_body_pairs"] = len(bodies)
+        f.attrs["contact_bead_pairs"] = int((bodies[:, 1:] < bond_tag0).all(axis=1).sum())
         sg = f.create_group("states")
         stored = [(step, name, s, False) for step, name, s in state_steps(cfg)]
         # A cycle's bottom is stored at the strain it reached (from its fields.txt).
@@ -1068,10 +1136,12 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
             shutil.rmtree(work / sub, ignore_errors=True)
             (work / sub).mkdir(parents=True)
         (work / "curve.txt").unlink(missing_ok=True)
+        (work / CONTACT_BODIES_FILE).unlink(missing_ok=True)
         atomic_write_text(stamp, sha + "\n")
         args: tuple[str, ...] = ()
     else:
         truncate_curve(work / "curve.txt", start)
+        truncate_contact_bodies(work / CONTACT_BODIES_FILE, start)
         remove_stop_states(cfg, work)
         args = ("-restart", str(start))
     t0 = time.monotonic()

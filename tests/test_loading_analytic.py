@@ -12,10 +12,12 @@ from cemgran.loading import (
     initial_modulus,
     latest_checkpoint,
     oedometer_analytic,
+    read_contact_bodies,
     read_curve,
     render_program,
     state_steps,
     template_context,
+    truncate_contact_bodies,
     truncate_curve,
     yield_radius_factor,
 )
@@ -201,3 +203,19 @@ def test_every_preset_renders_one_step_control_without_path_specific_rules(tmp_p
     for removed in ("sliver_quality", "contact_geometric", "fail_after_crush"):
         with pytest.raises(TypeError, match=removed):
             template_context(preset(name), tmp_path, **{removed: 0})
+
+
+def test_the_contact_pairs_of_bodies_are_counted_once_from_their_first_step(tmp_path):
+    """contact_bodies.txt as a resumed run leaves it: each attempt writes the pairs it meets
+    anew (the second from its checkpoint at step 10), a kill cuts a line. Each pair counts
+    once, from its first step; the lines past the curve's last step do not count."""
+    path = tmp_path / "contact_bodies.txt"
+    path.write_text("3 7 100012\n8 7 12\n12 100012 7\n"     # first attempt
+                    "11 7 12\n12 7 100012\n15 3 100400\n17 4")  # resumed; cut line
+    got = read_contact_bodies(path, last_step=16)
+    np.testing.assert_array_equal(got, [[3, 7, 100012], [8, 7, 12], [15, 3, 100400]])
+    assert read_contact_bodies(path, last_step=5).tolist() == [[3, 7, 100012]]
+    assert read_contact_bodies(tmp_path / "none.txt", 10).shape == (0, 3)
+    # before a resume from step 10: the lines of the steps after it go
+    truncate_contact_bodies(path, 10)
+    assert path.read_text() == "3 7 100012\n8 7 12\n"

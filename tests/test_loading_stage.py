@@ -291,6 +291,7 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
         assert f["curve/strain"][-1] == pytest.approx(stop.strain)
         assert np.isfinite(f["curve/body_contacts"][:]).all()
         assert (f["curve/body_contacts"][:] == 0).all()
+        assert f.attrs["contact_body_pairs"] == 0 and f["contact/bodies"].shape == (0, 2)
         # the state it stopped in is kept as a state to probe, at the strain the ERROR
         # line gives (the step's increments committed before the stop included)
         name = f.attrs["stop_state"]
@@ -352,7 +353,18 @@ def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
     assert reached > 0.02
     with h5py.File(path) as f:
         contacts = f["curve/body_contacts"][:]
+        steps = f["curve/step"][:]
+        pairs = {tuple(int(t) for t in b) for b in f["contact/bodies"][:]}
+        first = f["contact/first_step"][:]
+        n_pairs, n_bead_pairs = f.attrs["contact_body_pairs"], f.attrs["contact_bead_pairs"]
     assert contacts.max() > 0, "the cement should have come into contact with a bead"
+    # the pairs of bodies that came into contact: the bond (100001) with one or both of
+    # its beads (1, 2), each once; the beads themselves never meet through the bond
+    assert pairs and pairs <= {(1, 100001), (2, 100001)}
+    assert n_pairs == len(pairs) == len(first) and n_bead_pairs == 0
+    # first met at the end of an accepted increment: no later than the first step whose
+    # last increment ends with a pair active
+    assert 1 <= first.min() <= steps[np.argmax(contacts > 0)]
 
 
 # ----------------------------------------------------------------------------- small packing
