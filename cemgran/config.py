@@ -350,7 +350,7 @@ class ProbeConfig:
         pulse, σ_xy recorded: Vs and Vp/Vs, ``docs/shear-waves.md``), each probed at every
         state, frequency and direction. Default ``("P",)``: the paper's probes only, so a
         preset probes what it did before and costs what it did; an S probe's record
-        covers 3 transits at the slowest S speed, about twice as many time steps as a P
+        covers 3 transits at the slowest S speed, 1.7 to 1.9 times the time steps of a P
         probe's (the cement's S speed is half its P speed).
     states : tuple of str
         Names of states to probe; empty means every stored state.

@@ -7,8 +7,9 @@ obspy keeps seconds. A cemgran Trace keeps **real seconds**: ``sampling_rate`` i
 standing for the excitation, lapse time 0) plus ``time_us[0]·1e-6`` s. ``UTCDateTime``
 rounds to 1 ns, so the exact first-sample time is also kept in ``stats.cemgran.t0_us``
 (:func:`trace_time_us` uses it). ``stats.cemgran`` carries the receiver position (mm),
-its bead, the state, strain, frequency (MHz), direction and sample thickness (mm).
-The data unit is MPa (σ_nn, tension > 0).
+its bead, the state, strain, frequency (MHz), direction, polarisation and sample
+thickness (mm). The data unit is MPa, tension > 0: σ_nn of a P probe (channel ``SYY`` or
+``SXX``), σ_xy of an S probe (channel ``SXY``).
 
 Export
 ------
@@ -128,7 +129,9 @@ def _as_probe(probe: ProbeData | str | Path) -> ProbeData:
     return probe if isinstance(probe, ProbeData) else read_probe(probe)
 
 
-def _channel(direction: str) -> str:
+def _channel(direction: str, polarisation: str = "P") -> str:
+    if str(polarisation) == "S":
+        return "SXY"                                    # σ_xy, whatever the direction
     d = str(direction).upper()[:1] or "Y"
     return f"S{d}{d}"                                   # σ_yy → "SYY"
 
@@ -140,10 +143,11 @@ def _stats(p: ProbeData, station: str, extra: dict) -> dict:
                      "state": str(a.get("state", "")), "strain": float(a.get("strain", np.nan)),
                      "frequency_MHz": float(a.get("frequency_MHz", np.nan)),
                      "direction": str(a.get("direction", "")),
+                     "polarisation": str(a.get("polarisation", "P")),
                      "thickness_mm": float(a.get("thickness_mm", np.nan)),
                      "probe": p.path, **extra})
     return {"network": NETWORK, "station": station, "location": "",
-            "channel": _channel(a.get("direction", "y")),
+            "channel": _channel(a.get("direction", "y"), a.get("polarisation", "P")),
             "sampling_rate": 1e6 / p.dt_us,
             "starttime": EPOCH + t0 * 1e-6, "cemgran": cg}
 

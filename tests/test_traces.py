@@ -77,6 +77,19 @@ def test_probe_to_stream_one_trace_per_receiver_in_real_seconds(probe):
     np.testing.assert_array_equal(src.data, p.source)
 
 
+def test_an_s_probe_streams_as_sigma_xy(tmp_path):
+    t = DT * np.arange(1, NT + 1)
+    src = np.sin(2 * np.pi * 1.5 * t) * (t < 1 / 1.5)
+    path = write_probe_fixture(tmp_path / "s.h5", np.vstack([src, src]), t, [0.5, 1.5],
+                               [0, 1], src, direction="x", polarisation="S")
+    st = traces.probe_to_stream(path)
+    assert [tr.id for tr in st] == ["CG.R0000..SXY", "CG.R0001..SXY"]
+    assert st[0].stats.cemgran.polarisation == "S"
+    # a P probe written before polarisations existed streams as the P probe it is
+    assert traces.probe_to_stream(write_probe_fixture(
+        tmp_path / "p.h5", [src], t, [0.5], [0], src, direction="x"))[0].id == "CG.R0000..SXX"
+
+
 def test_summed_trace_and_bead_gathers(probe):
     p = traces.read_probe(probe)
     s = traces.summed_trace(probe)
