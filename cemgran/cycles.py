@@ -6,8 +6,8 @@ reloads it (``docs/cycles.md``); the curve's ``branch`` (0 loading, 1 unloading,
 ``curve/cycle`` of ``loading.h5``). This module measures, per cycle:
 
 * ``M_unload``, MPa: the slope of the unloading branch, σ_macro against the logarithmic
-  strain ``e = -ln(1 - ε)``, fitted by least squares over the top of the branch
-  (:func:`unloading_modulus`);
+  strain ``e = -ln(1 - ε)``, fitted by least squares over the first rows of the branch
+  (:func:`unloading_modulus`, which says which and why);
 * ``d_static = 1 - M_unload / M0`` (:func:`static_damage`), ``M0`` the initial modulus in
   the same strain measure (:func:`initial_log_modulus`);
 
@@ -36,7 +36,8 @@ import numpy as np
 from .config import state_name
 from .loading import BRANCH_LOADING, BRANCH_RELOADING, BRANCH_UNLOADING, initial_modulus
 
-__all__ = ["CycleBranch", "cycle_branches", "cycle_table", "initial_log_modulus",
+__all__ = ["CycleBranch", "cycle_branches", "cycle_table", "default_fit_rows",
+           "initial_log_modulus",
            "log_strain", "read_cycle_curve", "static_damage", "unloading_modulus"]
 
 
@@ -115,15 +116,25 @@ def cycle_branches(strain, stress, branch, cycle, d_ave=None) -> list[CycleBranc
     return out
 
 
+def default_fit_rows(n_rows: int) -> int:
+    """The unloading rows :func:`unloading_modulus` fits by default: the upper half of the
+    branch, rounded up, at least 2 (a slope needs two)."""
+    return max(2, math.ceil(n_rows / 2))
+
+
 def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
-                      n_fit: int | None = None) -> float:
+                      n_fit: int | None = None, include_start: bool = False) -> float:
     """The static unloading modulus M_unload, MPa, of one unloading branch.
 
-    The least-squares slope of σ_macro against the logarithmic strain over the cycle's
-    start and the first ``n_fit`` unloading rows: the top of the branch, where the
-    unloading is elastic. Lower down a granular sample's branch curves as grain-wall and
-    grain-grain contacts open and, near zero stress, as stressed bonds flow back; its
-    slope there is no longer the elastic modulus of the state the cycle started from.
+    The least-squares slope of σ_macro against the logarithmic strain over the first
+    ``n_fit`` unloading rows: the top of the branch, where the unloading is elastic. Lower
+    down a granular sample's branch curves as grain-wall contacts open; its slope there is
+    no longer the elastic modulus of the state the cycle started from (on ``small`` at
+    1.2 % the slope between successive rows falls from 19.4 to 15.1 GPa over the branch).
+    The cycle's start is left out by default: the first unloading increment also relaxes
+    the viscous overstress of the bonds that were flowing (``loading.viscosity_MPa``), a
+    drop that is not elastic (on ``small`` at 0.4 % the slope of that increment is 11 %
+    above the next one's; on the rate-independent block the two are equal).
 
     Parameters
     ----------
@@ -132,8 +143,10 @@ def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
     strain, stress : array_like
         The unloading rows from the top down (fractions, MPa).
     n_fit : int, optional
-        Unloading rows fitted, 1 to their number; default half of them, rounded up (the
-        upper half of the branch).
+        Unloading rows fitted, from the first; 2 to their number (1 with
+        ``include_start``); default :func:`default_fit_rows`.
+    include_start : bool
+        Fit the cycle's start row too.
 
     Returns
     -------
@@ -145,12 +158,15 @@ def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
         raise ValueError(f"strain and stress must be unloading rows of equal length (got "
                          f"{len(strain)} and {len(stress)})")
     if n_fit is None:
-        n_fit = math.ceil(len(strain) / 2)
-    if not (isinstance(n_fit, (int, np.integer)) and 1 <= n_fit <= len(strain)):
-        raise ValueError(f"n_fit = {n_fit!r} is invalid; allowed: an integer from 1 to the "
-                         f"{len(strain)} unloading rows")
+        n_fit = min(default_fit_rows(len(strain)), len(strain))
+    low = 1 if include_start else 2
+    if not (isinstance(n_fit, (int, np.integer)) and low <= n_fit <= len(strain)):
+        raise ValueError(f"n_fit = {n_fit!r} is invalid; allowed: an integer from {low} to "
+                         f"the {len(strain)} unloading rows")
     e = log_strain(np.concatenate([[start_strain], strain[:n_fit]]))
     s = np.concatenate([[start_stress], stress[:n_fit]])
+    if not include_start:
+        e, s = e[1:], s[1:]
     if np.ptp(e) <= 0:
         raise ValueError(f"the unloading rows from strain {start_strain} do not move the "
                          "strain: no slope")
@@ -242,7 +258,7 @@ def cycle_table(branches: Sequence[CycleBranch], m0: float,
             "bottom_strain": float(b.unload_strain[-1]),
             "bottom_stress_fraction": (float(b.unload_stress[-1] / b.start_stress)
                                        if b.start_stress else math.nan),
-            "n_fit": n_fit if n_fit is not None else math.ceil(len(b.unload_strain) / 2),
+            "n_fit": n_fit if n_fit is not None else default_fit_rows(len(b.unload_strain)),
         })
     return out
 
