@@ -218,6 +218,34 @@ def test_block_unloads_with_the_damaged_p_wave_modulus(tmp_path, damage, block_m
                                        atol=1e-6)
 
 
+@needs_freefem
+@pytest.mark.freefem
+def test_a_resumed_loading_replays_the_whole_cycle(tmp_path):
+    """Checkpoints are written on load steps only: resumed from the one at a cycle's start,
+    the loading does the cycle again and ends with the uninterrupted run's curve."""
+    from cemgran.loading import latest_checkpoint, load_stage
+
+    cfg, path0 = run_block(tmp_path, (0.02, 0.055))
+    work = tmp_path / "loading"
+    start = cycle_schedule(cfg)[0].start
+    branch, _ = step_branches(cfg)
+    ckpts = sorted(int(p.name.split("_")[1]) for p in (work / "ckpt").glob("step_*"))
+    assert ckpts and all(branch[k] == BRANCH_LOADING for k in ckpts)
+    assert start in ckpts
+    with h5py.File(path0) as f:
+        stress0 = f["curve/stress"][:]
+        branch0 = f["curve/branch"][:]
+    for k in ckpts:
+        if k > start:
+            shutil.rmtree(work / "ckpt" / f"step_{k}")
+    assert latest_checkpoint(work) == start
+    path = load_stage(cfg, tmp_path, resume=True)
+    with h5py.File(path) as f:
+        assert f.attrs["resumed_from_step"] == start
+        np.testing.assert_array_equal(f["curve/branch"][:], branch0)
+        np.testing.assert_allclose(f["curve/stress"][:], stress0, rtol=1e-13)
+
+
 # ----------------------------------------------------------------------------- small
 
 
