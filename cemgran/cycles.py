@@ -36,8 +36,8 @@ import numpy as np
 from .config import state_name
 from .loading import BRANCH_LOADING, BRANCH_RELOADING, BRANCH_UNLOADING, initial_modulus
 
-__all__ = ["CycleBranch", "cycle_branches", "cycle_table", "default_fit_rows",
-           "initial_log_modulus",
+__all__ = ["CycleBranch", "cycle_branches", "cycle_table", "cycles_markdown",
+           "default_fit_rows", "initial_log_modulus", "loading_cycle_table",
            "log_strain", "read_cycle_curve", "static_damage", "unloading_modulus"]
 
 
@@ -288,3 +288,44 @@ def read_cycle_curve(path: str | Path) -> dict[str, np.ndarray | float]:
     out["M0_MPa"] = initial_log_modulus(out["strain"][1:], out["stress"][1:],
                                         out["n_plastic_bonds"][1:], out["branch"][1:])
     return out
+
+
+def loading_cycle_table(path: str | Path, velocity_rows: Iterable[dict] | None = None,
+                        n_fit: int | None = None) -> list[dict]:
+    """:func:`cycle_table` of a run's ``loading.h5`` (empty without cycles).
+
+    Parameters
+    ----------
+    path : path-like
+        The ``loading.h5``.
+    velocity_rows : iterable of dict, optional
+        The run's :func:`cemgran.measure.velocity_table` rows along the loading axis, for
+        d_macro.
+    n_fit : int, optional
+        Unloading rows fitted (:func:`unloading_modulus`).
+    """
+    c = read_cycle_curve(path)
+    branches = cycle_branches(c["strain"], c["stress"], c["branch"], c["cycle"], c["d_ave"])
+    return cycle_table(branches, float(c["M0_MPa"]), velocity_rows, n_fit=n_fit)
+
+
+def cycles_markdown(rows: Sequence[dict]) -> str:
+    """The cycle table as Markdown (strains and damages in %, moduli in GPa); "" without
+    cycles."""
+    if not rows:
+        return ""
+
+    def pct(v):
+        return "—" if v is None else f"{100 * v:.3f}"
+
+    out = ["## Unload-reload cycles", "",
+           f"M0 = {rows[0]['M0_MPa'] / 1e3:.3f} GPa (log strain); M_unload fitted to the "
+           "upper half of each unloading branch (docs/cycles.md).", "",
+           "| cycle | strain (%) | M_unload (GPa) | d_static (%) | d_macro (%) | d_ave (%) | "
+           "bottom strain (%) | bottom / start stress |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        out.append(f"| {r['cycle']} | {100 * r['strain']:.3f} | {r['M_unload_MPa'] / 1e3:.3f} "
+                   f"| {pct(r['d_static'])} | {pct(r['d_macro'])} | {pct(r['d_ave'])} | "
+                   f"{100 * r['bottom_strain']:.3f} | {r['bottom_stress_fraction']:.3f} |")
+    return "\n".join(out) + "\n"

@@ -12,7 +12,9 @@ from cemgran.config import ConfigError, preset, validate, with_value
 from cemgran.cycles import (
     cycle_branches,
     cycle_table,
+    cycles_markdown,
     initial_log_modulus,
+    loading_cycle_table,
     read_cycle_curve,
     static_damage,
     unloading_modulus,
@@ -208,6 +210,8 @@ def test_block_unloads_with_the_damaged_p_wave_modulus(tmp_path, damage, block_m
         # the plastic one), the state at 3 % too.
         _, mono = block_monotonic
         m = read_cycle_curve(mono)
+        assert loading_cycle_table(mono) == [] and cycles_markdown([]) == ""
+        assert "| 1 | 5.500 | 5.186 |" in cycles_markdown(loading_cycle_table(path))
         load = c["branch"] == BRANCH_LOADING
         np.testing.assert_allclose(c["strain"][load], m["strain"], rtol=0, atol=1e-14)
         first = int(np.argmax(c["cycle"][load] == 0)) + 1
