@@ -12,11 +12,16 @@ through :func:`cemgran.freefem.run`, parses what it writes and stores ``DIR/load
     (``stress`` = −F/L in MPa, tension positive as every stress of the file: the paper's
     σ_macro is ``-stress``, :func:`cemgran.store.macro_stress`); the solver's counters
     (``iterations``, ``residual``...) one row per load step against the scale ``step``;
+    with ``loading.cycles``, ``curve/branch`` (0 loading, 1 unloading, 2 reloading) and
+    ``curve/cycle`` say which rows are a cycle's (:func:`cycle_schedule`,
+    ``docs/cycles.md``): the rows with ``branch == 0`` are the monotonic curve;
 ``states/<name>``
     the deformed mesh with its regions, P1dc damage, plastic strain and stress, and the
     damage integral of every bond; beside it ``DIR/loading/states/<name>/{mesh.msh,
     damage.txt}`` (the wave stage's input) and a binary ``state.vtu`` for ParaView, all
-    of them in the series ``DIR/loading/states.pvd`` (time = the strain).
+    of them in the series ``DIR/loading/states.pvd`` (time = the strain). Each has the
+    attributes ``branch`` and ``cycle`` of its step; with ``loading.cycle_bottom_states``
+    the bottom of a cycle is stored too, as ``<state>-bottom`` at the strain it reached;
 
 ``contact/first_step, bodies``
     the pairs of bodies (region tags: beads from 1, bonds from 100001) that came into
@@ -1206,7 +1211,8 @@ __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_la
            "template_context", "load_stage", "read_curve", "read_state_fields",
            "state_file_strain",
            "write_loading_h5", "adopt_stop_state", "remove_stop_states", "program_counts",
-           "latest_checkpoint", "state_steps",
+           "latest_checkpoint", "state_steps", "BRANCHES", "Cycle", "cycle_schedule",
+           "program_step", "program_step_count", "step_branches", "bottom_states",
            "initial_modulus",
            "von_mises", "write_vtu"]
 
