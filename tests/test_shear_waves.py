@@ -250,6 +250,7 @@ def small_shear(tmp_path_factory):
 
     cfg = preset("small")
     for key, value in (("loading.final_strain", 0.002), ("loading.n_steps", 2),
+                       ("loading.checkpoint_every", 2),
                        ("loading.states", (0.0, 0.002)), ("probe.polarisations", ("P", "S")),
                        ("probe.n_receivers", 50)):
         cfg = with_value(cfg, key, value)
