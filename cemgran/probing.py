@@ -1116,7 +1116,7 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
     pdir = probe_dir(out_dir, state, f, direction, polarisation)
     pdir = pdir.with_name(pdir.name + tag)
     label = {"state": state, "frequency": f"{f:g}", "direction": direction,
-             **({"polarisation": "S"} if polarisation == "S" else {})}
+             **_shear_label(polarisation)}
     key = probe_key(kwargs, energy_every=energy_every, snapshot_steps=list(snap_steps))
     done = pdir / "probe.h5"
     if done.is_file():
@@ -1260,6 +1260,12 @@ def probe_tasks(cfg: RunConfig, out_dir: str | Path) -> list[tuple[str, float, s
             states.insert(0, "initial")
     return [(s, float(f), d, pol) for s in states for pol in cfg.probe.polarisations
             for f in cfg.probe.frequencies_MHz for d in cfg.probe.directions]
+
+
+def _shear_label(polarisation: str = "P") -> dict:
+    """The progress label's polarisation: shown for an S probe only, so that the P probes'
+    lines read as they did."""
+    return {"polarisation": "S"} if polarisation == "S" else {}
 
 
 def _probe_worker(args) -> str:
@@ -1429,14 +1435,14 @@ def probe_all(cfg: RunConfig, out_dir: str | Path, jobs: int = 1,
         _probe_worker, lambda args: probe_stage(*args[:5], progress=progress,
                                                 polarisation=args[5]),
         [((cfg, str(out_dir), s, f, d, pol),
-          {"state": s, "frequency": f"{f:g}", "direction": d, "polarisation": pol})
+          {"state": s, "frequency": f"{f:g}", "direction": d, **_shear_label(pol)})
          for s, f, d, pol in tasks], jobs, progress)
     refs = reference_tasks(paths)
     return paths + [r for r in _run_tasks(
         _reference_worker, lambda args: _reference_or_none(args, progress=progress),
         [((cfg, str(out_dir), *ref), {"state": "initial" + reference_tag(ref[2]),
                                       "frequency": f"{ref[0]:g}", "direction": ref[1],
-                                      "polarisation": ref[3] if len(ref) > 3 else "P"})
+                                      **_shear_label(*ref[3:])})
          for ref in refs],
         jobs, progress) if r is not None]
 

@@ -133,6 +133,26 @@ def test_a_p_probe_key_has_no_polarisation_and_an_s_probe_key_differs(tmp_path):
         assert args["nsteps"] == math.ceil(duration / args["dt_us"] - 1e-9)
 
 
+def test_s_probes_get_references_of_their_own(tmp_path):
+    import h5py
+
+    from cemgran.probing import reference_tasks
+
+    def probe(name, state, kind, pol):
+        path = tmp_path / name / "probe.h5"
+        path.parent.mkdir()
+        with h5py.File(path, "w") as h:
+            h.attrs.update({"fem_wave_mesh_kind": kind, "frequency_MHz": 1.5,
+                            "direction": "y", "state": state, "mesh_source": "loading",
+                            **({"polarisation": pol} if pol else {})})
+        return path
+
+    files = [probe("a", "initial", 2, None), probe("b", "e0.0100", 1, None),
+             probe("c", "initial", 2, "S"), probe("d", "e0.0100", 0, "S")]
+    # a P probe's reference as before; the S state on its own mesh gets an S reference
+    assert reference_tasks(files) == [(1.5, "y", 1), (1.5, "y", 0, "S")]
+
+
 # ----------------------------------------------------------------------------- FreeFEM
 
 
