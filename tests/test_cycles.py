@@ -250,6 +250,25 @@ def test_a_resumed_loading_replays_the_whole_cycle(tmp_path):
         np.testing.assert_allclose(f["curve/stress"][:], stress0, rtol=1e-13)
 
 
+@needs_freefem
+@pytest.mark.freefem
+def test_a_bottom_state_is_probed_at_its_own_strain(tmp_path):
+    from cemgran.probing import probe_stage
+
+    cfg, path = run_block(tmp_path, (0.02,), **{"loading.cycle_bottom_states": True,
+                                                "loading.states": (0.0, 0.02)})
+    with h5py.File(path) as f:
+        bottom = float(f["states/e0.0200-bottom"].attrs["strain"])
+        assert set(f["states"]) == {"initial", "e0.0200", "e0.0200-bottom"}
+    assert 0.005 < bottom < 0.015
+    probe = probe_stage(cfg, tmp_path, "e0.0200-bottom", cfg.probe.frequencies_MHz[0], "y")
+    with h5py.File(probe) as f:
+        assert f.attrs["state"] == "e0.0200-bottom"
+        assert float(f.attrs["strain"]) == pytest.approx(bottom, rel=1e-12)
+        assert float(f.attrs["thickness_mm"]) == pytest.approx(cfg.cell.height * (1 - bottom),
+                                                               rel=1e-9)
+
+
 # ----------------------------------------------------------------------------- small
 
 
