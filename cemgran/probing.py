@@ -1374,14 +1374,15 @@ def _reference_or_none(args, progress: Progress | None = None) -> str | None:
 
     cfg, out_dir, f, d, kind, *pol = args
     pol = pol[0] if pol else "P"
+    shear = {"polarisation": "S"} if pol == "S" else {}
     try:
-        return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress,
-                                   polarisation=pol))
+        return str(reference_probe(cfg, out_dir, f, d, kind, progress=progress, **shear))
     except (FreeFemError, RuntimeError, OSError, ValueError) as exc:
         pdir = probe_dir(out_dir, "initial", f, d, pol)
         (pdir.with_name(pdir.name + reference_tag(kind)) / "probe.h5").unlink(missing_ok=True)
-        print(f"cemgran: WARNING: no {pol} reference for {WAVE_MESH_KINDS[kind]} at {f:g} MHz "
-              f"along {d}: {exc}", file=sys.stderr, flush=True)
+        print(f"cemgran: WARNING: no {'S ' if shear else ''}reference for "
+              f"{WAVE_MESH_KINDS[kind]} at {f:g} MHz along {d}: {exc}", file=sys.stderr,
+              flush=True)
         return None
 
 
