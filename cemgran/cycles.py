@@ -240,7 +240,9 @@ def cycle_table(branches: Sequence[CycleBranch], m0: float,
         ``cycle``, ``strain`` (the start row's, fraction), ``state`` (the name of the state
         at the start), ``M_unload_MPa``, ``M0_MPa``, ``d_static``, ``d_ave``, ``d_macro``
         (None unprobed), ``bottom_strain`` and ``bottom_stress_fraction`` (the bottom's
-        σ_macro over the start's), ``n_fit``.
+        σ_macro over the start's), ``reload_stress_fraction`` (the σ_macro the reloading
+        ends at, back at the start's strain, over the start's: 1 for an elastic cycle,
+        below where the cycle flowed or damaged; NaN before the reloading), ``n_fit``.
     """
     rows = list(velocity_rows or [])
     out = []
@@ -258,6 +260,9 @@ def cycle_table(branches: Sequence[CycleBranch], m0: float,
             "bottom_strain": float(b.unload_strain[-1]),
             "bottom_stress_fraction": (float(b.unload_stress[-1] / b.start_stress)
                                        if b.start_stress else math.nan),
+            "reload_stress_fraction": (float(b.reload_stress[-1] / b.start_stress)
+                                       if b.start_stress and len(b.reload_stress)
+                                       else math.nan),
             "n_fit": n_fit if n_fit is not None else default_fit_rows(len(b.unload_strain)),
         })
     return out
@@ -322,10 +327,11 @@ def cycles_markdown(rows: Sequence[dict]) -> str:
            f"M0 = {rows[0]['M0_MPa'] / 1e3:.3f} GPa (log strain); M_unload fitted to the "
            "upper half of each unloading branch (docs/cycles.md).", "",
            "| cycle | strain (%) | M_unload (GPa) | d_static (%) | d_macro (%) | d_ave (%) | "
-           "bottom strain (%) | bottom / start stress |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "bottom strain (%) | bottom / start stress | reloaded / start stress |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         out.append(f"| {r['cycle']} | {100 * r['strain']:.3f} | {r['M_unload_MPa'] / 1e3:.3f} "
                    f"| {pct(r['d_static'])} | {pct(r['d_macro'])} | {pct(r['d_ave'])} | "
-                   f"{100 * r['bottom_strain']:.3f} | {r['bottom_stress_fraction']:.3f} |")
+                   f"{100 * r['bottom_strain']:.3f} | {r['bottom_stress_fraction']:.3f} | "
+                   f"{r['reload_stress_fraction']:.3f} |")
     return "\n".join(out) + "\n"

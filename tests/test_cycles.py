@@ -139,6 +139,7 @@ def test_static_damage_and_the_table_join_the_waves_of_the_start_state():
     assert [r["d_macro"] for r in rows] == [None, 0.12]
     assert [r["d_ave"] for r in rows] == [0.001, 0.002]
     assert rows[1]["bottom_strain"] == pytest.approx(0.008 * 0.6)
+    assert rows[1]["reload_stress_fraction"] == pytest.approx(1.0, rel=1e-12)
 
 
 def test_initial_log_modulus_takes_the_elastic_loading_rows():
@@ -194,6 +195,8 @@ def test_block_unloads_with_the_damaged_p_wave_modulus(tmp_path, damage, block_m
         assert r["d_ave"] == pytest.approx(damage, abs=1e-12)
         # the depth was set by the trial increment: the bottom near half the stress
         assert r["bottom_stress_fraction"] == pytest.approx(0.5, abs=0.02)
+        # elastic down and up: the reloading ends at the stress the cycle started from
+        assert r["reload_stress_fraction"] == pytest.approx(1.0, abs=1e-5)
     with h5py.File(path) as f:
         assert f.attrs["completed"] == 1 and f.attrs["n_remeshes"] == 0
         bottom = f["states/e0.0200-bottom"]
