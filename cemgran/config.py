@@ -258,16 +258,18 @@ class LoadingConfig:
     axis : str
         ``"y"`` (top wall moves down) or ``"x"`` (right wall moves left).
     final_strain : float
-        Δl / l0 at the end of loading (fraction). The default 1.58 % is the end of the
-        paper's Figure 4.
+        Δl / l0 at the end of loading (fraction). The default 1.58 % is the paper's final
+        strain (section 2.1).
     n_steps : int
-        Number of load steps from 0 to ``final_strain`` (uniform increments). The default
-        79 gives the increment Δε = 2e-4, fine enough that the states of the paper's
-        Figure 11 (0.51 %, 0.54 %, 0.84 %) fall on load steps; each step halves itself
-        where it must.
+        Number of load steps from 0 to ``final_strain`` (uniform increments). The paper
+        does not give its increment; the default 79 gives Δε = 2e-4, which puts every
+        default state within half an increment (1e-4) of the load step that stores it and
+        0.51 % and 0.54 % on distinct steps. Each step halves itself where it must.
     states : tuple of float
         Strains (fractions) at which snapshots (mesh, damage, plastic strain, stress) are
-        kept for the wave probing: by default those of the paper's Figures 9-16.
+        kept for the wave probing, each at its nearest load step. The default list holds
+        the strains of the paper's Figure 11 (0.51 %, 0.54 %, 0.84 %), elastic states
+        before the first damage (0.05-0.2 %) and further strains to the final one.
     von_mises : str
         ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|, the default) or ``"sqrt2/3"`` (as
         printed in the paper's Appendix).
@@ -295,22 +297,25 @@ class LoadingConfig:
         the summary). The default 1e-3 bounds what it may change to a thousandth of the
         cement; 0 turns it off (the run then stops there, naming the bond).
     max_iterations : int
-        Newton iterations of an increment before it is halved. The default 25 leaves a
-        consistent-tangent Newton (4-10 iterations where the active contact pairs and
-        plastic points settle) room for a change of the active set, and an iteration
-        that stalls is not repeated past it.
+        Newton iterations of an increment before it is halved (10 more, twice at most,
+        for one still converging below a residual of 1e-3; 4 times this once the elastic
+        fallback starts). The default 25 is over three times what the increments of a
+        ``small`` loading take (median 7, 90 % at most 11: its ``curve/iterations``), so
+        an increment is halved only when it does not converge.
     tolerance : float
         Relative residual (free dofs' out-of-balance force over the internal force, a
-        fraction) below which an increment has converged. The default 1e-6 keeps the
-        analytic oedometer and contact verifications (``docs/verification.md``) within
-        their tolerances.
+        fraction) below which an increment has converged. The default 1e-6 lies far below
+        the discretisation errors the verifications bound: with it the ``block`` loading
+        follows the analytic oedometer to 1e-3 and a re-mesh's balancing solve reaches it
+        (``docs/verification.md``).
     checkpoint_every : int
-        Load steps between checkpoints (resume points of ``cemgran load --resume``). The
-        default 5 costs one state written every five steps and loses at most five steps
-        to an interruption.
+        Load steps between checkpoints (resume points of ``cemgran load --resume``). With
+        the default 5 an interruption loses at most five steps (about a minute of CPU on
+        ``paper``, whose median step takes 12.4 CPU-s: ``docs/performance.md``).
     timeout_s : float
         Wall-clock limit of the FreeFEM program, s. The default 4 h covers the ``paper``
-        loading (about 1 h on 2 cores, ``docs/performance.md``) with margin.
+        loading (1 h 08 min wall beside another paper-scale run, ``docs/performance.md``)
+        with margin; ``paper-x`` sets 12 h.
     """
 
     axis: str = "y"
