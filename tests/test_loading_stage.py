@@ -341,7 +341,9 @@ def test_erosion_removes_the_crushed_cement_where_the_bond_is_squeezed_flat(tmp_
 
 def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
     """With the contact of the extruded cement on the beads (the default), the same bond
-    is loaded past 2 % (measured: to the final 3 %, against 0.8-0.9 % without)."""
+    is loaded further than without (measured: to 2.24 % of 3 %, against 2.108 % without
+    the contact and the erosion), and the pairs of bodies that came into contact are
+    recorded."""
     from cemgran.loading import LoadingIncomplete
 
     cfg = squeezed_bond_case(tmp_path)
@@ -350,7 +352,7 @@ def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
         reached = cfg.loading.final_strain
     except LoadingIncomplete as stop:
         path, reached = stop.path, stop.strain
-    assert reached > 0.02
+    assert reached > 0.0215          # past where the run without contact stops
     with h5py.File(path) as f:
         contacts = f["curve/body_contacts"][:]
         steps = f["curve/step"][:]
