@@ -269,17 +269,36 @@ def erosion_record(f: h5py.File) -> dict:
 
 
 def contact_record(f: h5py.File) -> dict:
-    """The body-to-body contacts of the loading, from ``loading.h5``'s curve:
-    ``{body_contacts_max, steps_with_body_contacts, strain_first_body_contact}`` (the most
-    pairs active at once, in how many steps any was, from which strain; the sample is
-    meant to need none: the paper reports no new contact between grains)."""
+    """The body-to-body contacts of the loading, from ``loading.h5``:
+    ``{body_contacts_max, steps_with_body_contacts, strain_first_body_contact,
+    contact_body_pairs, contact_bead_pairs}``: the most pairs of contact points active at
+    once, in how many steps any was, from which strain (the curve), and how many pairs of
+    bodies ever touched, of them how many bead against bead (the ``contact/`` group; 0 in a
+    file written before it existed). The sample is meant to need none: the paper reports
+    no new contact between grains."""
     n = np.nan_to_num(f["curve/body_contacts"][:]) if "body_contacts" in f["curve"] \
         else np.zeros(0)
     strain = f["curve/strain"][-len(n):] if len(n) else np.zeros(0)
     hit = np.flatnonzero(n > 0)
     return {"body_contacts_max": int(n.max()) if len(n) else 0,
             "steps_with_body_contacts": int(len(hit)),
-            "strain_first_body_contact": float(strain[hit[0]]) if len(hit) else None}
+            "strain_first_body_contact": float(strain[hit[0]]) if len(hit) else None,
+            "contact_body_pairs": int(f.attrs.get("contact_body_pairs", 0)),
+            "contact_bead_pairs": int(f.attrs.get("contact_bead_pairs", 0))}
+
+
+def contacts_markdown(status: dict) -> str:
+    """One paragraph of what touched during the loading (:func:`contact_record`'s counts and
+    the erosion's), for ``summary.md``: the paper's sample needs neither."""
+    pairs, beads = status.get("contact_body_pairs", 0), status.get("contact_bead_pairs", 0)
+    first = status.get("strain_first_body_contact")
+    text = (f"Body-to-body contact: {pairs} pairs of bodies touched during the loading "
+            f"({beads} bead against bead, the others a bond against a bead or a bond)")
+    if first is not None:
+        text += (f", from ε = {100 * first:.3f} % on, at most "
+                 f"{status.get('body_contacts_max', 0)} contact points at once")
+    text += f"; {status.get('eroded_triangles', 0)} triangles of cement eroded.\n\n"
+    return text
 
 
 def wave_modulus(cfg: RunConfig, out: Path, analysis: dict) -> float | None:
@@ -422,6 +441,7 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             f"{ls['eroded_area_mm2']:.3g} mm² in all, from ε = "
             f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
             "`loading.h5`).\n\n"), 1)
+    md = md.replace("\n\n", "\n\n" + contacts_markdown(ls), 1)
     md += "\n" + states_markdown(analysis)
     if note := doublet_mesh_markdown(analysis):
         md += "\n" + note

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cemgran.config import load_config
-from cemgran.report import contact_record, loading_status, wave_modulus
+from cemgran.report import contact_record, contacts_markdown, loading_status, wave_modulus
 
 
 def write_curve(path, strain, body_contacts, packing_fraction, area):
@@ -38,6 +38,13 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
     with h5py.File(tmp_path / "loading.h5") as f:
         rec = contact_record(f)
     assert rec == {"body_contacts_max": 5, "steps_with_body_contacts": 2,
-                   "strain_first_body_contact": 2e-3}
+                   "strain_first_body_contact": 2e-3, "contact_body_pairs": 0,
+                   "contact_bead_pairs": 0}         # no contact/ group: none recorded
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        f.attrs["contact_body_pairs"], f.attrs["contact_bead_pairs"] = 4, 1
     status = loading_status(load_config("small"), tmp_path)
     assert status["body_contacts_max"] == 5 and status["eroded_triangles"] == 0
+    assert status["contact_body_pairs"] == 4 and status["contact_bead_pairs"] == 1
+    text = contacts_markdown(status)
+    assert "4 pairs of bodies" in text and "1 bead against bead" in text
+    assert "from ε = 0.200 %" in text and "0 triangles of cement eroded" in text
