@@ -273,8 +273,8 @@ def contact_record(f: h5py.File) -> dict:
     ``{body_contacts_max, steps_with_body_contacts, strain_first_body_contact,
     contact_body_pairs, contact_bead_pairs}``: the most pairs of contact points active at
     once, in how many steps any was, from which strain (the curve), and how many pairs of
-    bodies ever touched, of them how many bead against bead (the ``contact/`` group; 0 in a
-    file written before it existed). The sample is meant to need none: the paper reports
+    bodies ever touched, of them how many bead against bead (the ``contact/`` group; None in
+    a file written before it existed). The sample is meant to need none: the paper reports
     no new contact between grains."""
     n = np.nan_to_num(f["curve/body_contacts"][:]) if "body_contacts" in f["curve"] \
         else np.zeros(0)
@@ -283,17 +283,20 @@ def contact_record(f: h5py.File) -> dict:
     return {"body_contacts_max": int(n.max()) if len(n) else 0,
             "steps_with_body_contacts": int(len(hit)),
             "strain_first_body_contact": float(strain[hit[0]]) if len(hit) else None,
-            "contact_body_pairs": int(f.attrs.get("contact_body_pairs", 0)),
-            "contact_bead_pairs": int(f.attrs.get("contact_bead_pairs", 0))}
+            **{k: int(f.attrs[k]) if k in f.attrs else None
+               for k in ("contact_body_pairs", "contact_bead_pairs")}}
 
 
 def contacts_markdown(status: dict) -> str:
     """One paragraph of what touched during the loading (:func:`contact_record`'s counts and
     the erosion's), for ``summary.md``: the paper's sample needs neither."""
-    pairs, beads = status.get("contact_body_pairs", 0), status.get("contact_bead_pairs", 0)
+    pairs, beads = status.get("contact_body_pairs"), status.get("contact_bead_pairs")
     first = status.get("strain_first_body_contact")
-    text = (f"Body-to-body contact: {pairs} pairs of bodies touched during the loading "
-            f"({beads} bead against bead, the others a bond against a bead or a bond)")
+    if pairs is None:
+        text = "Body-to-body contact: the pairs of bodies that touched were not recorded"
+    else:
+        text = (f"Body-to-body contact: {pairs} pairs of bodies touched during the loading "
+                f"({beads} bead against bead, the others a bond against a bead or a bond)")
     if first is not None:
         text += (f", from ε = {100 * first:.3f} % on, at most "
                  f"{status.get('body_contacts_max', 0)} contact points at once")

@@ -38,8 +38,9 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
     with h5py.File(tmp_path / "loading.h5") as f:
         rec = contact_record(f)
     assert rec == {"body_contacts_max": 5, "steps_with_body_contacts": 2,
-                   "strain_first_body_contact": 2e-3, "contact_body_pairs": 0,
-                   "contact_bead_pairs": 0}         # no contact/ group: none recorded
+                   "strain_first_body_contact": 2e-3, "contact_body_pairs": None,
+                   "contact_bead_pairs": None}      # no contact/ group: not recorded
+    assert "were not recorded" in contacts_markdown(rec)
     with h5py.File(tmp_path / "loading.h5", "a") as f:
         f.attrs["contact_body_pairs"], f.attrs["contact_bead_pairs"] = 4, 1
     status = loading_status(load_config("small"), tmp_path)
