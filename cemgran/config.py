@@ -270,6 +270,35 @@ class LoadingConfig:
         kept for the wave probing, each at its nearest load step. The default list holds
         the strains of the paper's Figure 11 (0.51 %, 0.54 %, 0.84 %), elastic states
         before the first damage (0.05-0.2 %) and further strains to the final one.
+    cycles : tuple of float
+        Strains (fractions, increasing, in (0, ``final_strain``]) at which the piston
+        unloads and reloads (``docs/cycles.md``): the state at the strain is committed as
+        on a monotonic loading, then the wall moves back in ``cycle_unload_steps`` equal
+        steps and forward in ``cycle_reload_steps`` to the same strain, on the same mesh,
+        and the loading goes on. Each cycle strain falls on the load step nearest to it,
+        one cycle a step at most. Empty, the default: a monotonic loading, as the paper's.
+    cycle_unload_fraction : float
+        How far a cycle unloads, as the fraction of the macroscopic stress at its start
+        left at its bottom (0 <= value < 1; 0 unloads to zero stress). The depth is set
+        from the slope of a trial increment of one load step back, so the bottom's stress
+        is near this fraction, not exactly at it (on ``small`` 0.50-0.55 for 0.5; the
+        curve holds it). The default 0.5 keeps the bottom in compression, away from the
+        grain-wall contacts that open near zero stress, while the branch spans half the
+        stress: enough rows for the slope.
+    cycle_unload_strain : float
+        A cap on the depth of a cycle, as a strain amount (fraction, >= 0, below the
+        smallest cycle strain); the cycle stops at whichever of this and
+        ``cycle_unload_fraction`` it meets first. 0, the default: no cap.
+    cycle_unload_steps : int
+        Equal steps down to the bottom of a cycle (2 to 100). The default 6: the unloading
+        modulus is fitted to the upper half of the branch (``cemgran.cycles``), three rows.
+    cycle_reload_steps : int
+        Equal steps back up to the cycle strain (1 to 100); the default 6 is the
+        unloading's.
+    cycle_bottom_states : bool
+        Also store the state at the bottom of every cycle, named ``<state>-bottom`` (e.g.
+        ``e0.0080-bottom``) at the strain it reached, so that it is probed like the
+        others. False, the default: each one is a probe more per frequency and direction.
     von_mises : str
         ``"sqrt3/2"`` (standard σ_eq = √(3/2)|σᴰ|, the default) or ``"sqrt2/3"`` (as
         printed in the paper's Appendix).
