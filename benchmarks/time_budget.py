@@ -5,8 +5,7 @@
 Reads ``RUN_DIR/run.log`` (the pipeline's log: stage starts and ends, one line per load
 step with its clock time), ``RUN_DIR/loading/curve.txt`` (CPU seconds and Newton
 iterations per step) and ``RUN_DIR/loading/freefem.log`` (the loading program's cuts,
-halvings, erosions (slivers before a step included) and re-meshes, each said before
-the PROGRESS line of its step).
+halvings, erosions and re-meshes, each said before the PROGRESS line of its step).
 Works on a run still going. Prints tables; not a pass/fail test. A stage's start, end
 and wall are those of its last attempt; "all of them" sums the attempts of a run
 interrupted and resumed (a loading killed, then resumed from its checkpoint).
@@ -43,23 +42,19 @@ class StepEvents:
 
     cuts: int = 0          # no convergence: the increment cut
     halvings: int = 0      # a move that would distort the mesh: the increment halved
-    erosions: int = 0      # sliver or last-resort erosions
+    erosions: int = 0      # erosions of crushed cement (the last resort)
     remeshes: int = 0      # re-meshes for a distorted move
-    unbalanced: int = 0    # every halving failed: the best attempt committed unbalanced
     retries: list[str] = field(default_factory=list)
 
     @property
     def regular(self) -> bool:
-        return not (self.cuts or self.halvings or self.erosions or self.remeshes
-                    or self.unbalanced)
+        return not (self.cuts or self.halvings or self.erosions or self.remeshes)
 
     def kind(self) -> str:
         if self.remeshes:
             return "re-meshed"
         if self.erosions:
             return "eroded"
-        if self.unbalanced:
-            return "committed unbalanced"
         if self.halvings:
             return "halved (distortion)"
         if self.cuts:
@@ -154,14 +149,12 @@ def step_events(freefem_log: str) -> dict[int, StepEvents]:
             step = int(line.split("step=")[1].split()[0])
             events[step] = pending
             pending = StepEvents()
-        elif line.startswith("WARNING step ") and "committed unbalanced" in line:
-            pending.unbalanced += 1
         elif line.startswith("WARNING step ") and "no convergence" in line:
             pending.cuts += 1
         elif line.startswith("WARNING step ") and "distort the mesh" in line:
             pending.halvings += 1
         elif line.startswith("WARNING erosion: removed "):
-            pending.erosions += 1       # in an increment, or the slivers before the step
+            pending.erosions += 1
         elif line.startswith("loading: nt="):
             pending = StepEvents()      # a resumed run: what its killed step said is gone
         elif line.startswith("remesh: distorted move"):

@@ -35,15 +35,16 @@ loading: nt=10 nv=8 ndof=40
 PROGRESS step=1 strain=0.0002 iters=3
 WARNING step 2: no convergence in 25 iterations (residual 0.06), cutting the increment
 WARNING step 2: the move would distort the mesh (min area -1e-9 vs 1e-6; ...), halving the increment
-erosion: the ALE motion crushes a sliver of bond 100313 at (1, 2), quality 1e-5, area 1e-9
-WARNING erosion: removed 1 bond triangles (1 crushed), area 1e-9 mm2
+erosion: the move crushes region 100313 at (1, 2)
+WARNING erosion: removed 1 bond triangles (1 crushed), area 1e-9 mm2, 0 interface edges exposed; ...
 remesh: distorted move (min area -1 vs 1, region 100 at (1, 2))
 PROGRESS step=2 strain=0.0004 iters=40
 PROGRESS step=3 strain=0.0006 iters=2
-erosion: 2 bond slivers of quality below 0.001
-WARNING erosion: removed 2 bond triangles (2 crushed), area 1e-9 mm2
+WARNING step 4: the move would distort the mesh (min area -1e-9 vs 1e-6; ...), halving the increment
+erosion: the move crushes region 100313 at (1, 2)
+WARNING erosion: removed 2 bond triangles (2 crushed), area 1e-9 mm2, 1 interface edges exposed; ...
 PROGRESS step=4 strain=0.0008 iters=7
-erosion: 1 bond slivers of quality below 0.001
+erosion: the move crushes region 100313 at (1, 2)
 WARNING erosion refused: 1 crushed triangles, eroded area 0.02 mm2 against at most 0.01
 PROGRESS step=5 strain=0.001 iters=3
 WARNING step 6: no convergence in 25 iterations (residual 0.06), cutting the increment
@@ -104,18 +105,10 @@ def test_step_events_belong_to_the_next_progress_line(tb):
     assert (ev[2].cuts, ev[2].halvings, ev[2].erosions, ev[2].remeshes) == (1, 1, 1, 1)
     assert ev[2].kind() == "re-meshed"          # the costliest thing a step did names it
     assert ev[3].regular
-    assert ev[4].erosions == 1 and ev[4].kind() == "eroded"   # slivers before the step
+    # a halving, then the erosion: the erosion names the step
+    assert (ev[4].halvings, ev[4].erosions) == (1, 1) and ev[4].kind() == "eroded"
     assert ev[5].regular                        # an erosion refused is not one
     assert ev[6].regular                        # the killed attempt before a resume
-    # every halving failed and the best attempt was committed: a cut, then the last resort
-    ev = tb.step_events(
-        "WARNING step 7: no convergence in 44 iterations (residual 0.004, best 0.0039), "
-        "cutting the increment\n"
-        "WARNING step 7: no convergence in 30 iterations (residual 0.2, best 0.1); committed "
-        "unbalanced: the attempt of level 0 at residual 0.0039\n"
-        "PROGRESS step=7 strain=0.0014 iters=74\n")
-    assert (ev[7].cuts, ev[7].unbalanced) == (1, 1)
-    assert ev[7].kind() == "committed unbalanced" and not ev[7].regular
 
 
 def test_budget_groups_cpu_by_kind(tb, tmp_path):
