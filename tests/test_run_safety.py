@@ -367,7 +367,7 @@ def test_every_key_refuses_wrong_types_non_finite_and_huge_values(key, default):
 @pytest.mark.parametrize("text,key", [
     ("packing.seed=true", "packing.seed"), ("packing.seed=-1", "packing.seed"),
     ("packing.seed=18446744073709551617", "packing.seed"),
-    ("loading.contact_lock=[0]", "loading.contact_lock"),
+    ("bonds.damage=[0]", "bonds.damage"),
     ("packing.wall_contact_gap=inf", "packing.wall_contact_gap"),
     ("probe.duration_us=inf", "probe.duration_us"),
     ("probe.n_receivers=100000000", "probe.n_receivers"),
