@@ -6,10 +6,8 @@ Loads ``RUN_DIR/loading/states/<state>/mesh.msh`` (a loading snapshot), and for 
 n marks the n smallest bond triangles as crushed (a zero motion and an area threshold just
 above the n-th smallest bond area, so through MarkCrushed as the loading calls it), then
 builds the eroded mesh (components, trunc, relabelling, the MSH 2.2 round trip). Prints the
-CPU seconds of the marking and of the new mesh, the triangles marked and removed, then of
-the walk over the whole mesh that counts its pieces (``KeptPieces``, made twice where a
-removal would break a bond through); not a pass/fail test. Each count starts from the
-stored mesh.
+CPU seconds of the marking and of the new mesh, the triangles marked and removed; not a
+pass/fail test. Each count starts from the stored mesh.
 """
 
 from __future__ import annotations
@@ -56,12 +54,6 @@ for (int c = 0; c < counts.n; ++c) {{
        << clock() - t0 << " marked=" << nCrushed << " removed=" << lastEroded << endl;
   nEroded = 0; erodedArea = 0.;
 }}
-// the walk that checks, where a bond would be broken through, that no body is set free
-P0h keepAll = 1.;
-int nPieces = 0;
-real tw = clock();
-KeptPieces(keepAll[], nPieces)
-cout << "PIECES nt=" << Th.nt << " pieces=" << nPieces << " cpu=" << clock() - tw << endl;
 """
 
 
@@ -95,11 +87,6 @@ def main(argv=None) -> int:
         print(f"n={fields['n']:>5s}  of {fields['nt']} triangles: marking "
               f"{float(fields['mark']):.2f} CPU-s, eroded mesh {float(fields['mesh']):.2f} "
               f"CPU-s; marked {fields['marked']}, removed {fields['removed']}")
-    for m in re.finditer(r"PIECES (.*)", text):
-        fields = dict(kv.split("=") for kv in m.group(1).split())
-        print(f"pieces of the mesh ({fields['nt']} triangles): {fields['pieces']}, "
-              f"{float(fields['cpu']):.2f} CPU-s (twice where a bond would be broken "
-              "through)")
     return 0
 
 

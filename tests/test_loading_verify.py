@@ -5,10 +5,10 @@
 ``edp/verify_ale.edp``: the ALE mesh increment on a bead | bond | bead strip;
 ``edp/verify_contact.edp``: two blocks pressed together through the body-to-body contact;
 ``edp/verify_contact_search.edp``: the contact search's pairs on a displaced packing mesh;
-``edp/verify_contact_vertex.edp``: a wedge's tip in an L's reflex corner; the locked contact set;
+``edp/verify_contact_vertex.edp``: a wedge's tip in an L's reflex corner;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
-``edp/verify_flip.edp``: a bond sliver flipped away with its neighbour, the state's integrals kept.
+``edp/verify_erosion.edp``: the erosion of crushed cement on a bead | bond | bead strip.
 """
 
 import math
@@ -238,26 +238,22 @@ def test_contact_searches_again_when_the_surfaces_close_in_from_beyond_its_reach
     assert iters <= 12
 
 
-def brute_force_pairs(nodes, segments, delta, tol, skip_junction=False):
+def brute_force_pairs(nodes, segments, delta, tol):
     """The pairs the contact search should find: for every contact node, of each of the two
     nearest other bodies within ``delta``, its nearest segment (the first of equals, in the
-    segments' order), with whether the node projects onto the segment (edp/contact.idp).
-    ``skip_junction``: a midpoint is not paired with a segment ending at one of its edge's
-    vertices (nodes' columns 5-6)."""
+    segments' order), with whether the node projects onto the segment (edp/contact.idp)."""
     xy = {int(r[0]): (r[1], r[2]) for r in nodes}
     pa, pb, body = (segments[:, i].astype(int) for i in range(3))
     ax, ay = np.array([xy[a] for a in pa]).T
     bx, by = np.array([xy[b] for b in pb]).T
     tx, ty = bx - ax, by - ay
     pairs = set()
-    for s, x, y, b1, b2, e1, e2 in nodes:
+    for s, x, y, b1, b2 in nodes:
         s = int(s)
         xi0 = ((x - ax) * tx + (y - ay) * ty) / (tx * tx + ty * ty)
         xi = np.clip(xi0, 0.0, 1.0)
         gap = np.sqrt((x - ax - xi * tx) ** 2 + (y - ay - xi * ty) ** 2)
         ok = (pa != s) & (pb != s) & (body != b1) & (body != b2) & (gap < delta)
-        if skip_junction and e1 >= 0:
-            ok &= ~np.isin(pa, (e1, e2)) & ~np.isin(pb, (e1, e2))
         nearest = {}
         for g in np.flatnonzero(ok):
             if body[g] not in nearest or gap[g] < gap[nearest[body[g]]]:
@@ -279,34 +275,22 @@ def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path)
     pack_stage(cfg, tmp_path)
     mesh_stage(cfg, tmp_path)
     prog = _program(tmp_path, "verify_contact_search.edp")
-    found = {}
-    for skip in (0, 1):
-        out = f"search{skip}.txt"
-        run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
-                        "-width", str(cfg.cell.width), "-height", str(cfg.cell.height),
-                        "-skip-junction", str(skip), "-out", out], timeout=120)
-        lines = (tmp_path / out).read_text().splitlines()
-        head = lines[0].split()
-        par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
-        n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
-        assert len(lines) == 1 + n_nodes + n_seg + n_pairs
-        nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
-        segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
-        pairs = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
-        # the displacement brings many surfaces close (measured 123 pairs; 68 without
-        # those next to the junctions)
-        assert n_pairs > (100 if skip == 0 else 50)
-        found[skip] = {tuple(int(v) for v in r) for r in pairs}
-        assert len(found[skip]) == n_pairs
-        assert found[skip] == brute_force_pairs(nodes, segments, par["delta"], par["tol"],
-                                                skip_junction=bool(skip))
-    # the pairs left out next to the junctions: a midpoint and a segment from its edge's
-    # vertex (the search then finds that node's next-nearest segment, if any, instead)
-    ends = {int(r[0]): (int(r[5]), int(r[6])) for r in nodes}
-    dropped = {(s, g) for s, g, _ in found[0]} - {(s, g) for s, g, _ in found[1]}
-    assert dropped
-    assert all(ends[s][0] in segments[g, :2] or ends[s][1] in segments[g, :2]
-               for s, g in dropped)
+    run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
+                    "-width", str(cfg.cell.width), "-height", str(cfg.cell.height),
+                    "-out", "search.txt"], timeout=120)
+    lines = (tmp_path / "search.txt").read_text().splitlines()
+    head = lines[0].split()
+    par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+    n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
+    assert len(lines) == 1 + n_nodes + n_seg + n_pairs
+    nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
+    segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
+    pairs = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
+    # the displacement brings many surfaces close (measured 123 pairs)
+    assert n_pairs > 100
+    found = {tuple(int(v) for v in r) for r in pairs}
+    assert len(found) == n_pairs
+    assert found == brute_force_pairs(nodes, segments, par["delta"], par["tol"])
 
 
 def _key_values(words):
@@ -314,29 +298,27 @@ def _key_values(words):
 
 
 def _vertex_program(tmp_path):
-    """Run verify_contact_vertex.edp: its header, cases, their active pairs, lock lines."""
+    """Run verify_contact_vertex.edp: its header, cases and their active pairs."""
     prog = _program(tmp_path, "verify_contact_vertex.edp")
     run(prog, args=["-out", "vertex.txt"], timeout=60)
     lines = (tmp_path / "vertex.txt").read_text().splitlines()
     head = _key_values(lines[0].split())
-    cases, pairs, locks = [], [], {}
+    cases, pairs = [], []
     for ln in lines[1:]:
         w = ln.split()
         if w[0] == "case":
             cases.append(_key_values(w[2:]))
             pairs.append([])
-        elif w[0] == "lock":
-            locks[w[1]] = _key_values(w[2:])
         else:
             pairs[-1].append(_key_values(w[1:]))
-    return head, cases, pairs, locks
+    return head, cases, pairs
 
 
 def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
     # A wedge's tip moved into an L-shaped body past its reflex corner V = (1, 1), where
     # it projects onto neither of the corner's segments: the pair pushes it towards V by
     # kPen l_s (|T - V| + c); a pair over neither segment would carry no force at all.
-    head, cases, pairs, _ = _vertex_program(tmp_path)
+    head, cases, pairs = _vertex_program(tmp_path)
     k, c, tip, corner = head["kPen"], head["clearance"], int(head["tip"]), int(head["corner"])
     assert len(cases) == 5
     for case in cases:                                   # every pair's reaction balances it
@@ -369,28 +351,6 @@ def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
     assert cases[2]["ftipy"] == pytest.approx(k * cases[2]["share"] * (0.003 + c), rel=1e-9)
     # 12 um deep, past the search distance: ignored
     assert cases[3]["active"] == 0
-
-
-def test_a_locked_contact_set_holds_its_pairs_as_springs_until_it_is_updated(tmp_path):
-    # ContactLock at the vertex case, the tip then moved 1.5 um out of the corner: the
-    # locked tip pair pulls it back by kPen l_s (g - c), which the unlocked law never does;
-    # an update empties the set, a second changes nothing; with the empty set locked the
-    # tip 3 um inside the lower arm carries no force until an update takes its pair in.
-    head, cases, _, locks = _vertex_program(tmp_path)
-    k, c = head["kPen"], head["clearance"]
-    assert locks["locked"]["keys"] == 2 and locks["locked"]["active"] == 2
-    out = locks["moved_out"]
-    share = cases[1]["share"]
-    assert out["active"] >= 1 and out["ftipy"] == 0.0
-    assert out["ftipx"] == pytest.approx(-k * share * (1.5e-3 / math.sqrt(2) - c), rel=1e-6)
-    assert cases[1]["ftipx"] == 0.0                       # unlocked: no force out there
-    assert locks["updated"]["changed"] == 1 and locks["updated"]["keys"] == 0
-    assert locks["updated"]["active"] == 0 and locks["updated"]["ftipx"] == 0.0
-    assert locks["updated_again"]["changed"] == 0
-    assert locks["moved_in"]["active"] == 0 and locks["moved_in"]["ftipy"] == 0.0
-    joined = locks["joined"]
-    assert joined["changed"] == 1 and joined["keys"] == 1 and joined["active"] == 1
-    assert joined["ftipy"] == pytest.approx(k * cases[2]["share"] * (0.003 + c), rel=1e-9)
 
 
 def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back_exactly(
@@ -482,47 +442,10 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     # a bond vertex moved across its neighbours: only its bond triangles are marked
     assert got["crush_marked"] == got["crush_bond_marked"] > 0 and got["crush_bead"] == 0
     assert got["crush_ok"] == 1 and got["crush_removed"] == got["crush_marked"]
-    # a sliver in the bond and one in a bead (quality about 2.5e-4): the bond's is marked
-    # and removed, the bead's is left (MarkSlivers)
-    assert got["sliver_worst_q"] < 1e-3
-    assert got["sliver_bond"] >= 1 and got["sliver_bead"] >= 1
-    assert got["sliver_marked"] == got["sliver_marked_bond"] == got["sliver_bond"]
-    assert got["sliver_ok"] == 1 and got["sliver_removed"] == got["sliver_marked"]
-    # two bonds between the beads, one marked along bead 2: refused unless bridges may be
-    # cut; then that bond is broken through (kept on bead 1's side: 30 triangles removed of
-    # its 0.1 mm2, measured 0.085 mm2 left) and bead 2 stays whole, held by the other bond;
-    # both bonds marked: refused, bead 2 would be set free
-    assert got["bridge_off_marked"] == got["bridge_marked"] > 0
-    assert got["bridge_off_ok"] == 0 and got["bridge_off_nt_change"] == 0
-    assert got["bridge_ok"] == 1 and got["bridge_cut"] == got["bridge_total_cut"] == 1
-    assert got["bridge_removed"] == got["bridge_nt_change"] == got["bridge_marked"]
-    assert got["bridge_bead2_area_change"] == 0
-    assert got["bridge_up_vertices_on_bead2"] == 0
-    assert 0.5 * got["bridge_up_area"] < got["bridge_up_kept_area"] < got["bridge_up_area"]
-    assert got["bridge_free_marked"] > got["bridge_marked"]
-    assert got["bridge_free_ok"] == 0 and got["bridge_free_nt_change"] == 0
-    assert got["bridge_free_cut"] == 0
-
-
-def test_a_bond_sliver_is_flipped_away_with_its_neighbour_and_the_state_integrals_kept(tmp_path):
-    """edp/verify_flip.edp: a cap sliver in the bond and one in a bead (checks listed there)."""
-    prog = _program(tmp_path, "verify_flip.edp")
-    run(prog, args=["-out", "flip.txt"], timeout=60)
-    got = {k: float(v) for k, v in
-           (ln.split() for ln in (tmp_path / "flip.txt").read_text().splitlines())}
-    # the bond's sliver goes, by one flip of two triangles; the bead's is left as it is
-    assert got["bond_slivers_before"] == 1 and got["bond_slivers_after"] == 0
-    assert got["bead_slivers_before"] == 1 and got["bead_slivers_after"] == 1
-    assert got["flipped"] == 1 and got["changed"] == 2
-    # nothing removed or moved: same vertices, regions, labels, areas
-    assert got["nt_diff"] == 0 and got["nv_diff"] == 0 and got["xy_err"] == 0
-    assert got["label_diff"] == 0 and got["region_diff"] == 0
-    assert got["bond_area_err"] < 1e-14 and got["bead_area_err"] == 0
-    # the state: every other triangle's dofs as they were, the flipped pair at its mean,
-    # so that every field's integral is kept
-    assert got["other_diff"] == 0 and got["pair_spread"] == 0
-    for f in ("sxx", "syy", "sxy", "szz", "ep", "d", "dprate"):
-        assert got[f"int_err_{f}"] < 1e-12, f
+    # two bonds between the beads, one marked along bead 2: refused, the mesh kept (that
+    # bond would no longer bridge the beads, although the other still holds bead 2)
+    assert got["bridge_marked"] > 0
+    assert got["bridge_ok"] == 0 and got["bridge_nt_change"] == 0
 
 
 def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
@@ -557,12 +480,6 @@ def test_contact_prediction_passes_a_step_plain_newton_does_not(tmp_path):
     assert limits == 0 and predicted >= pairs > 0
     assert iters <= 10
     np.testing.assert_allclose([lower, upper], contact_stress(par, delta)[0], rtol=0.03)
-    # with the pairs' full tangent (contact.idp, PairTangentFD): the same equilibrium, in
-    # fewer iterations (measured 5 against 7; the residual is the same function of du)
-    run(prog, args=args + ["-predict", "4", "-geometric", "1", "-out", "full.txt"], timeout=120)
-    _, b = _contact_rows(tmp_path / "full.txt")
-    np.testing.assert_allclose(b[0, 2:4], a[0, 2:4], rtol=1e-8)
-    assert b[0, 5] < iters
 
 
 def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(tmp_path):
@@ -585,49 +502,3 @@ def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(t
     np.testing.assert_allclose(-a[0, 2:4], contact_stress(par, a[0, 1])[0], rtol=0.03)
 
 
-def test_a_locked_increment_converges_by_full_newton_to_the_unlocked_equilibrium(tmp_path):
-    # A 2 um gap closed by 10 um in one step converges in 7 iterations (0.66, 1, 0.023,
-    # 1e-4, ...). With a budget of 2 it is cut at 0.023 (exit 3); with the locked set
-    # (mechanics.idp, -lock 1) the 22 pairs active then are held and the increment goes on
-    # by full Newton, a factorisation an iteration: the same equilibrium, the update
-    # changing nothing.
-    prog = _program(tmp_path, "verify_contact.edp")
-    args = ["-n", "4", "-g0", "0.002", "-delta", "0.01", "-steps", "1", "-rigid", "0"]
-    with pytest.raises(FreeFemError, match="exit 3"):
-        run(prog, args=args + ["-maxit", "2", "-out", "cut.txt"], timeout=120)
-    run(prog, args=args + ["-out", "free.txt"], timeout=120)
-    run(prog, args=args + ["-maxit", "2", "-lock", "1", "-out", "locked.txt"], timeout=120)
-    par, free = _contact_rows(tmp_path / "free.txt")
-    _, locked = _contact_rows(tmp_path / "locked.txt")
-    contacts, iters, fact, locks, updates = locked[0, [4, 5, 11, 12, 13]]
-    assert (locks, updates) == (1, 1) and contacts == free[0, 4] > 0
-    assert fact >= iters > 2          # every iteration after the lock factorised
-    assert fact > free[0, 11]         # where the free run reuses its tangent
-    np.testing.assert_allclose(locked[0, 2:4], free[0, 2:4], rtol=1e-8)
-    np.testing.assert_allclose(-locked[0, 2:4], contact_stress(par, locked[0, 1])[0], rtol=0.03)
-
-
-def test_an_increment_stuck_above_1e_3_is_cut_after_stall_iterations(tmp_path):
-    # Plain Newton on the step of the tests above never gets below 0.66; the elastic
-    # fallback's own rule gives up after 20 iterations. mechanics.idp's stall rule for any
-    # iteration matrix (stallAnyIters, verify_contact.edp's -stall; the loading program
-    # leaves it off) gives up after 6. A converging step (the predicted one: 0.66, 0.095,
-    # 2.8e-4, ...) is not touched, even with a rule of 3.
-    prog = _program(tmp_path, "verify_contact.edp")
-    args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0"]
-
-    def stuck_iterations(stall):
-        with pytest.raises(FreeFemError, match="exit 3") as err:
-            run(prog, args=args + ["-stall", str(stall), "-out", f"stuck{stall}.txt"],
-                timeout=120)
-        text = err.value.tail + err.value.message
-        return int(text.split("iterations=")[1].split()[0])
-
-    assert stuck_iterations(0) >= 20
-    assert stuck_iterations(6) <= 7
-    runs = {}
-    for stall in (0, 3):
-        run(prog, args=args + ["-predict", "4", "-stall", str(stall),
-                               "-out", f"predicted{stall}.txt"], timeout=120)
-        runs[stall] = _contact_rows(tmp_path / f"predicted{stall}.txt")[1][0]
-    np.testing.assert_array_equal(runs[3], runs[0])

@@ -276,7 +276,7 @@ long Internal(pmeshFF const &pTh, KN<long> *const &dof, KN<double> *const &s,
 }
 
 // A checksum (FNV-1a) of the mesh's sizes and triangles (vertex numbers, in order): equal
-// for the same topology; after an erosion, a flip or a re-mesh (the dof numbering with
+// for the same topology; after an erosion or a re-mesh (the dof numbering with
 // it) equal only by a 64-bit hash collision.
 double Signature(pmeshFF const &pTh) {
   const Mesh &Th = *pTh;
