@@ -41,6 +41,20 @@ __all__ = ["CycleBranch", "cycle_branches", "cycle_table", "cycles_markdown",
            "log_strain", "read_cycle_curve", "static_damage", "unloading_modulus"]
 
 
+def loading_rows(curve) -> np.ndarray:
+    """Which rows of a loading curve are on the monotonic loading (``branch == 0``).
+
+    ``curve`` is ``loading.h5``'s ``curve`` group, or any mapping of its columns; a curve
+    without a ``branch`` column (no cycles, or written before them) is all loading. The
+    readers that interpolate along the strain keep these rows: inside a cycle the strain
+    goes back and forth.
+    """
+    n = len(curve["strain"])
+    if "branch" not in curve:
+        return np.ones(n, dtype=bool)
+    return np.asarray(curve["branch"][()]) == BRANCH_LOADING
+
+
 def log_strain(strain) -> np.ndarray:
     """The logarithmic strain ``-ln(1 - ε)`` of engineering strains ε (fractions, < 1)."""
     eps = np.asarray(strain, dtype=float)

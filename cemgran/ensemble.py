@@ -56,6 +56,7 @@ from .config import (
     validate,
     with_value,
 )
+from .cycles import loading_rows
 from .pipeline import read_json
 from .rundir import RunDirError, RunLock, config_differences
 from .store import atomic_write_text
@@ -936,13 +937,14 @@ def member_curves(out: Path) -> dict[CurveId, tuple[list[float], list[float]]]:
 
         with h5py.File(ld, "r") as f:
             c = f["curve"]
-            strain = c["strain"][()].tolist()
+            on = loading_rows(c)             # the monotonic loading, not the cycles
+            strain = c["strain"][()][on].tolist()
             from .store import macro_stress
 
             if "stress" in c:       # σ_macro, compression positive, whatever the file's sign
-                curves[("stress_MPa", None, None)] = (strain, macro_stress(f).tolist())
+                curves[("stress_MPa", None, None)] = (strain, macro_stress(f)[on].tolist())
             if "d_ave" in c:
-                curves[("d_ave", None, None)] = (strain, c["d_ave"][()].tolist())
+                curves[("d_ave", None, None)] = (strain, c["d_ave"][()][on].tolist())
     a = read_json(out / "analysis.json")
     axis = a.get("direction")
     for freq, rows in ((a.get("tof_frequency_MHz"), a.get("states", [])),

@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from .config import RunConfig
+from .cycles import cycles_markdown, loading_cycle_table, loading_rows
 from .measure import reference_velocities
 from .probing import WAVE_MESH_PHRASES
 from .store import atomic_write_text
@@ -104,7 +105,8 @@ def run_values(cfg: RunConfig, out: Path, analysis: dict) -> dict[str, float | N
             for key in ("M0_GPa", "strain_first_plastic", "strain_first_damage"):
                 v = f.attrs.get(key)
                 vals[key] = float(v) if v is not None and np.isfinite(v) else None
-            c = {k: f["curve"][k][()] for k in ("strain", "d_ave", "packing_fraction")}
+            on = loading_rows(f["curve"])     # the monotonic loading, not the cycles
+            c = {k: f["curve"][k][()][on] for k in ("strain", "d_ave", "packing_fraction")}
         vals["packing_fraction_final"] = float(c["packing_fraction"][-1])
         if c["strain"][-1] >= 0.012:
             vals["d_ave_at_1.2%"] = float(np.interp(0.012, c["strain"], c["d_ave"]))
@@ -245,7 +247,7 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
         return {"completed": False, "strain_reached": 0.0, "reason": "the loading did not run"}
     with h5py.File(path, "r") as f:
         done = bool(int(f.attrs.get("completed", 1)))
-        reached = float(f["curve/strain"][-1])
+        reached = float(f["curve/strain"][()][loading_rows(f["curve"])].max())
         reason = str(f.attrs.get("stop_reason", ""))
         eroded = erosion_record(f)
         contacts = contact_record(f)
@@ -288,8 +290,8 @@ def contact_record(f: h5py.File) -> dict:
 
 
 def contacts_markdown(status: dict) -> str:
-    """One paragraph of what touched during the loading (:func:`contact_record`'s counts and
-    the erosion's), for ``summary.md``: the paper's sample needs neither."""
+    """One paragraph of what touched during the loading (:func:`contact_record`'s counts),
+    for ``summary.md``: the paper's sample needs none."""
     pairs, beads = status.get("contact_body_pairs"), status.get("contact_bead_pairs")
     first = status.get("strain_first_body_contact")
     if pairs is None:
@@ -300,8 +302,7 @@ def contacts_markdown(status: dict) -> str:
     if first is not None:
         text += (f", from ε = {100 * first:.3f} % on, at most "
                  f"{status.get('body_contacts_max', 0)} contact points at once")
-    text += f"; {status.get('eroded_triangles', 0)} triangles of cement eroded.\n\n"
-    return text
+    return text + ".\n\n"       # the erosion, when there is any, has a paragraph of its own
 
 
 def wave_modulus(cfg: RunConfig, out: Path, analysis: dict) -> float | None:
@@ -348,6 +349,8 @@ def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
                            for r in analysis["anisotropy"]]} if "anisotropy" in analysis
            else {}),
         "comparison": comparison_rows(values),
+        **({"cycles": loading_cycle_table(out / "loading.h5", analysis.get("states", []))}
+           if cfg.loading.cycles and (out / "loading.h5").is_file() else {}),
     }
 
 
@@ -446,6 +449,8 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             "`loading.h5`).\n\n"), 1)
     md = md.replace("\n\n", "\n\n" + contacts_markdown(ls), 1)
     md += "\n" + states_markdown(analysis)
+    if summ.get("cycles"):
+        md += "\n" + cycles_markdown(summ["cycles"]) + "\n"
     if note := doublet_mesh_markdown(analysis):
         md += "\n" + note
     md += resources_markdown(summ["resources"])

@@ -48,4 +48,4 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
     assert status["contact_body_pairs"] == 4 and status["contact_bead_pairs"] == 1
     text = contacts_markdown(status)
     assert "4 pairs of bodies" in text and "1 bead against bead" in text
-    assert "from ε = 0.200 %" in text and "0 triangles of cement eroded" in text
+    assert "from ε = 0.200 %" in text and "at most 5 contact points" in text

@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from ..config import RunConfig
+from ..cycles import loading_rows
 from ..store import require_file
 from . import save_figure
 
@@ -100,7 +101,8 @@ def fig15(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
         states = sorted(((float(g.attrs["strain"]), g["bond_damage"][()])
                          for g in f["states"].values() if "bond_damage" in g),
                         key=lambda s: s[0])
-        strain_curve, area_curve = f["curve/strain"][()], f["curve/area"][()]
+        on = loading_rows(f["curve"])         # the monotonic loading, not the cycles
+        strain_curve, area_curve = f["curve/strain"][()][on], f["curve/area"][()][on]
     states = [s for s in states if s[0] > 0]
     if not states:
         return []
@@ -216,6 +218,27 @@ def fig16(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     return [save_figure(fig, rdir / "fig16_anisotropy.png")]
 
 
+def fig_cycles(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """The unload-reload cycles (beyond the paper, ``docs/cycles.md``): σ–ε with the cycles
+    and their unloading moduli, and d_static, d_macro, d_ave against the strain."""
+    h5 = run_dir / "loading.h5"
+    if not cfg.loading.cycles or not h5.is_file():
+        return []
+    from ..cycles import cycle_branches, cycle_table, read_cycle_curve
+    from .cycles import plot_cycle_curve, plot_cycle_damage
+
+    c = read_cycle_curve(h5)
+    branches = cycle_branches(c["strain"], c["stress"], c["branch"], c["cycle"], c["d_ave"])
+    rows = cycle_table(branches, float(c["M0_MPa"]), analysis.get("states", []))
+    if not rows:
+        return []
+    on = c["branch"] == 0
+    curve = plot_cycle_curve(c["strain"], c["stress"], c["branch"], c["cycle"], table=rows)
+    damage = plot_cycle_damage(rows, d_ave_curve=(c["strain"][on], c["d_ave"][on]))
+    return [save_figure(curve, rdir / "fig_cycles_stress_strain.png"),
+            save_figure(damage, rdir / "fig_cycles_damage.png")]
+
+
 MAKERS = {
     "Figure 2 (packing statistics)": fig2,
     "Figures 3 and 8 (meshes)": fig3_8,
@@ -227,4 +250,5 @@ MAKERS = {
     "Figures 12 and 13 (velocity, d_macro)": fig12_13,
     "Figure 14 (doublet)": fig14,
     "Figure 16 (anisotropy of the velocity)": fig16,
+    "Unload-reload cycles (static against dynamic damage)": fig_cycles,
 }
