@@ -261,24 +261,38 @@ def anisotropy_table(cfg: RunConfig, probes: list[dict], info: dict, out: Path,
 # period stays in the search (on the paper's 10 mm at 0.15 MHz, Vp/Vs ≈ 1.7 puts them
 # 0.4 period apart).
 SHEAR_GUARD_PERIODS = 0.25
+# ... and ends where a P wave reflected twice (down, up, down: 3 P transits) can first come
+# back, a quarter period after its first peak: before it the record holds direct and
+# scattered arrivals only, not the louder coda. Vp/Vs up to 3 is measurable.
+SHEAR_SEARCH_P_TRANSITS = 3.0
+# Within that window the S arrival is the largest lobe of the source's polarity (threshold
+# 1): the direct S wave doubles on the clamped wall, the converted and scattered waves do
+# not add up along it. A lower threshold takes the first lobe above that fraction of it,
+# which on an emergent arrival (two bumps of similar height) flips from one bump to the
+# other between states: on `small` along x at 1.5 MHz, 0.5 gave 1449 m/s at the initial
+# state and 1319 m/s at the next, 1 gives 1325 and 1319 m/s.
+SHEAR_THRESHOLD = 1.0
 
 
 def shear_time_of_flight(trace, time_us, source, frequency_MHz: float,
-                         p_tof_us: float | None = None, threshold: float = 0.5,
+                         p_tof_us: float | None = None,
+                         threshold: float = SHEAR_THRESHOLD,
                          half_window: float = 0.125,
-                         guard_periods: float = SHEAR_GUARD_PERIODS) -> dict:
+                         guard_periods: float = SHEAR_GUARD_PERIODS,
+                         p_transits: float = SHEAR_SEARCH_P_TRANSITS) -> dict:
     """Time of flight of the S arrival on a σ_xy trace, robust to a P-converted precursor.
 
     In a heterogeneous sample part of the S pulse converts to P at the interfaces and
     arrives first, at the P speed. The S arrival is picked as:
 
     1. the search starts at t_src + ``p_tof_us`` + ``guard_periods``/f, t_src the source's
-       first peak: after the first lobe of a precursor travelling at the P speed (with no
-       ``p_tof_us``, at the start of the record);
+       first peak: after the first lobe of a precursor travelling at the P speed; it ends
+       at t_src + ``p_transits`` · ``p_tof_us`` + ``guard_periods``/f, before a P wave
+       reflected on both walls can come back (with no ``p_tof_us``, the whole record);
     2. the first local maximum of sign(source) · trace there, i.e. a lobe of the source's
        polarity (a direct S wave arrives on the clamped wall with the polarity of the
        source), whose amplitude reaches ``threshold`` times the largest such lobe of the
-       search;
+       search (by default 1: the largest lobe);
     3. refined by a least-squares parabola over ±``half_window`` periods, on the trace
        itself (not cut at the search's start);
     4. minus t_src.
@@ -286,8 +300,8 @@ def shear_time_of_flight(trace, time_us, source, frequency_MHz: float,
     A precursor lobe of the source's polarity that peaks before the search starts is left
     out whatever its amplitude; an opposite-polarity precursor is left out by its sign, its
     second lobe (of the source's polarity, half a period later) by the threshold as long
-    as it is below ``threshold`` times the S arrival. The S arrival must peak after the
-    search starts: tof_S − tof_P > ``guard_periods``/f.
+    as it is below ``threshold`` times the S arrival. The S arrival must peak within the
+    search: tof_S − tof_P > ``guard_periods``/f and Vp/Vs < ``p_transits``.
 
     Parameters
     ----------
@@ -302,17 +316,22 @@ def shear_time_of_flight(trace, time_us, source, frequency_MHz: float,
     p_tof_us : float, optional
         P time of flight of the same state, direction and frequency, µs.
     threshold : float
-        In (0, 1]: fraction of the largest same-polarity lobe of the search.
+        In (0, 1]: fraction of the largest same-polarity lobe of the search
+        (:data:`SHEAR_THRESHOLD`).
     half_window : float
         Half-width of the refining parabola, pulse periods.
     guard_periods : float
-        >= 0: where the search starts after the P arrival, pulse periods.
+        >= 0: where the search starts after the P arrival (and ends after the
+        ``p_transits``-th P transit), pulse periods.
+    p_transits : float
+        > 1: the search ends after this many P times of flight.
 
     Returns
     -------
     dict
-        ``tof_us`` (the S time of flight), ``search_start_us`` (lapse time where the
-        search started), ``amplitude`` (the picked lobe, MPa, signed as the source).
+        ``tof_us`` (the S time of flight), ``search_start_us`` and ``search_end_us``
+        (lapse times where the search started and ended), ``amplitude`` (the picked lobe,
+        MPa, signed as the source).
 
     Raises
     ------
@@ -334,19 +353,25 @@ def shear_time_of_flight(trace, time_us, source, frequency_MHz: float,
         raise ValueError(f"guard_periods = {guard_periods!r} is invalid; allowed: >= 0")
     if p_tof_us is not None and not (math.isfinite(p_tof_us) and p_tof_us > 0):
         raise ValueError(f"p_tof_us = {p_tof_us!r} is invalid; allowed: > 0 µs, or None")
+    if not p_transits > 1:
+        raise ValueError(f"p_transits = {p_transits!r} is invalid; allowed: > 1")
     f = float(frequency_MHz)
     hw = half_window / f
-    t_src = float(dvv.first_peak_times(src, t, threshold, hw)[0])
+    t_src = float(dvv.first_peak_times(src, t, 0.5, hw)[0])     # the P rule's source peak
     if not math.isfinite(t_src):
         raise ValueError("source is identically zero: no first peak")
     sign = float(np.sign(src[int(np.argmin(np.abs(t - t_src)))])) or 1.0
-    start = t_src + p_tof_us + guard_periods / f if p_tof_us is not None else float(t[0])
+    if p_tof_us is None:
+        start, end = float(t[0]), float(t[-1])
+    else:
+        start = t_src + p_tof_us + guard_periods / f
+        end = t_src + p_transits * p_tof_us + guard_periods / f
     y = sign * x
-    search = t >= start
+    search = (t >= start) & (t <= end)
     top = float(y[search].max()) if search.any() else 0.0
     if not top > 0:
-        raise ValueError(f"no arrival of the source's polarity after {start:.4g} µs (the "
-                         f"record ends at {t[-1]:.4g} µs)")
+        raise ValueError(f"no arrival of the source's polarity between {start:.4g} and "
+                         f"{end:.4g} µs (the record ends at {t[-1]:.4g} µs)")
     peak = np.zeros(len(y), dtype=bool)
     peak[1:-1] = (y[1:-1] >= y[:-2]) & (y[1:-1] > y[2:])
     cand = np.flatnonzero(peak & search & (y >= threshold * top))
@@ -358,7 +383,8 @@ def shear_time_of_flight(trace, time_us, source, frequency_MHz: float,
         if a2 >= 0:             # no maximum to refine (a flat top): keep the sample
             break
         tc = tc - a1 / (2 * a2)
-    return {"tof_us": tc - t_src, "search_start_us": start, "amplitude": sign * float(y[i])}
+    return {"tof_us": tc - t_src, "search_start_us": start, "search_end_us": end,
+            "amplitude": sign * float(y[i])}
 
 
 def shear_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
@@ -375,9 +401,9 @@ def shear_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
     -------
     list of dict
         ``name``, ``strain``, ``direction``, ``frequency_MHz``, ``thickness_mm``,
-        ``tof_S_us``, ``search_start_us``, ``Vs_mps``, ``Vs0_mps``, ``dVs_over_Vs``,
-        ``d_macro_S``, ``Vp_mps``, ``d_macro`` (P, eq. 1), ``Vp_over_Vs`` (None without a
-        P probe), ``d_ave``, ``wave_mesh``, ``reference_wave_mesh``.
+        ``tof_S_us``, ``search_start_us``, ``search_end_us``, ``Vs_mps``, ``Vs0_mps``,
+        ``dVs_over_Vs``, ``d_macro_S``, ``Vp_mps``, ``d_macro`` (P, eq. 1), ``Vp_over_Vs``
+        (None without a P probe), ``d_ave``, ``wave_mesh``, ``reference_wave_mesh``.
     """
     p_rows = {r["name"]: r for r in velocity_table(cfg, probes, info, direction, frequency)}
     d = cfg.dvv
@@ -390,9 +416,10 @@ def shear_table(cfg: RunConfig, probes: list[dict], info: dict, direction: str,
         ptof = prow["tof_us"] if prow else None
         pick = shear_time_of_flight(summed_trace(rec["traces"], rec["receiver_region"]),
                                     rec["time"], rec["source"], frequency, ptof,
-                                    d.tof_threshold, d.tof_half_window)
+                                    half_window=d.tof_half_window)
         return {"thickness_mm": th, "tof_S_us": pick["tof_us"],
                 "search_start_us": pick["search_start_us"],
+                "search_end_us": pick["search_end_us"],
                 "Vs_mps": 1e3 * dvv.velocity(th, pick["tof_us"]),
                 "wave_mesh": wave_mesh_label(rec["attrs"]), "P": prow}
 

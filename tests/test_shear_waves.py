@@ -58,8 +58,22 @@ def test_picker_finds_the_s_arrival_behind_a_strong_p_precursor_of_the_same_sign
 def test_picker_leaves_out_an_inverted_precursor_and_its_second_lobe():
     tof_p, tof_s = 2.0, 3.4
     trace = received((tof_p, -0.8), (tof_s, 2.0))    # its second lobe is of the source's sign
-    pick = shear_time_of_flight(trace, T, pulse(T, F), F, p_tof_us=tof_p)
+    for threshold in (1.0, 0.5):                     # 0.8 is below half the S arrival
+        pick = shear_time_of_flight(trace, T, pulse(T, F), F, p_tof_us=tof_p,
+                                    threshold=threshold)
+        assert pick["tof_us"] == pytest.approx(tof_s, abs=2e-3)
+
+
+def test_picker_ends_its_search_before_a_reflected_p_wave_can_return():
+    tof_p, tof_s = 2.0, 3.4
+    trace = received((tof_p, 0.5), (tof_s, 2.0), (6.3, 3.0))    # a louder coda at 3.15 tof_P
+    src = pulse(T, F)
+    pick = shear_time_of_flight(trace, T, src, F, p_tof_us=tof_p)
     assert pick["tof_us"] == pytest.approx(tof_s, abs=2e-3)
+    assert pick["search_end_us"] == pytest.approx(0.25 / F + 3 * tof_p + 0.25 / F, abs=2e-3)
+    # without the window's end the coda would be the largest lobe
+    assert shear_time_of_flight(trace, T, src, F, p_tof_us=tof_p, p_transits=4.0)[
+        "tof_us"] == pytest.approx(6.3, abs=2e-3)
 
 
 def test_picker_follows_the_source_polarity():
@@ -83,7 +97,7 @@ def test_picker_rejects_bad_input_by_name():
     src = pulse(T, F)
     trace = received((2.0, 1.0))
     for kwargs, name in (({"threshold": 0.0}, "threshold"), ({"guard_periods": -1}, "guard"),
-                         ({"p_tof_us": -2.0}, "p_tof_us")):
+                         ({"p_tof_us": -2.0}, "p_tof_us"), ({"p_transits": 1.0}, "p_transits")):
         with pytest.raises(ValueError, match=name):
             shear_time_of_flight(trace, T, src, F, **kwargs)
     with pytest.raises(ValueError, match="frequency_MHz"):
