@@ -40,11 +40,15 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/cemgran run --preset small --out $(DEMO_OUT) --jobs $(JOBS)
 
+# The fast tier (every module, no case marked slow), on every core; test-all adds the slow
+# FreeFEM and paper-scale cases.
+PYTEST_PARALLEL := -n $(JOBS) --dist loadfile
+
 test: install
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q $(PYTEST_PARALLEL)
 
 test-all: install
-	$(VENV)/bin/pytest -q -m ''
+	$(VENV)/bin/pytest -q $(PYTEST_PARALLEL) -m ''
 
 bench: install
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
