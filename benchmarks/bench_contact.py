@@ -29,13 +29,16 @@ from cemgran.config import load_config
 from cemgran.freefem import EDP_DIR, run, write_pref
 
 PROGRAM = """load "MUMPS_seq"
-mesh Th = readmesh("{mesh}");
+load "gmsh"
+include "getARGV.idp"
+include "mesh_file.idp"
+mesh Th;
+ReadMeshAnyFormat(Th, "{mesh}")
 fespace Vh(Th, [P2, P2]);
 Vh [du1, du2] = [{amp} * sin(40. * x) * cos(30. * y), {amp} * cos(35. * x) * sin(45. * y)];
 real kPen = {kpen}, W0 = {width}, H0 = {height}, contactDelta = 0.01;
 matrix KcV;
 int nContact = 0, nContactSearch = 0, nKcPairs = 0;
-real stepRes = 1e30;
 real contactSig = 0.;
 include "contact.idp"
 real t0 = clock();
@@ -72,7 +75,8 @@ def main(argv=None) -> int:
     kpen = cfg.beads.E / cfg.mesh.h_fine        # the loading stage's default penalty
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        shutil.copy(EDP_DIR / "contact.idp", work / "contact.idp")
+        for lib in ("contact.idp", "mesh_file.idp"):
+            shutil.copy(EDP_DIR / lib, work / lib)
         write_pref(work)
         prog = work / "bench_contact.edp"
         prog.write_text(PROGRAM.format(mesh=mesh.resolve(), kpen=kpen, width=cfg.cell.width,
