@@ -23,7 +23,19 @@ from pathlib import Path
 
 from cemgran.freefem import run
 
-NEWTON = re.compile(r"newton (\d+) residual (\S+) mode (\d+) sig (\S+) factor (\d+) t (\S+)")
+NEWTON = re.compile(r"newton (\d+) residual (\S+) mode (\d+) .* sig (\S+) factor (\d+) t (\S+)")
+# The end of mechanics.idp's Newton trace line (-newton-trace 1), where the signature of
+# the active pairs, the factorisations and the CPU clock are added.
+TRACE_END = '" plastic_points " << plast[].sum << endl;'
+
+
+def patched(text: str, pattern: str, repl: str, what: str) -> str:
+    """``text`` with ``pattern`` (a regex, multi-line) replaced once; exits naming ``what``
+    when the program has no such line (a program or library this script does not know)."""
+    new, n = re.subn(pattern, repl, text, count=1, flags=re.M)
+    if n == 0:
+        sys.exit(f"cannot patch {what}: no match for {pattern!r}")
+    return new
 
 
 def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float) -> Path:
@@ -33,32 +45,33 @@ def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float) -> Pa
     if not (ckpt / "state.txt").is_file():
         sys.exit(f"no checkpoint {ckpt}: list {src / 'ckpt'}")
     work.mkdir(parents=True)
-    for f in list(src.glob("*.idp")) + [src / "quasistatic.edp"]:
-        shutil.copy(f, work / f.name)
+    for f in src.iterdir():     # the program, its libraries and the files it reads
+        if f.is_file():
+            shutil.copy(f, work / f.name)
     (work / "ckpt").mkdir()
     shutil.copytree(ckpt, work / "ckpt" / ckpt.name)
     (work / "curve.txt").write_text("")
     prog = work / "quasistatic.edp"
     text = prog.read_text()
-    text = re.sub(r'^string workDir = .*$', f'string workDir = "{work}";', text, flags=re.M)
-    text = re.sub(r"^int checkpointEvery = .*$", "int checkpointEvery = 100000;", text,
-                  flags=re.M)
+    text = patched(text, r"^string workDir = .*$", f'string workDir = "{work}";', "workDir")
+    text = patched(text, r"^int checkpointEvery = .*$", "int checkpointEvery = 100000;",
+                   "checkpointEvery")
     # stop after the steps asked for: no states, no checkpoints, the same dl per step
-    text = text.replace("for (int step = max(restartStep, 0) + 1; step <= nSteps; ++step) {",
-                        f"for (int step = max(restartStep, 0) + 1; step <= "
-                        f"min(nSteps, {step + steps}); ++step) {{")
+    text = patched(text, r"^(for \(int step = max\(restartStep, 0\) \+ 1; step <= )(\w+)(;)",
+                   rf"\1min(\2, {step + steps})\3", "the load-step loop")
     if re.search(r"^contactBand = .*;", text, flags=re.M):
-        text = re.sub(r"^contactBand = [^;]*;", f"contactBand = {band!r};", text, flags=re.M)
+        text = patched(text, r"^contactBand = [^;]*;", f"contactBand = {band!r};", "contactBand")
     else:       # a program rendered before the band was an option
-        text = text.replace('include "contact.idp"',
-                            f'include "contact.idp"\ncontactBand = {band!r};')
+        text = patched(text, r'^include "contact\.idp"$',
+                       f'include "contact.idp"\ncontactBand = {band!r};', "contact.idp")
     prog.write_text(text)
     mech = work / "mechanics.idp"
     m = mech.read_text()
-    m = m.replace("int verboseNewton = 0;", "int verboseNewton = 1;")
-    m = m.replace('" mode " << mode << endl;',
-                  '" mode " << mode << " sig " << contactSig << " factor " << nFactor '
-                  '<< " t " << clock() << endl;')
+    if TRACE_END not in m:
+        sys.exit(f"cannot patch mechanics.idp's Newton trace: no {TRACE_END!r}")
+    m = m.replace(TRACE_END, TRACE_END.replace(
+        " << endl;", ' << " sig " << contactSig << " factor " << nFactor << " t " << clock()'
+        " << endl;"))
     mech.write_text(m)
     return prog
 
@@ -84,6 +97,12 @@ def parse(out: str) -> list[dict]:
     return steps
 
 
+def relative(value: float, ref: float) -> str:
+    """``value`` against ``ref``: their relative difference, or the difference itself
+    (marked "abs") where ``ref`` is 0 (d_ave before any damage)."""
+    return f"{value / ref - 1:+.2e}" if ref else f"{value - ref:+.2e} abs"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir", type=Path, nargs="?",
@@ -100,7 +119,7 @@ def main(argv=None) -> int:
         for band in (float(b) for b in a.bands.split(",")):
             prog = prepare(a.run_dir.resolve(), Path(tmp) / f"band-{band:g}", a.step,
                            a.steps, band)
-            results[band] = parse(run(prog, ["-restart", str(a.step)]))
+            results[band] = parse(run(prog, ["-restart", str(a.step), "-newton-trace", "1"]))
             for r in results[band]:
                 print(f"band {1e3 * band:5.2f} um  step {r['step']}: {r['iterations']:3d} "
                       f"iterations, {r['set_changes']:3d} active-set changes, factorisations "
@@ -111,8 +130,8 @@ def main(argv=None) -> int:
         for r0, r in zip(results[bands[0]], results[b]):
             print(f"step {r['step']}: band {1e3 * b:g} um vs {1e3 * bands[0]:g} um: iterations "
                   f"{r['iterations']} / {r0['iterations']}, CPU {r['cpu_s']:.0f} / "
-                  f"{r0['cpu_s']:.0f} s, stress {r['stress'] / r0['stress'] - 1:+.2e}, d_ave "
-                  f"{r['d_ave'] / r0['d_ave'] - 1:+.2e}")
+                  f"{r0['cpu_s']:.0f} s, stress {relative(r['stress'], r0['stress'])}, d_ave "
+                  f"{relative(r['d_ave'], r0['d_ave'])}")
     return 0
 
 
