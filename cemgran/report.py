@@ -19,7 +19,7 @@ import numpy as np
 
 from .config import RunConfig
 from .cycles import cycles_markdown, loading_cycle_table, loading_rows
-from .measure import reference_velocities
+from .measure import reference_velocities, shear_markdown, shear_summary
 from .probing import WAVE_MESH_PHRASES
 from .store import atomic_write_text
 
@@ -349,6 +349,7 @@ def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
                            for r in analysis["anisotropy"]]} if "anisotropy" in analysis
            else {}),
         "comparison": comparison_rows(values),
+        **({"shear": s} if (s := shear_summary(analysis)) else {}),
         **({"cycles": loading_cycle_table(out / "loading.h5", analysis.get("states", []))}
            if cfg.loading.cycles and (out / "loading.h5").is_file() else {}),
     }
@@ -395,11 +396,12 @@ def resources_markdown(resources: dict[str, dict]) -> str:
 FigureMaker = Callable[[RunConfig, Path, dict, Path], list[Path]]
 
 
-def figure_makers() -> dict[str, FigureMaker]:
-    """Figure name → function making it from the run (imported lazily)."""
+def figure_makers(cfg: RunConfig) -> dict[str, FigureMaker]:
+    """Figure name → function making it from the run (imported lazily): the paper's, and
+    those beyond it that the run asks for (cycles, S probes)."""
     from .figures import report_figures
 
-    return report_figures.MAKERS
+    return report_figures.makers_for(cfg)
 
 
 def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
@@ -410,7 +412,7 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
     apath = out / "analysis.json"
     analysis = json.loads(apath.read_text()) if apath.is_file() else {}
     made, missing = [], []
-    for name, maker in figure_makers().items():
+    for name, maker in figure_makers(cfg).items():
         try:
             paths = maker(cfg, out, analysis, rdir)
         except FileNotFoundError as exc:
@@ -449,6 +451,8 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             "`loading.h5`).\n\n"), 1)
     md = md.replace("\n\n", "\n\n" + contacts_markdown(ls), 1)
     md += "\n" + states_markdown(analysis)
+    if text := shear_markdown(analysis):
+        md += "\n" + text + "\n"
     if summ.get("cycles"):
         md += "\n" + cycles_markdown(summ["cycles"]) + "\n"
     if note := doublet_mesh_markdown(analysis):

@@ -70,3 +70,24 @@ def test_readers_along_the_strain_keep_the_monotonic_loading(tmp_path):
     vals = run_values(load_config("small"), tmp_path, {"states": []})
     # d_ave = ε / 10 on the loading rows; the cycle's 0.5 would pull this up
     assert vals["d_ave_at_1.2%"] == pytest.approx(0.0012, rel=1e-9)
+
+
+def test_the_figures_beyond_the_paper_are_listed_only_for_runs_that_ask_for_them():
+    from cemgran.figures.report_figures import MAKERS, makers_for
+
+    small = load_config("small")
+    assert makers_for(small) == MAKERS
+    cycled = makers_for(with_value(small, "loading.cycles", (0.004,)))
+    sheared = makers_for(with_value(small, "probe.polarisations", ("P", "S")))
+    assert set(cycled) - set(MAKERS) == {"Unload-reload cycles (static against dynamic damage)"}
+    assert set(sheared) - set(MAKERS) == {"Shear waves (Vp/Vs, shear damage)"}
+
+
+def test_the_shear_rows_of_the_analysis_reach_the_summary(tmp_path):
+    write_cycled_curve(tmp_path / "loading.h5")
+    rows = [{"name": "initial", "strain": 0.0, "direction": "y", "frequency_MHz": 0.15,
+             "Vs_mps": 1500.0, "Vp_mps": 2700.0, "Vp_over_Vs": 1.8, "dVs_over_Vs": 0.0,
+             "d_macro_S": 0.0, "d_macro": 0.0, "d_ave": 0.0}]
+    summ = summary(load_config("small"), tmp_path, {"states": [], "shear": rows})
+    assert summ["shear"]["rows"][0]["Vp_over_Vs"] == pytest.approx(1.8)
+    assert "shear" not in summary(load_config("small"), tmp_path, {"states": []})

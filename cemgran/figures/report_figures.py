@@ -250,5 +250,27 @@ MAKERS = {
     "Figures 12 and 13 (velocity, d_macro)": fig12_13,
     "Figure 14 (doublet)": fig14,
     "Figure 16 (anisotropy of the velocity)": fig16,
-    "Unload-reload cycles (static against dynamic damage)": fig_cycles,
 }
+
+
+def shear(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
+    """Vp/Vs and the shear damage of the S probes (beyond the paper, docs/shear-waves.md)."""
+    from .shear import shear_figures
+
+    return shear_figures(cfg, run_dir, analysis, rdir)
+
+
+# The figures beyond the paper, made only for the runs that ask for their data (a run
+# without cycles or S probes does not list them as "not made").
+OPTIONAL_MAKERS = {
+    "Unload-reload cycles (static against dynamic damage)":
+        (lambda cfg: bool(cfg.loading.cycles), fig_cycles),
+    "Shear waves (Vp/Vs, shear damage)":
+        (lambda cfg: "S" in cfg.probe.polarisations, shear),
+}
+
+
+def makers_for(cfg: RunConfig) -> dict:
+    """The figure makers of a run: the paper's figures, and those beyond it it asks for."""
+    return {**MAKERS, **{name: maker for name, (wanted, maker) in OPTIONAL_MAKERS.items()
+                         if wanted(cfg)}}
