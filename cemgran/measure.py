@@ -96,12 +96,18 @@ def probe_velocity(rec: dict, threshold: float = 0.5, half_window: float = 0.125
 
 
 def _loading_info(out: Path) -> dict:
-    """Curve and per-state data of ``loading.h5`` (empty when loading has not run)."""
+    """Curve and per-state data of ``loading.h5`` (empty when loading has not run). The
+    curve is the monotonic loading's rows (:func:`cemgran.cycles.loading_rows`): the
+    readers interpolate along its strain, which goes back and forth inside a cycle."""
+    from .cycles import loading_rows
+
     path = out / "loading.h5"
     if not path.is_file():
         return {}
     with h5py.File(path, "r") as f:
-        info = {k: f["curve"][k][()] for k in f["curve"]}
+        on = loading_rows(f["curve"])
+        # the per-step columns have no initial row: their mask is the steps' part
+        info = {k: (a := f["curve"][k][()])[on[len(on) - len(a):]] for k in f["curve"]}
         info["attrs"] = {k: (v.item() if isinstance(v, np.generic) else v)
                          for k, v in f.attrs.items()}
         info["states"] = {}

@@ -91,3 +91,15 @@ def test_the_shear_rows_of_the_analysis_reach_the_summary(tmp_path):
     summ = summary(load_config("small"), tmp_path, {"states": [], "shear": rows})
     assert summ["shear"]["rows"][0]["Vp_over_Vs"] == pytest.approx(1.8)
     assert "shear" not in summary(load_config("small"), tmp_path, {"states": []})
+
+
+def test_the_measure_stage_reads_the_monotonic_loading_of_a_cycled_curve(tmp_path):
+    from cemgran.measure import _loading_info, d_ave_at
+
+    write_cycled_curve(tmp_path / "loading.h5")
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        f["curve/iterations"] = np.arange(1, 26)       # a per-step column: no initial row
+    info = _loading_info(tmp_path)
+    assert len(info["strain"]) == 14 and np.all(np.diff(info["strain"]) > 0)
+    assert info["iterations"].tolist() == list(range(1, 7)) + list(range(19, 26))
+    assert d_ave_at(info, 0.012) == pytest.approx(0.0012, rel=1e-9)
