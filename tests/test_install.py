@@ -2,6 +2,7 @@
 runs a whole pipeline."""
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -13,10 +14,16 @@ from cemgran.freefem import ROOT
 
 @pytest.fixture(scope="module")
 def unpacked_wheel(tmp_path_factory):
-    """The project's wheel (built with this environment's setuptools) unpacked in a folder."""
+    """The project's wheel (built with this environment's setuptools) unpacked in a folder.
+
+    It is built from a copy of the sources without the checkout's ``build/``: setuptools
+    reuses that folder, and a file deleted from the sources would still be in the wheel."""
+    src = tmp_path_factory.mktemp("src") / "cemgran"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        "build", ".venv", ".git", "runs", "*.egg-info", "__pycache__", ".pytest_cache"))
     dist = tmp_path_factory.mktemp("dist")
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                           "--no-build-isolation", "-q", "-w", str(dist), str(ROOT)],
+                           "--no-build-isolation", "-q", "-w", str(dist), str(src)],
                           capture_output=True, text=True)
     if proc.returncode != 0 and "No module named pip" in proc.stderr:
         pytest.skip("pip is not available in this environment")
