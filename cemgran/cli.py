@@ -172,6 +172,8 @@ def cmd_probe(args) -> int:
                 probe = dataclasses.replace(probe, directions=(args.direction,))
             if args.state not in (None, "all"):
                 probe = dataclasses.replace(probe, states=(args.state,))
+            if args.polarisation is not None:
+                probe = dataclasses.replace(probe, polarisations=(args.polarisation,))
             # the options are checked as the config's own keys would be
             cfg = validate(dataclasses.replace(cfg, probe=probe))
             paths = probe_all(cfg, args.out, jobs=args.jobs,
@@ -180,7 +182,8 @@ def cmd_probe(args) -> int:
             validate(dataclasses.replace(cfg, probe=dataclasses.replace(
                 cfg.probe, frequencies_MHz=(args.frequency,), directions=(args.direction,))))
             paths = [probe_stage(cfg, args.out, args.state, args.frequency, args.direction,
-                                 progress=rep.callback("probe", "step", "nt"))]
+                                 progress=rep.callback("probe", "step", "nt"),
+                                 polarisation=args.polarisation or "P")]
     for p in paths:
         print(f"probe written to {p}")
     return 0
@@ -388,6 +391,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", default="all", help="state name (initial, e0.0051, ...) or all")
     p.add_argument("--frequency", type=float, metavar="MHZ", help="pulse frequency, MHz")
     p.add_argument("--direction", choices=("x", "y"), help="probing axis")
+    p.add_argument("--polarisation", choices=("P", "S"),
+                   help="pulse: P (normal overstress) or S (tangential; docs/shear-waves.md);"
+                        " default: the config's probe.polarisations, P for one probe")
     p.add_argument("--jobs", type=_jobs, default=1, help="probes run side by side")
     p.set_defaults(func=cmd_probe)
 
@@ -523,7 +529,8 @@ EXAMPLES = {
     "mesh": ("cemgran mesh --out runs/s1   # after cemgran pack",),
     "load": ("cemgran load --out runs/s1", "cemgran load --out runs/s1 --resume"),
     "probe": ("cemgran probe --out runs/s1 --jobs 2",
-              "cemgran probe --out runs/s1 --state e0.0040 --frequency 1.5 --direction y"),
+              "cemgran probe --out runs/s1 --state e0.0040 --frequency 1.5 --direction y",
+              "cemgran probe --out runs/s1 --polarisation S --frequency 0.75"),
     "dvv": ("cemgran dvv runs/s1/probes/initial-1.5-y/probe.h5 "
             "runs/s1/probes/e0.0040-1.5-y/probe.h5",
             "cemgran dvv ref.mseed cur.mseed --method mwcs --fmin 2 --fmax 8 --json"),

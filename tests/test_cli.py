@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from cemgran.cli import main
+from cemgran.cli import main, make_parser
 from cemgran.config import load_config
 
 
@@ -132,3 +132,12 @@ def test_render_reads_the_run_directorys_config_and_wants_a_file(tmp_path, capsy
     # a directory for --out is refused with the file it wants
     assert main(["render", "quasistatic.edp.j2", "--out", str(run), "--run-dir", str(run)]) == 2
     assert "quasistatic.edp" in capsys.readouterr().err
+
+
+def test_probe_takes_a_polarisation_and_refuses_others(capsys):
+    args = make_parser().parse_args(["probe", "--out", "r", "--polarisation", "S"])
+    assert args.polarisation == "S"
+    assert make_parser().parse_args(["probe", "--out", "r"]).polarisation is None
+    with pytest.raises(SystemExit) as err:
+        make_parser().parse_args(["probe", "--out", "r", "--polarisation", "Q"])
+    assert err.value.code == 2 and "--polarisation" in capsys.readouterr().err
