@@ -1,11 +1,12 @@
 """Quasi-static edometric loading: render and run the FreeFEM program, store loading.h5.
 
 The FreeFEM side (``templates/quasistatic.edp.j2`` with ``edp/mechanics.idp``,
-``edp/remesh.idp``, ``edp/loading_io.idp``) integrates the paper's model (section 2.3
-and the Appendix): hypo-elastic Jaumann-rate grains, von Mises plastic bonds with
-Lemaitre damage d = dp(εp), updated on a mesh that moves with the material (ALE) and is
-re-meshed with ``adaptmesh`` on the plastic strain rate. This module renders it, runs it
-through :func:`cemgran.freefem.run`, parses what it writes and stores ``DIR/loading.h5``:
+``edp/stepcontrol.idp``, ``edp/remesh.idp``, ``edp/loading_io.idp``) integrates the
+paper's model (section 2.3 and the Appendix): hypo-elastic Jaumann-rate grains, von
+Mises plastic bonds with Lemaitre damage d = dp(εp), updated on a mesh that moves with the
+material (ALE) and is re-meshed with ``adaptmesh`` on the plastic strain rate. This module
+renders it, runs it through :func:`cemgran.freefem.run`, parses what it writes and stores
+``DIR/loading.h5``:
 
 ``curve/strain, stress, d_ave, packing_fraction, n_plastic_bonds, n_damaged_bonds, area``
     one row per load step from the initial state, against the dimension scale ``strain``

@@ -219,3 +219,22 @@ def test_the_contact_pairs_of_bodies_are_counted_once_from_their_first_step(tmp_
     # before a resume from step 10: the lines of the steps after it go
     truncate_contact_bodies(path, 10)
     assert path.read_text() == "3 7 100012\n8 7 12\n"
+
+
+def test_the_step_control_library_ships_beside_the_program(tmp_path):
+    """The load-step loop composes the macros of edp/stepcontrol.idp: the program includes
+    it and the rendered loading/ directory holds it, with the algorithm in its header."""
+    prog, _ = render_program(preset("small"), tmp_path)
+    text = prog.read_text()
+    assert 'include "stepcontrol.idp"' in text
+    loop = text[text.index("for (int step = "):text.index('cout << "TIMING')]
+    for name in ("StartStep", "PredictIncrement", "SolveIncrement", "CutIncrement",
+                 "CheckMove", "HandleDistortedMove", "AcceptIncrement", "EndOfStep"):
+        assert name in loop, name
+    library = (prog.parent / "stepcontrol.idp").read_text()
+    for name in ("StartStep", "PredictIncrement", "CutIncrement", "CheckMove",
+                 "HandleDistortedMove", "AcceptIncrement", "EndOfStep", "RunCounts",
+                 "WriteCurveRow", "StopIfTooManyCuts", "CycleDepth", "CycleStepSchedule"):
+        assert f"macro {name}(" in library, name
+    # the redo of an increment stays in the loop: no macro of the library continues it
+    assert "continue" not in "\n".join(ln.split("//")[0] for ln in library.splitlines())
