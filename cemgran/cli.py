@@ -143,12 +143,12 @@ def cmd_mesh(args) -> int:
 
 
 def cmd_load(args) -> int:
-    from .loading import LoadingIncomplete, load_stage
+    from .loading import LoadingIncomplete, load_stage, program_step_count
 
     with writing(args, creates=False) as cfg, _reporter(args.out) as rep:
         try:
             path = load_stage(cfg, args.out, resume=args.resume,
-                              progress=rep.callback("load", "strain", cfg.loading.final_strain))
+                              progress=rep.callback("load", "step", program_step_count(cfg)))
         except LoadingIncomplete as exc:
             print(f"cemgran: {exc}", file=sys.stderr)
             return 3

@@ -413,10 +413,11 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
                 reporter: Reporter, probe_ahead: bool = False) -> None:
     func = _stage_function(name)
     if name == "load":
-        from .loading import LoadingIncomplete
+        from .loading import LoadingIncomplete, program_step_count
         from .probe_ahead import ProbeAhead
 
-        total = cfg.loading.final_strain
+        # the progress counts program steps: the strain goes back inside a cycle
+        total = program_step_count(cfg)
         # The loading takes one core: the others probe its states as they are written.
         ahead = None
         if probe_ahead and jobs > 1:
@@ -426,7 +427,7 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
             kept = states_kept_on_resume(cfg, out) if resume else []
             ahead = ProbeAhead(cfg, out, jobs - 1, log=reporter.info, kept=kept)
         try:
-            func(cfg, out, resume=resume, progress=reporter.callback("load", "strain", total))
+            func(cfg, out, resume=resume, progress=reporter.callback("load", "step", total))
         except LoadingIncomplete as exc:
             # What was reached is probed and reported; the report says where it stopped.
             reporter.info(f"load: WARNING: {exc}. The run goes on with the states reached.")
