@@ -327,6 +327,12 @@ def mesh_file_format(path: str | Path) -> str:
         return "gmsh" if fh.readline().startswith("$MeshFormat") else "freefem"
 
 
+def snapshot_component(direction: str, polarisation: str = "P") -> str:
+    """The stress component a probe's snapshots hold: the normal stress along its axis
+    (``"yy"``, ``"xx"``) for a P probe, ``"xy"`` for an S probe."""
+    return "xy" if polarisation == "S" else 2 * direction
+
+
 def read_freefem_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A FreeFEM mesh file: vertices (nv, 2), triangles (nt, 3; 0-based), regions.
 
@@ -1154,7 +1160,7 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
     scales ``receiver`` and ``time``, ``source`` and the receiver arrays theirs; the root
     attribute ``stress_sign`` is ``"tension positive"``. When the snapshots were stored and
     the wave mesh is beside the file, they are also written as the ParaView series
-    ``snapshots.pvd`` (time in µs, :func:`cemgran.export.write_snapshot_series`).
+    ``snapshots.pvd`` (time in µs, :func:`cemgran.vtu.write_snapshot_series`).
     The root attribute ``polarisation`` is ``"P"`` (``traces`` hold σ_nn) or ``"S"``
     (σ_xy).
     """
@@ -1223,9 +1229,10 @@ def write_probe(path: str | Path, res: WaveResult, *, cfg: RunConfig | None, sta
     mesh = path.parent / "wave_mesh.msh"
     if res.snapshots and mesh.is_file():
         # Figure 9's fields for ParaView: snapshots.pvd and snapshots/snap_<k>.vtu here.
-        from .export import write_snapshot_series
+        from .vtu import write_snapshot_series
 
-        write_snapshot_series(path.parent, res.snapshots, mesh, direction=direction)
+        write_snapshot_series(path.parent, res.snapshots, *read_freefem_mesh(mesh),
+                              component=snapshot_component(direction, polarisation))
     return path
 
 

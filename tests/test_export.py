@@ -16,7 +16,7 @@ from obspy import UTCDateTime, read
 from cemgran import traces
 from cemgran.cli import main
 from cemgran.config import preset
-from cemgran.export import read_pvd, state_fields, triangle_areas, vertex_average
+from cemgran.vtu import read_pvd, state_fields, triangle_areas, vertex_average
 
 pytestmark = pytest.mark.freefem
 
@@ -194,3 +194,24 @@ def test_vertex_values_are_area_weighted_means_of_the_corner_values():
     np.testing.assert_allclose(mf.point_data["von_mises"], 3.0)       # √(3/2)|σᴰ|
     with pytest.raises(ValueError, match="damage has shape"):
         state_fields(v, tri, np.array([1, 2]), corners[:1], corners, stress)
+
+
+def test_a_snapshot_series_names_its_stress_component(tmp_path):
+    from cemgran.probing import snapshot_component
+    from cemgran.vtu import write_snapshot_series
+
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    tri = np.array([[0, 1, 2], [1, 3, 2]])
+    snaps = [(0.5, np.array([1.0, 3.0])), (1.0, np.array([2.0, 2.0]))]
+    assert [snapshot_component(d, p) for d, p in (("y", "P"), ("x", "P"), ("y", "S"))] \
+        == ["yy", "xx", "xy"]
+    pvd = write_snapshot_series(tmp_path, snaps, xy, tri, np.array([1, 2]), name="s",
+                                component="xy")
+    (_, first), _ = _check_series(pvd, [0.5, 1.0], ("sxy", "region"), ("sxy",))
+    m = meshio.read(first)
+    # the shared edge's vertices average the two triangles (equal areas): 2
+    assert m.point_data["sxy"][1] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="component = 'zz'"):
+        write_snapshot_series(tmp_path, snaps, xy, tri, np.array([1, 2]), component="zz")
+    with pytest.raises(ValueError, match="2 triangles"):
+        write_snapshot_series(tmp_path, [(0.5, np.ones(3))], xy, tri, np.array([1, 2]))

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from cemgran.config import preset
-from cemgran.export import triangle_areas
 from cemgran.store import STRESS_SIGN, macro_stress
+from cemgran.vtu import triangle_areas
 
 # Float datasets that are counts or flags (no unit): the solver's counters per load step.
 COUNTS = {"curve/nt", "curve/ndof", "curve/iterations", "curve/remeshed", "curve/substeps",

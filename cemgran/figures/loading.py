@@ -115,7 +115,7 @@ def fig5_stress_maps(h5: str | Path, state: str | None = None,
     axes : pair of Axes, optional
         Where the two maps go; default a new figure.
     """
-    from ..loading import von_mises
+    from ..vtu import von_mises
 
     with h5py.File(h5, "r") as f:
         g = _state(f, state)
