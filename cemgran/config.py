@@ -251,7 +251,10 @@ class LoadingConfig:
     it does not converge or where its move would crush the mesh, re-meshed where halving
     does not help, and stops (keeping what it reached) past ``max_cuts`` halvings. The
     erosion of crushed cement is the one safeguard that changes the sample, counted in
-    ``loading.h5`` and in the run's summary.
+    ``loading.h5`` and in the run's summary. Every scalar field reaches the loading program
+    under its own name (:func:`cemgran.loading.template_context`); the solver's settings
+    outside the configuration, ``max_cuts`` among them, are
+    :class:`cemgran.loading.SolverSettings`.
 
     Attributes
     ----------

@@ -46,7 +46,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -333,39 +333,21 @@ def _labels(run_dir: Path) -> dict:
     return {"bonds": [BOND_TAG0], "bond_tag0": BOND_TAG0}
 
 
-# The rounding of the contact force near the clearance (mm, edp/contact.idp's contactBand).
-# 0: with 0.25 um the paper preset's step 71, whose pairs switch on and off, took 20 Newton
-# iterations instead of 77, but its step 60 (the re-mesh at 1.2 %) did not converge (the
-# balancing solve stalled at a residual of 0.0085, then every halving at 0.96-0.02), where
-# the unrounded law passed (benchmarks/bench_contact_band.py from the run's checkpoints,
-# --bands 0,2.5e-4).
-CONTACT_BAND_MM = 0.0
-# How deep, mm, a Newton correction may drive a contact node into another body before it is
-# scaled down (edp/contact.idp's contactMaxDepth; 0: no limit).
-CONTACT_MAX_DEPTH_MM = 0.0
-# How many times a Newton correction is solved again with the contact pairs it would close
-# (edp/contact.idp's contactPredictPasses; 0: never). On paper-x restarted from the
-# checkpoint of step 40 (the loading program's -restart 40, -contact-predict 4 or 0), steps
-# 41-44 took 14, 5, 8 and 5 Newton iterations with it, 59, 60, 62 and 30 without.
-CONTACT_PREDICT_PASSES = 4
+def _option(variable: str, flag: str) -> dict:
+    """The metadata of a setting the program reads again from its command line: the
+    FreeFEM variable it sets and the ``getARGV`` flag that overrides it when run by hand."""
+    return {"program_option": (variable, flag)}
 
 
-def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consistent",
-                     adapt_frac: float = 0.1, distort_ratio: float = 0.1,
-                     max_cuts: int = 6, penalty_factor: float = 1.0,
-                     reuse_rate: float = 0.2, body_contact: bool = True,
-                     contact_delta: float = 0.01, contact_band: float = CONTACT_BAND_MM,
-                     contact_max_depth: float = CONTACT_MAX_DEPTH_MM,
-                     contact_predict_passes: int = CONTACT_PREDICT_PASSES,
-                     transfer: str = "l2", erosion_max_events: int = 10,
-                     tangent_plugin: bool = True, initial_damage: float = 0.0) -> dict:
-    """Every value the quasi-static template bakes in, from the configuration.
+@dataclass(frozen=True)
+class SolverSettings:
+    """The loading program's solver settings that are not in the configuration: how it
+    solves, cuts, re-meshes and touches, with the defaults every run uses. Each becomes a
+    value of the template context under its own name (:func:`template_context`); those
+    with a ``program_option`` are also read again from the program's command line.
 
-    Parameters
+    Attributes
     ----------
-    cfg : RunConfig
-    run_dir : path-like
-        The run directory (``mesh/loading.msh`` is read from it).
     tangent : str
         ``"consistent"``: the algorithmic tangent of the radial return, factorised and
         then reused across iterations and steps until the residual contracts by less
@@ -376,8 +358,6 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         |Dᵖ| level (fraction of its maximum) above which the adapted mesh is fully refined.
     distort_ratio : float
         A move that shrinks the smallest triangle below this fraction triggers a remesh.
-    reuse_rate : float
-        Contraction factor below which a reused factorisation is kept.
     max_cuts : int
         Halvings of a load step before the run stops with an error.
     penalty_factor : float
@@ -386,6 +366,8 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         each newly touching node made Newton overshoot (relative residual 0.94-0.99 on
         every halving at step 19 of ``paper-x``, which then stalled), at 1 the halved
         step converges in 4-6 iterations.
+    reuse_rate : float
+        Contraction factor below which a reused factorisation is kept.
     body_contact : bool
         Contact between the free surfaces of two bodies (beads, bonds; node to segment,
         same penalty as the walls). Without it a cement corner crosses into a bead (on
@@ -396,15 +378,26 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         another body nearer than this at the start of an increment).
     contact_band : float
         Half-width, mm, of the band around the clearance where the contact force is
-        rounded off (``edp/contact.idp``); 0 is the unrounded penalty.
+        rounded off (``edp/contact.idp``'s ``contactBand``); 0 is the unrounded penalty,
+        the default: with 0.25 µm the paper preset's step 71, whose pairs switch on and
+        off, took 20 Newton iterations instead of 77, but its step 60 (the re-mesh at
+        1.2 %) did not converge (the balancing solve stalled at a residual of 0.0085,
+        then every halving at 0.96-0.02), where the unrounded law passed
+        (``benchmarks/bench_contact_band.py`` from the run's checkpoints,
+        ``--bands 0,2.5e-4``).
     contact_max_depth : float
         How deep, mm, a Newton correction may drive a contact node past the clearance
         into another body; a correction that would go deeper is scaled down
-        (``edp/contact.idp``, ``ContactLimitStep``). 0: no limit.
+        (``edp/contact.idp``, ``ContactLimitStep``). 0: no limit. The program's
+        ``-contact-max-depth`` overrides it.
     contact_predict_passes : int
         How many times a Newton correction that would close open contact pairs is solved
         again with those pairs in the tangent and their force extended linearly
-        (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never.
+        (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never. On paper-x restarted
+        from the checkpoint of step 40 (the loading program's ``-restart 40``,
+        ``-contact-predict 4`` or ``0``), steps 41-44 took 14, 5, 8 and 5 Newton
+        iterations with 4 passes, 59, 60, 62 and 30 with none. The program's
+        ``-contact-predict`` overrides it.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2
         projection (``edp/transfer.idp``), or ``"interpolate"``, pointwise at the new dof
@@ -418,45 +411,112 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         The tangent refilled in place by the project's plugin while the mesh topology
         stays (``edp/tangent.idp``), True, the default; False: FreeFEM's varf assembles
         it every time, equal to round-off and 1.86 times slower on the ``small`` loading
-        (``benchmarks/bench_loading.py --modes consistent,varf``), for comparisons.
+        (``benchmarks/bench_loading.py --modes consistent,varf``), for comparisons. The
+        program's ``-tangent-plugin`` overrides it.
     initial_damage : float
         Testing: a uniform damage, 0 <= d < 1, given to every bond triangle before the
         first step (0, the default: the undamaged sample), so a homogeneous block's
         unloading modulus can be checked against (1 − d)(λ + 2μ).
     """
-    if not 0 <= initial_damage < 1:
-        raise ValueError(f"initial_damage = {initial_damage!r} is invalid; allowed: "
-                         "0 <= value < 1")
-    if tangent not in ("consistent", "newton", "elastic"):
-        raise ValueError(f"tangent = {tangent!r} is invalid; allowed: 'consistent', "
-                         "'newton' or 'elastic'")
-    if not 0 < reuse_rate < 1:
-        raise ValueError(f"reuse_rate = {reuse_rate!r} is invalid; allowed: 0 < value < 1")
-    if not 0 < adapt_frac <= 1:
-        raise ValueError(f"adapt_frac = {adapt_frac!r} is invalid; allowed: 0 < value <= 1")
-    if transfer not in ("l2", "interpolate"):
-        raise ValueError(f"transfer = {transfer!r} is invalid; allowed: 'l2' or 'interpolate'")
-    if not 0 <= contact_band < 1e-3:
-        raise ValueError(f"contact_band = {contact_band!r} is invalid; allowed: 0 <= value "
-                         "< 1e-3 (mm, below the clearance)")
-    if not 0 <= contact_max_depth < 0.01:
-        raise ValueError(f"contact_max_depth = {contact_max_depth!r} is invalid; allowed: "
-                         "0 <= value < 0.01 (mm)")
-    if not (isinstance(contact_predict_passes, int) and 0 <= contact_predict_passes <= 10):
-        raise ValueError(f"contact_predict_passes = {contact_predict_passes!r} is invalid; "
-                         "allowed: an integer from 0 to 10")
-    if not contact_delta > 0:
-        raise ValueError(f"contact_delta = {contact_delta!r} is invalid; allowed: > 0 (mm)")
-    if not 0 < distort_ratio < 1:
-        raise ValueError(f"distort_ratio = {distort_ratio!r} is invalid; allowed: 0 < value < 1")
-    if not erosion_max_events >= 0:
-        raise ValueError(f"erosion_max_events = {erosion_max_events!r} is invalid; allowed: "
-                         ">= 0")
+
+    tangent: str = "consistent"
+    adapt_frac: float = 0.1
+    distort_ratio: float = 0.1
+    max_cuts: int = 6
+    penalty_factor: float = 1.0
+    reuse_rate: float = 0.2
+    body_contact: bool = True
+    contact_delta: float = 0.01
+    contact_band: float = 0.0
+    contact_max_depth: float = field(default=0.0,
+                                     metadata=_option("contactMaxDepth", "-contact-max-depth"))
+    contact_predict_passes: int = field(
+        default=4, metadata=_option("contactPredictPasses", "-contact-predict"))
+    transfer: str = "l2"
+    erosion_max_events: int = 10
+    tangent_plugin: bool = field(default=True,
+                                 metadata=_option("tangentPlugin", "-tangent-plugin"))
+    initial_damage: float = 0.0
+
+    def __post_init__(self):
+        checks = {
+            "tangent": (self.tangent in ("consistent", "newton", "elastic"),
+                        "'consistent', 'newton' or 'elastic'"),
+            "adapt_frac": (0 < self.adapt_frac <= 1, "0 < value <= 1"),
+            "distort_ratio": (0 < self.distort_ratio < 1, "0 < value < 1"),
+            "reuse_rate": (0 < self.reuse_rate < 1, "0 < value < 1"),
+            "contact_delta": (self.contact_delta > 0, "> 0 (mm)"),
+            "contact_band": (0 <= self.contact_band < 1e-3,
+                             "0 <= value < 1e-3 (mm, below the clearance)"),
+            "contact_max_depth": (0 <= self.contact_max_depth < 0.01, "0 <= value < 0.01 (mm)"),
+            "contact_predict_passes": (isinstance(self.contact_predict_passes, int)
+                                       and 0 <= self.contact_predict_passes <= 10,
+                                       "an integer from 0 to 10"),
+            "transfer": (self.transfer in ("l2", "interpolate"), "'l2' or 'interpolate'"),
+            "erosion_max_events": (self.erosion_max_events >= 0, ">= 0"),
+            "initial_damage": (0 <= self.initial_damage < 1, "0 <= value < 1"),
+        }
+        for name, (ok, allowed) in checks.items():
+            if not ok:
+                raise ValueError(f"{name} = {getattr(self, name)!r} is invalid; allowed: "
+                                 f"{allowed}")
+        # A real setting given as an integer is still written as a FreeFEM real.
+        for f in fields(self):
+            if type(f.default) is float:
+                object.__setattr__(self, f.name, float(getattr(self, f.name)))
+
+    def context(self) -> dict:
+        """Every setting under its own name, and ``program_options``: the settings the
+        program reads again from its command line, as ``(name, variable, flag, default)``."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        options = [(f.name, *f.metadata["program_option"], _program_value(values[f.name]))
+                   for f in fields(self) if "program_option" in f.metadata]
+        return {**values, "program_options": options}
+
+
+def _program_value(value):
+    """A setting as the program's ``getARGV`` reads it: a flag as 0 or 1."""
+    return int(value) if isinstance(value, bool) else value
+
+
+def config_context(section) -> dict:
+    """Every scalar field of a configuration section (numbers, flags, strings) under its
+    own name: the template's names are the configuration's, with no second list."""
+    out = {}
+    for f in fields(section):
+        value = getattr(section, f.name)
+        if isinstance(value, (bool, int, float, str)):
+            out[f.name] = value
+    return out
+
+
+def template_context(cfg: RunConfig, run_dir: str | Path, **settings) -> dict:
+    """Every value the quasi-static template bakes in, from the configuration.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+    run_dir : path-like
+        The run directory (``mesh/loading.msh`` is read from it).
+    **settings
+        :class:`SolverSettings` fields (an unknown name is a ``TypeError``, a value out of
+        range a ``ValueError``).
+
+    Returns
+    -------
+    dict
+        The ``loading`` section's scalar fields and every solver setting under their own
+        names, ``program_options``, and the values derived from the configuration (mesh
+        labels, Lamé moduli, the contact penalty in MPa/mm, the step tables).
+    """
+    solver = SolverSettings(**settings)
     run_dir = Path(run_dir).resolve()
     ld, b, g = cfg.loading, cfg.bonds, cfg.beads
     steps = state_steps(cfg) + [(step, name, c.strain) for step, name, c in bottom_states(cfg)]
     labels = _labels(run_dir)
     return dict(
+        **config_context(ld),
+        **solver.context(),
         run_name=cfg.name,
         # The program runs in its own directory and reads and writes there: no path of the
         # user's is written into it (render_program puts the mesh beside it).
@@ -464,40 +524,27 @@ def template_context(cfg: RunConfig, run_dir: str | Path, tangent: str = "consis
         mesh_file=INPUT_MESH,
         width=float(cfg.cell.width), height=float(cfg.cell.height),
         axis_y=1 if ld.axis == "y" else 0,
-        final_strain=float(ld.final_strain), n_steps=int(ld.n_steps),
         lam_g=float(g.lame_lambda), mu_g=float(g.lame_mu),
         lam_b=float(b.lame_lambda), mu_b=float(b.lame_mu),
         yield_MPa=float(b.yield_MPa), eps_act=float(b.eps_p_activation),
         eps_max=float(b.eps_p_max), d_max=float(b.d_max), damage=bool(b.damage),
-        vm_radius=yield_radius_factor(ld.von_mises), von_mises=ld.von_mises,
-        viscosity=float(ld.viscosity_MPa),
+        vm_radius=yield_radius_factor(ld.von_mises),
         bond_tag0=int(labels.get("bond_tag0", BOND_TAG0)),
         n_bonds=int(len(labels.get("bonds", [BOND_TAG0]))),
-        tangent_mode={"elastic": 0, "newton": 1, "consistent": 2}[tangent], tangent=tangent,
-        reuse_rate=float(reuse_rate),
-        max_iterations=int(ld.max_iterations), tolerance=float(ld.tolerance),
-        max_cuts=int(max_cuts), adapt_every=int(ld.adapt_every),
-        adapt_ratio=float(ld.adapt_ratio), adapt_frac=float(adapt_frac),
+        tangent_mode={"elastic": 0, "newton": 1, "consistent": 2}[solver.tangent],
         h_floor=float(0.5 * ld.adapt_ratio * cfg.mesh.h_fine),
-        distort_ratio=float(distort_ratio), checkpoint_every=int(ld.checkpoint_every),
-        penalty=float(penalty_factor * g.E / cfg.mesh.h_fine),
-        body_contact=bool(body_contact), contact_delta=float(contact_delta),
-        contact_band=float(contact_band), contact_max_depth=float(contact_max_depth),
-        contact_predict_passes=int(contact_predict_passes),
-        transfer_l2=int(transfer == "l2"),
-        erosion_max_fraction=float(ld.erosion_max_fraction),
-        erosion_max_events=int(erosion_max_events),
-        tangent_plugin=int(bool(tangent_plugin)),
+        penalty=float(solver.penalty_factor * g.E / cfg.mesh.h_fine),
+        transfer_l2=int(solver.transfer == "l2"),
         state_steps=[s for s, _, _ in steps] or [-1],
         state_names=[n for _, n, _ in steps] or ["none"],
-        initial_damage=float(initial_damage),
         **cycle_context(cfg),
     )
 
 
 def cycle_context(cfg: RunConfig) -> dict:
     """The template's values of the step schedule: the program's step count, every step's
-    branch code and cycle, and how a cycle unloads (``templates/quasistatic.edp.j2``)."""
+    branch code, cycle and rank in its branch (``templates/quasistatic.edp.j2``; how a
+    cycle unloads is in the ``loading`` fields, :func:`config_context`)."""
     ld = cfg.loading
     branch, cycle = step_branches(cfg)
     # A step's rank within its branch (1 = the first unloading or reloading step).
@@ -509,10 +556,6 @@ def cycle_context(cfg: RunConfig) -> dict:
         n_program_steps=program_step_count(cfg),
         step_branch=[int(v) for v in branch], step_cycle=[int(v) for v in cycle],
         step_rank=[int(v) for v in rank],
-        cycle_unload_fraction=float(ld.cycle_unload_fraction),
-        cycle_unload_strain=float(ld.cycle_unload_strain),
-        cycle_unload_steps=int(ld.cycle_unload_steps),
-        cycle_reload_steps=int(ld.cycle_reload_steps),
     )
 
 
@@ -1109,11 +1152,11 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     progress : callable, optional
         Called with the fields of every ``PROGRESS`` line (one per load step).
     tangent : str
-        ``"consistent"`` or ``"elastic"`` (see :func:`template_context`).
+        ``"consistent"`` or ``"elastic"`` (see :class:`SolverSettings`).
     echo : callable, optional
         Receives FreeFEM's other output lines.
     **options
-        More :func:`template_context` options.
+        More :class:`SolverSettings` fields.
 
     Returns
     -------
@@ -1209,7 +1252,7 @@ def program_counts(output: str, tag: str) -> dict[str, int]:
 
 __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_law",
            "yield_radius_factor", "render_program",
-           "template_context", "load_stage", "read_curve", "read_state_fields",
+           "SolverSettings", "template_context", "load_stage", "read_curve", "read_state_fields",
            "state_file_strain",
            "write_loading_h5", "adopt_stop_state", "remove_stop_states", "program_counts",
            "latest_checkpoint", "state_steps", "BRANCHES", "Cycle", "cycle_schedule",

@@ -1,6 +1,8 @@
 """The analytic plane-strain oedometer and the loading stage's pure helpers (no FreeFEM)."""
 
 import math
+import re
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -8,6 +10,7 @@ import pytest
 from cemgran.config import preset, with_value
 from cemgran.loading import (
     CURVE_COLUMNS,
+    SolverSettings,
     damage_law,
     initial_modulus,
     latest_checkpoint,
@@ -238,3 +241,25 @@ def test_the_step_control_library_ships_beside_the_program(tmp_path):
         assert f"macro {name}(" in library, name
     # the redo of an increment stays in the loop: no macro of the library continues it
     assert "continue" not in "\n".join(ln.split("//")[0] for ln in library.splitlines())
+
+
+def test_every_loading_setting_has_one_source(tmp_path):
+    """The template context holds every scalar field of the ``loading`` section and every
+    solver setting under its own name; the program's command-line options are the
+    settings that declare one, each with the rendered default."""
+    cfg = preset("small")
+    ctx = template_context(cfg, tmp_path)
+    for f in fields(cfg.loading):
+        value = getattr(cfg.loading, f.name)
+        if isinstance(value, (bool, int, float, str)):
+            assert ctx[f.name] == value, f.name
+    defaults = SolverSettings()
+    for f in fields(SolverSettings):
+        assert ctx[f.name] == getattr(defaults, f.name), f.name
+    flags = [flag for _, _, flag, _ in ctx["program_options"]]
+    assert flags == ["-contact-max-depth", "-contact-predict", "-tangent-plugin"]
+    text = render_program(cfg, tmp_path, tangent_plugin=False)[0].read_text()
+    assert 'tangentPlugin = getARGV("-tangent-plugin", 0);' in text
+    assert set(re.findall(r'getARGV\("(-[a-z-]+)"', text)) == {"-restart", *flags}
+    # a real setting given as an integer is still a FreeFEM real
+    assert SolverSettings(penalty_factor=100).penalty_factor == 100.0
