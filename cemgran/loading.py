@@ -752,17 +752,10 @@ def write_vtu(path: Path, st: StateFields) -> Path:
     """A binary ParaView ``.vtu`` of a state (meshio): triangles with the damage, plastic
     strain, stress components, mean and von Mises stress as cell values and as vertex
     values (:func:`cemgran.export.state_fields`)."""
-    from .export import write_state_vtu
+    from .vtu import write_state_vtu
 
     return write_state_vtu(path, st.vertices, st.triangles, st.region, st.damage, st.eps_p,
                            st.stress)
-
-
-def von_mises(s: np.ndarray) -> np.ndarray:
-    """Standard von Mises stress √(3/2)|σᴰ| of (..., 4) arrays sxx, syy, sxy, szz (MPa)."""
-    sxx, syy, sxy, szz = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
-    return np.sqrt(0.5 * ((sxx - syy) ** 2 + (syy - szz) ** 2 + (szz - sxx) ** 2)
-                   + 3 * sxy ** 2)
 
 
 STOP_STATE_DIR = "stop_state"
@@ -1057,7 +1050,7 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
             h.attrs["vtu"] = vtu.relative_to(run_dir).as_posix()
             series.append((float(h.attrs["strain"]), vtu))
     if series:
-        from .export import write_loading_series
+        from .vtu import write_loading_series
 
         write_loading_series(work / "states.pvd", series)
     return path
@@ -1258,5 +1251,5 @@ __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_la
            "latest_checkpoint", "state_steps", "BRANCHES", "Cycle", "cycle_schedule",
            "program_step", "program_step_count", "step_branches", "bottom_states",
            "initial_modulus",
-           "von_mises", "write_vtu"]
+           "write_vtu"]
 
