@@ -372,6 +372,7 @@ def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
 # ----------------------------------------------------------------------------- small packing
 
 
+@pytest.mark.slow      # small's whole loading: about 3 min on one core
 def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     """The loading of small through the bonds' plastic flow to the final strain: it needs
     the viscous regularisation (a bead hanging on fully plastic bonds is a mechanism for

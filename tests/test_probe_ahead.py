@@ -106,6 +106,7 @@ def test_only_the_listed_states_are_probed_ahead(tmp_path):
 
 
 @pytest.mark.freefem
+@pytest.mark.slow      # a whole small pipeline with probes ahead: about 4 min on one core
 def test_the_pipeline_probes_during_the_loading_and_keeps_those_probes(tmp_path):
     # small, the demo's preset, on two cores: the probes made beside the loading are the
     # probe stage's (same key), so none of them is run twice.

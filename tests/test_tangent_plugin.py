@@ -105,6 +105,7 @@ def test_the_loading_gives_the_same_curve_through_erosions(tmp_path):
     assert p["tangent_refills"] + p["tangent_varfs"] == p["factorisations"]
 
 
+@pytest.mark.slow      # two loadings with body contacts: about 1.5 min on one core
 def test_the_loading_gives_the_same_curve_with_body_contacts(tmp_path):
     """With the body contact the same bond comes into contact with the bead at step 6, a
     threshold that a tangent evaluated with the wrong P1dc basis crossed a step later
