@@ -39,11 +39,11 @@ of a homogeneous block of bond material that the FreeFEM integration is verified
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import re
 import shutil
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -61,6 +61,8 @@ from .store import (
     require_file,
     set_units,
 )
+
+LOGGER = logging.getLogger(__name__)
 
 BOND_TAG0 = 100001
 TEMPLATE = "quasistatic.edp.j2"
@@ -1169,9 +1171,9 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     if stamped is not None and stamped != sha and latest_checkpoint(work) is not None:
         # A checkpoint of another program (a changed config or cemgran) would not give
         # the uninterrupted run's result: say so, since the run starts over.
-        print(f"cemgran load: the loading program changed since {work / 'ckpt'} was "
-              f"written (sha {stamped[:12]} → {sha[:12]}); its checkpoints are discarded "
-              "and the loading starts over", file=sys.stderr)
+        LOGGER.warning(f"load: the loading program changed since {work / 'ckpt'} was "
+                       f"written (sha {stamped[:12]} → {sha[:12]}); its checkpoints are "
+                       "discarded and the loading starts over")
     if start is None:
         remove_stop_states(cfg, work)       # with their probes, and stop_state
         for sub in ("ckpt", "states"):
