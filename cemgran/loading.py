@@ -364,10 +364,10 @@ class SolverSettings:
         Halvings of a load step before the run stops with an error.
     penalty_factor : float
         Grain-wall contact penalty, in units of E_beads / h_fine. At 1 a contact
-        pressure of 100 MPa penetrates by 100 h/E = 5e-5 mm on the paper's mesh; at 100
-        each newly touching node made Newton overshoot (relative residual 0.94-0.99 on
-        every halving at step 19 of ``paper-x``, which then stalled), at 1 the halved
-        step converges in 4-6 iterations.
+        pressure of 100 MPa penetrates by 100 h/E = 5e-5 mm on the paper's mesh; a stiffer
+        penalty (100) makes Newton overshoot at every newly touching node (relative
+        residuals of 0.94-0.99 that no halving lowers), where at 1 a halved step converges
+        in 4-6 iterations.
     reuse_rate : float
         Contraction factor below which a reused factorisation is kept.
     body_contact : bool
@@ -395,10 +395,10 @@ class SolverSettings:
     contact_predict_passes : int
         How many times a Newton correction that would close open contact pairs is solved
         again with those pairs in the tangent and their force extended linearly
-        (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never. On paper-x restarted
-        from the checkpoint of step 40 (the loading program's ``-restart 40``,
-        ``-contact-predict 4`` or ``0``), steps 41-44 took 14, 5, 8 and 5 Newton
-        iterations with 4 passes, 59, 60, 62 and 30 with none. The program's
+        (``edp/contact.idp``, ``ContactPredictedSolve``). 0: never. Where pairs close at
+        yielded cement the passes cut a step's Newton iterations several-fold (4 passes:
+        5-14 iterations a step where none took 30-62, the same loading restarted from one
+        checkpoint with ``-contact-predict 4`` and ``0``). The program's
         ``-contact-predict`` overrides it.
     transfer : str
         How a re-mesh carries the P1dc fields (stress, εᵖ, d): ``"l2"``, the local L2

@@ -178,7 +178,7 @@ class Reporter:
         ``total`` may name another field (e.g. ``"nt"``, the number of time steps). From the
         second line on, the time left is extrapolated from the first line's time and
         fraction, not from the stage's start: a resumed stage starts part way (a loading
-        resumed at step 100 of 109 said "93 %, left 12 s" of a step that took 2.5 min).
+        resumed near its end would otherwise say "93 %, left 12 s" of a step that takes minutes).
         """
         self.start(stage)
         origin: list[tuple[float, float]] = []
