@@ -296,6 +296,8 @@ def contacts_markdown(status: dict) -> str:
     first = status.get("strain_first_body_contact")
     if pairs is None:
         text = "Body-to-body contact: the pairs of bodies that touched were not recorded"
+    elif pairs == 0:
+        text = "Body-to-body contact: no two bodies touched during the loading"
     else:
         text = (f"Body-to-body contact: {pairs} pairs of bodies touched during the loading "
                 f"({beads} bead against bead, the others a bond against a bead or a bond)")

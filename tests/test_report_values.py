@@ -41,6 +41,7 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
                    "strain_first_body_contact": 2e-3, "contact_body_pairs": None,
                    "contact_bead_pairs": None}      # no contact/ group: not recorded
     assert "were not recorded" in contacts_markdown(rec)
+    assert "no two bodies touched" in contacts_markdown(dict(rec, contact_body_pairs=0))
     with h5py.File(tmp_path / "loading.h5", "a") as f:
         f.attrs["contact_body_pairs"], f.attrs["contact_bead_pairs"] = 4, 1
     status = loading_status(load_config("small"), tmp_path)
