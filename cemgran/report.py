@@ -398,12 +398,12 @@ def resources_markdown(resources: dict[str, dict]) -> str:
 FigureMaker = Callable[[RunConfig, Path, dict, Path], list[Path]]
 
 
-def figure_makers(cfg: RunConfig) -> dict[str, FigureMaker]:
+def figure_makers(cfg: RunConfig, out: Path) -> dict[str, FigureMaker]:
     """Figure name → function making it from the run (imported lazily): the paper's, and
-    those beyond it that the run asks for (cycles, S probes)."""
+    those beyond it that the run has data for (cycles, S probes)."""
     from .figures import report_figures
 
-    return report_figures.makers_for(cfg)
+    return report_figures.makers_for(cfg, out)
 
 
 def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
@@ -414,7 +414,7 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
     apath = out / "analysis.json"
     analysis = json.loads(apath.read_text()) if apath.is_file() else {}
     made, missing = [], []
-    for name, maker in figure_makers(cfg).items():
+    for name, maker in figure_makers(cfg, out).items():
         try:
             paths = maker(cfg, out, analysis, rdir)
         except FileNotFoundError as exc:

@@ -72,7 +72,7 @@ def test_readers_along_the_strain_keep_the_monotonic_loading(tmp_path):
     assert vals["d_ave_at_1.2%"] == pytest.approx(0.0012, rel=1e-9)
 
 
-def test_the_figures_beyond_the_paper_are_listed_only_for_runs_that_ask_for_them():
+def test_the_figures_beyond_the_paper_are_listed_only_for_runs_that_have_their_data(tmp_path):
     from cemgran.figures.report_figures import MAKERS, makers_for
 
     small = load_config("small")
@@ -81,6 +81,12 @@ def test_the_figures_beyond_the_paper_are_listed_only_for_runs_that_ask_for_them
     sheared = makers_for(with_value(small, "probe.polarisations", ("P", "S")))
     assert set(cycled) - set(MAKERS) == {"Unload-reload cycles (static against dynamic damage)"}
     assert set(sheared) - set(MAKERS) == {"Shear waves (Vp/Vs, shear damage)"}
+    # S probes added by `cemgran probe --polarisation S` to a run of P probes
+    run = tmp_path / "run"
+    (run / "probes" / "initial-0.15-y-S").mkdir(parents=True)
+    assert set(makers_for(small, run)) == set(MAKERS)
+    (run / "probes" / "initial-0.15-y-S" / "probe.h5").write_bytes(b"")
+    assert "Shear waves (Vp/Vs, shear damage)" in makers_for(small, run)
 
 
 def test_the_shear_rows_of_the_analysis_reach_the_summary(tmp_path):

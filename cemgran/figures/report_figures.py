@@ -260,17 +260,20 @@ def shear(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pat
     return shear_figures(cfg, run_dir, analysis, rdir)
 
 
-# The figures beyond the paper, made only for the runs that ask for their data (a run
-# without cycles or S probes does not list them as "not made").
+# The figures beyond the paper, made only for the runs that have their data (a run
+# without cycles or S probes does not list them as "not made"): S probes are asked for by
+# probe.polarisations or added by `cemgran probe --polarisation S`.
 OPTIONAL_MAKERS = {
     "Unload-reload cycles (static against dynamic damage)":
-        (lambda cfg: bool(cfg.loading.cycles), fig_cycles),
+        (lambda cfg, run_dir: bool(cfg.loading.cycles), fig_cycles),
     "Shear waves (Vp/Vs, shear damage)":
-        (lambda cfg: "S" in cfg.probe.polarisations, shear),
+        (lambda cfg, run_dir: "S" in cfg.probe.polarisations
+         or any(Path(run_dir).glob("probes/*-S/probe.h5")), shear),
 }
 
 
-def makers_for(cfg: RunConfig) -> dict:
-    """The figure makers of a run: the paper's figures, and those beyond it it asks for."""
+def makers_for(cfg: RunConfig, run_dir: str | Path = ".") -> dict:
+    """The figure makers of a run: the paper's figures, and those beyond it it has data
+    for."""
     return {**MAKERS, **{name: maker for name, (wanted, maker) in OPTIONAL_MAKERS.items()
-                         if wanted(cfg)}}
+                         if wanted(cfg, run_dir)}}
