@@ -1,6 +1,7 @@
 """The loading stage end to end: block preset against the analytic oedometer, resume
 after kill -9, and the reaction of one bond between two beads under mesh refinement."""
 
+import logging
 import math
 import os
 import re
@@ -143,22 +144,25 @@ def test_resume_from_an_older_runs_savemesh_checkpoint_gives_the_same_curve(bloc
                                    rtol=1e-10, atol=1e-14)
 
 
-def test_resume_with_a_changed_program_says_it_starts_over(tmp_path, capsys):
+def test_resume_with_a_changed_program_says_it_starts_over(tmp_path, caplog):
     cfg = block_cfg(**{"loading.final_strain": 0.01, "loading.n_steps": 10,
                        "loading.states": (0.0, 0.01)})
     d = tmp_path / "run"
     mesh_block(cfg, d)
     load_stage(cfg, d)
     assert states_kept_on_resume(cfg, d) == ["initial", "e0.0100"]
-    capsys.readouterr()
-    with h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
+    with caplog.at_level(logging.WARNING, logger="cemgran"), \
+            h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
         assert f.attrs["resumed_from_step"] == 0
-    assert "program changed" in capsys.readouterr().err
+    assert any("program changed" in r.getMessage() and r.levelno == logging.WARNING
+               for r in caplog.records)
     # its checkpoints are the other program's: a resume of this one would start over
     assert states_kept_on_resume(cfg, d) == []
-    with h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="cemgran"), \
+            h5py.File(load_stage(cfg, d, resume=True, reuse_rate=0.3)) as f:
         assert f.attrs["resumed_from_step"] == 10   # same program: from its last checkpoint
-    assert "program changed" not in capsys.readouterr().err
+    assert not any("program changed" in r.getMessage() for r in caplog.records)
 
 
 # ----------------------------------------------------------------------------- two beads
