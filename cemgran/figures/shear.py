@@ -41,6 +41,16 @@ def _check_rows(rows: Sequence[dict]) -> None:
                          "with \"S\"), got none")
 
 
+def _plot_series(ax: Axes, rows: Sequence[dict], key: str, label: str, scale: float = 1.0,
+                 **style) -> None:
+    """One line per (direction, frequency) of ``key`` against strain: the frequency sets the
+    line style, the direction the marker; ``label`` is formatted with ``d`` and ``f``."""
+    freqs = sorted({float(r["frequency_MHz"]) for r in rows})
+    for (d, f), (x, y) in _series(rows, key).items():
+        ax.plot(x, [scale * v for v in y], _STYLES[freqs.index(f) % len(_STYLES)],
+                marker=_MARKERS.get(d, "^"), label=label.format(d=d, f=f), **style)
+
+
 def plot_vp_over_vs(rows: Sequence[dict], ax: Axes | None = None) -> Figure:
     """Vp/Vs against strain, one curve per direction and frequency, with the √2 bound.
 
@@ -54,10 +64,7 @@ def plot_vp_over_vs(rows: Sequence[dict], ax: Axes | None = None) -> Figure:
     """
     _check_rows(rows)
     fig, ax = figure_and_axes(ax, (5.5, 3.8))
-    freqs = sorted({float(r["frequency_MHz"]) for r in rows})
-    for (d, f), (x, y) in _series(rows, "Vp_over_Vs").items():
-        ax.plot(x, y, _STYLES[freqs.index(f) % len(_STYLES)], marker=_MARKERS.get(d, "^"),
-                label=f"along {d}, {f:g} MHz")
+    _plot_series(ax, rows, "Vp_over_Vs", "along {d}, {f:g} MHz")
     ax.axhline(SQRT2, color="0.5", lw=0.8, ls=":", label="√2 (ν = 0)")
     ax.set_xlabel("strain ε (%)")
     ax.set_ylabel("Vp / Vs")
@@ -78,15 +85,10 @@ def plot_shear_damage(rows: Sequence[dict], ax: Axes | None = None) -> Figure:
     """
     _check_rows(rows)
     fig, ax = figure_and_axes(ax, (5.5, 3.8))
-    freqs = sorted({float(r["frequency_MHz"]) for r in rows})
-    for (d, f), (x, y) in _series(rows, "d_macro_S").items():
-        ls = _STYLES[freqs.index(f) % len(_STYLES)]
-        ax.plot(x, [100 * v for v in y], ls, marker=_MARKERS.get(d, "^"), color="tab:red",
-                label=f"d_macro,S along {d}, {f:g} MHz")
-    for (d, f), (x, y) in _series(rows, "d_macro").items():
-        ls = _STYLES[freqs.index(f) % len(_STYLES)]
-        ax.plot(x, [100 * v for v in y], ls, marker=_MARKERS.get(d, "^"), color="tab:blue",
-                mfc="none", label=f"d_macro (P) along {d}, {f:g} MHz")
+    _plot_series(ax, rows, "d_macro_S", "d_macro,S along {d}, {f:g} MHz", 100,
+                 color="tab:red")
+    _plot_series(ax, rows, "d_macro", "d_macro (P) along {d}, {f:g} MHz", 100,
+                 color="tab:blue", mfc="none")
     first = _series(rows, "d_ave")
     if first:
         x, y = next(iter(first.values()))
