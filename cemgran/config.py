@@ -172,8 +172,13 @@ class PackingConfig:
     wall_contact_fraction : float
         Share of the beads that may touch each wall (drawn per bead and wall); the
         others stay at their own target gap from it, so that new bead–wall contacts form
-        early in a compression (paper §3.3). 0.5: about half of the beads pressed on a
-        wall carry the sample at the start, and as many come in during loading.
+        early in a compression (paper §3.3). 0.9: the paper's reception wall carries 26
+        beads (§3.2, Fig. 10), and 0.9 puts 23–29 on each long wall of the paper's cell
+        (seeds 1–5); the others near a wall, held at gaps of ``g_min`` to
+        ``wall_contact_gap``, come in within the first 0.2 % of strain: the paper's
+        slight early rise of V. At 0.5 only 11 beads carried the bottom wall of seed 1;
+        its V0 was 10 % below the paper's and rose by 5 % by 0.4 % of strain as the
+        others came in, five times the paper's rise (``docs/physics.md``).
     """
 
     kind: str = "disks"
@@ -190,7 +195,7 @@ class PackingConfig:
     bond_clearance: float = 0.01
     wall_cut: float = 0.01
     wall_contact_gap: float = 0.02
-    wall_contact_fraction: float = 0.5
+    wall_contact_fraction: float = 0.9
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from .config import RunConfig
 
-Task = tuple[str, float, str]
+Task = tuple[str, float, str, str]     # state, frequency (MHz), direction, polarisation
 
 
 def _worker_init(parent_pid: int, poll_s: float = 1.0) -> None:
@@ -62,8 +62,13 @@ def _worker_init(parent_pid: int, poll_s: float = 1.0) -> None:
 def _probe_task(args) -> str:
     from .probing import probe_stage
 
-    cfg, out, state, f, d = args
-    return str(probe_stage(cfg, out, state, f, d))
+    cfg, out, state, f, d, pol = args
+    return str(probe_stage(cfg, out, state, f, d, polarisation=pol))
+
+
+def _label(t: Task) -> str:
+    """``e0.0040 at 0.15 MHz along y``, and `` (S)`` after it for a shear probe."""
+    return f"{t[0]} at {t[1]:g} MHz along {t[2]}" + (" (S)" if t[3] == "S" else "")
 
 
 def written_states(out: str | Path, since: float, kept: Iterable[str] = ()) -> list[str]:
@@ -100,7 +105,8 @@ class ProbeAhead:
     executor : Executor, optional
         Where the probes run (default: a pool of ``workers`` fresh processes).
     task : callable, optional
-        What runs one probe, given ``(cfg, out, state, frequency, direction)``.
+        What runs one probe, given ``(cfg, out, state, frequency, direction,
+        polarisation)``.
     kept : iterable of str
         States written before this loading started that it keeps (a resumed loading's
         states up to its checkpoint): probed ahead as the new ones.
@@ -137,10 +143,12 @@ class ProbeAhead:
         for s in written_states(self.out, self.since, self.kept):
             if not self.wanted(s):
                 continue
-            for f in self.cfg.probe.frequencies_MHz:
-                for d in self.cfg.probe.directions:
-                    if (s, float(f), d) not in self.futures:
-                        tasks.append((s, float(f), d))
+            # a state's P probes before its S probes, as the probe stage orders them
+            for pol in self.cfg.probe.polarisations:
+                for f in self.cfg.probe.frequencies_MHz:
+                    for d in self.cfg.probe.directions:
+                        if (s, float(f), d, pol) not in self.futures:
+                            tasks.append((s, float(f), d, pol))
         return tasks
 
     def submit_ready(self) -> int:
@@ -153,7 +161,7 @@ class ProbeAhead:
                 fut = self.pool.submit(self.task, (self.cfg, str(self.out), *t))
                 fut.add_done_callback(lambda fu, t=t: self._done(t, fu))
                 self.futures[t] = fut
-                self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} queued")
+                self.log(f"probe ahead: {_label(t)} queued")
         return len(new)
 
     def _done(self, t: Task, fut: Future) -> None:
@@ -161,9 +169,9 @@ class ProbeAhead:
             return
         exc = fut.exception()
         if exc is None:
-            self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} done")
+            self.log(f"probe ahead: {_label(t)} done")
         else:   # the probe stage runs it again and reports the error where it belongs
-            self.log(f"probe ahead: {t[0]} at {t[1]:g} MHz along {t[2]} failed: {exc}")
+            self.log(f"probe ahead: {_label(t)} failed: {exc}")
 
     def _watch(self) -> None:
         # a first look at once: a resumed loading's kept states are ready from the start

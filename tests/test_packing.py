@@ -355,12 +355,21 @@ def test_paper_beads_near_the_walls_sit_at_gaps_down_to_microns(paper_packings):
         free = np.where(pk.cut, np.inf, wg)
         nearest = np.sort(free, axis=0)[:3]          # three nearest free beads per wall
         assert np.min(free) < 0.005, seed
-        # the loaded walls (top, bottom) both have free beads within 20 µm
-        assert nearest[0, 0] < 0.02 and nearest[0, 2] < 0.02, (seed, nearest[0])
+        # the loaded walls (bottom, top) both have a free bead that reaches them within
+        # 0.3 % of strain of the 10-mm cell (the paper's early new contacts, §3.3)
+        assert nearest[0, 0] < 0.03 and nearest[0, 2] < 0.03, (seed, nearest[0])
         near = free[np.isfinite(free)]
         near = near[near < 0.02]
-        assert len(near) >= 10 and len(np.unique(np.round(near, 6))) == len(near), seed
-        assert pk.cut.sum() >= 20, seed
+        assert len(near) >= 3 and len(np.unique(np.round(near, 6))) == len(near), seed
+
+
+def test_paper_long_walls_carry_about_the_paper_s_26_beads(paper_packings):
+    """The paper's reception wall carries 26 beads (§3.2, Fig. 10): each long wall of the
+    cell carries 20 to 32 at the start, so the wave enters and leaves through a full row of
+    contacts and the contacts that come in during the loading are few."""
+    for seed, pk in paper_packings.items():
+        bottom, top = int(pk.cut[:, 0].sum()), int(pk.cut[:, 2].sum())
+        assert 20 <= bottom <= 32 and 20 <= top <= 32, (seed, bottom, top)
 
 
 def test_paper_bonds_overlap_no_third_body(paper_packings):

@@ -52,7 +52,7 @@ def test_states_are_probed_as_they_are_written_and_the_rest_cancelled(tmp_path):
     ran, release = [], threading.Event()
 
     def task(args):
-        _, out, state, f, d = args
+        _, out, state, f, d, pol = args
         ran.append((state, f, d))
         if state == "e0.0080":
             release.wait(10)          # a long probe still running when the loading ends
@@ -68,15 +68,32 @@ def test_states_are_probed_as_they_are_written_and_the_rest_cancelled(tmp_path):
     write_state(tmp_path, "e0.0080")
     wait_for(lambda: len(ran) == 3)
     write_state(tmp_path, "e0.0158")              # queued behind the running probe
-    wait_for(lambda: ("e0.0158", 1.5, "y") in ahead.futures)
+    wait_for(lambda: ("e0.0158", 1.5, "y", "P") in ahead.futures)
     threading.Timer(0.2, release.set).start()
     outcome = ahead.finish()
-    assert outcome[("initial", 0.75, "y")] == "done"
-    assert outcome[("e0.0080", 0.75, "y")] == "done"          # it was running: waited for
-    assert outcome[("e0.0080", 1.5, "y")] == "cancelled"      # not started: the stage's
-    assert outcome[("e0.0158", 0.75, "y")] == "cancelled"
-    assert ("e0.0020", 0.75, "y") not in outcome
+    assert outcome[("initial", 0.75, "y", "P")] == "done"
+    assert outcome[("e0.0080", 0.75, "y", "P")] == "done"     # it was running: waited for
+    assert outcome[("e0.0080", 1.5, "y", "P")] == "cancelled"  # not started: the stage's
+    assert outcome[("e0.0158", 0.75, "y", "P")] == "cancelled"
+    assert ("e0.0020", 0.75, "y", "P") not in outcome
     assert any("e0.0080 at 0.75 MHz along y done" in s for s in lines)
+
+
+def test_shear_probes_are_probed_ahead_after_the_state_s_p_probes(tmp_path):
+    cfg = with_value(load_config("small"), "probe.frequencies_MHz", (0.75,))
+    cfg = with_value(cfg, "probe.directions", ("y", "x"))
+    cfg = with_value(cfg, "probe.polarisations", ("P", "S"))
+    ran, lines = [], []
+    ahead = ProbeAhead(cfg, tmp_path, 1, log=lines.append, poll_s=0.02,
+                       executor=ThreadPoolExecutor(1),
+                       task=lambda args: ran.append((args[2], args[4], args[5])))
+    write_state(tmp_path, "e0.0040")
+    wait_for(lambda: len(ran) == 4)
+    ahead.finish()
+    assert ran == [("e0.0040", "y", "P"), ("e0.0040", "x", "P"),
+                   ("e0.0040", "y", "S"), ("e0.0040", "x", "S")]
+    assert any(s.endswith("e0.0040 at 0.75 MHz along x (S) queued") for s in lines)
+    assert any(s.endswith("e0.0040 at 0.75 MHz along x queued") for s in lines)
 
 
 def test_the_states_a_resumed_loading_keeps_are_probed_at_once(tmp_path):
