@@ -299,7 +299,7 @@ class LoadingConfig:
         ``cycle_unload_fraction`` it meets first. 0, the default: no cap.
     cycle_unload_steps : int
         Equal steps down to the bottom of a cycle (2 to 100). The default 6: the unloading
-        modulus is fitted to the upper half of the branch (``cemgran.cycles``), three rows.
+        modulus is fitted to the lower half of the branch (``cemgran.cycles``), three rows.
     cycle_reload_steps : int
         Equal steps back up to the cycle strain (1 to 100); the default 6 is the
         unloading's.

@@ -6,7 +6,7 @@ reloads it (``docs/cycles.md``); the curve's ``branch`` (0 loading, 1 unloading,
 ``curve/cycle`` of ``loading.h5``). This module measures, per cycle:
 
 * ``M_unload``, MPa: the slope of the unloading branch, σ_macro against the logarithmic
-  strain ``e = -ln(1 - ε)``, fitted by least squares over the first rows of the branch
+  strain ``e = -ln(1 - ε)``, fitted by least squares over the last rows of the branch
   (:func:`unloading_modulus`, which says which and why);
 * ``d_static = 1 - M_unload / M0`` (:func:`static_damage`), ``M0`` the initial modulus in
   the same strain measure (:func:`initial_log_modulus`);
@@ -131,36 +131,36 @@ def cycle_branches(strain, stress, branch, cycle, d_ave=None) -> list[CycleBranc
 
 
 def default_fit_rows(n_rows: int) -> int:
-    """The unloading rows :func:`unloading_modulus` fits by default: the upper half of the
+    """The unloading rows :func:`unloading_modulus` fits by default: the lower half of the
     branch, rounded up, at least 2 (a slope needs two)."""
     return max(2, math.ceil(n_rows / 2))
 
 
 def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
-                      n_fit: int | None = None, include_start: bool = False) -> float:
+                      n_fit: int | None = None) -> float:
     """The static unloading modulus M_unload, MPa, of one unloading branch.
 
-    The least-squares slope of σ_macro against the logarithmic strain over the first
-    ``n_fit`` unloading rows: the top of the branch, where the unloading is elastic. Lower
-    down a granular sample's branch curves as grain-wall contacts open; its slope there is
-    no longer the elastic modulus of the state the cycle started from (on ``small`` at
-    1.2 % the slope between successive rows falls from 19.4 to 15.1 GPa over the branch).
-    The cycle's start is left out by default: the first unloading increment also relaxes
-    the viscous overstress of the bonds that were flowing (``loading.viscosity_MPa``), a
-    drop that is not elastic (on ``small`` at 0.4 % the slope of that increment is 11 %
-    above the next one's; on the rate-independent block the two are equal).
+    The least-squares slope of σ_macro against the logarithmic strain over the last
+    ``n_fit`` unloading rows: the bottom of the branch, where the flow that the turn of the
+    load sets off in the bonds at yield has died down. In a packing the stress path of a
+    bond at yield turns rather than reverses when the wall goes back, so the bond flows,
+    and damages, on the upper branch; the top of the branch falls faster than an elastic
+    unloading would. Measured on ``small`` at 0.8 % (4 rows down): the slope between
+    successive rows is 32.7 (from the start), 22.2, 16.8 and 14.4 GPa while d_ave grows by
+    0.062, 0.034, 0.020 and 0.015 points of % a row, with no wall contact opening (the
+    wall beads rest on the walls from the start: ``packing.wall_contact_fraction``). On
+    ``paper`` at 0.4 % the branch is straight below its first increment (16.8, 15.3, 15.2,
+    15.1 GPa). On the rate-independent block every row gives the same slope.
 
     Parameters
     ----------
     start_strain, start_stress : float
-        The row before unloading: strain (fraction) and σ_macro (MPa).
+        The row before unloading: strain (fraction) and σ_macro (MPa), used for the checks.
     strain, stress : array_like
         The unloading rows from the top down (fractions, MPa).
     n_fit : int, optional
-        Unloading rows fitted, from the first; 2 to their number (1 with
-        ``include_start``); default :func:`default_fit_rows`.
-    include_start : bool
-        Fit the cycle's start row too.
+        Unloading rows fitted, from the bottom up; 2 to their number; default
+        :func:`default_fit_rows`.
 
     Returns
     -------
@@ -173,14 +173,10 @@ def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
                          f"{len(strain)} and {len(stress)})")
     if n_fit is None:
         n_fit = min(default_fit_rows(len(strain)), len(strain))
-    low = 1 if include_start else 2
-    if not (isinstance(n_fit, (int, np.integer)) and low <= n_fit <= len(strain)):
-        raise ValueError(f"n_fit = {n_fit!r} is invalid; allowed: an integer from {low} to "
+    if not (isinstance(n_fit, (int, np.integer)) and 2 <= n_fit <= len(strain)):
+        raise ValueError(f"n_fit = {n_fit!r} is invalid; allowed: an integer from 2 to "
                          f"the {len(strain)} unloading rows")
-    e = log_strain(np.concatenate([[start_strain], strain[:n_fit]]))
-    s = np.concatenate([[start_stress], stress[:n_fit]])
-    if not include_start:
-        e, s = e[1:], s[1:]
+    e, s = log_strain(strain[-n_fit:]), stress[-n_fit:]
     if np.ptp(e) <= 0:
         raise ValueError(f"the unloading rows from strain {start_strain} do not move the "
                          "strain: no slope")
@@ -339,7 +335,7 @@ def cycles_markdown(rows: Sequence[dict]) -> str:
 
     out = ["## Unload-reload cycles", "",
            f"M0 = {rows[0]['M0_MPa'] / 1e3:.3f} GPa (log strain); M_unload fitted to the "
-           "upper half of each unloading branch (docs/cycles.md).", "",
+           "lower half of each unloading branch (docs/cycles.md).", "",
            "| cycle | strain (%) | M_unload (GPa) | d_static (%) | d_macro (%) | d_ave (%) | "
            "bottom strain (%) | bottom / start stress | reloaded / start stress |",
            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

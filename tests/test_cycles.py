@@ -107,9 +107,9 @@ def test_unloading_modulus_is_the_slope_in_log_strain():
     # the engineering-strain slope would be higher by about 1/(1 - eps)
     eng = np.polyfit(np.r_[0.03, eps[:3]], np.r_[120.0, sig[:3]], 1)[0]
     assert eng / 5000.0 - 1 > 0.02
-    # only the top of the branch counts: a bottom that curves leaves it alone
-    bent = sig.copy()
-    bent[3:] -= 10.0 * np.arange(1, 4)
+    # only the bottom of the branch counts: a top that falls faster (bonds flowing on after
+    # the turn of the load) leaves it alone
+    bent = sig - np.array([10.0, 20.0, 30.0, 30.0, 30.0, 30.0])
     assert unloading_modulus(0.03, 120.0, eps, bent) == pytest.approx(5000.0, rel=1e-12)
     assert unloading_modulus(0.03, 120.0, eps, bent, n_fit=6) > 5000.0 * 1.05
     with pytest.raises(ValueError, match="n_fit = 7"):
@@ -295,12 +295,12 @@ def small_cycles(tmp_path_factory):
 @needs_freefem
 @pytest.mark.freefem
 @pytest.mark.slow
-def test_small_unloads_elastically_and_stiffens_with_its_wall_contacts(small_cycles):
-    """small's cycles at 0.4, 0.8 and 1.2 %. Every unloading is stiffer than the loading
-    that led to it (the bonds flow while loading, not while unloading); the sample stiffens
-    with the strain faster than its bonds damage, so M_unload rises and d_static falls
-    (measured M_unload 9.66, 11.32, 18.21 GPa, d_static -0.46, -0.71, -1.76, d_ave 0.010,
-    0.178, 0.353 %: docs/cycles.md), as the beads' contact with the walls grows."""
+def test_small_loses_unloading_stiffness_as_its_bonds_damage(small_cycles):
+    """small's cycles at 0.4, 0.8 and 1.2 %. Each unloading is stiffer than the loading that
+    led to it, and the sample loses unloading stiffness as its bonds damage: M_unload falls
+    and d_static rises with the strain (measured M_unload 17.38, 14.37, 12.20 GPa against
+    M0 17.47, d_static 0.5, 17.7, 30.2 %, d_ave 0.004, 0.46, 0.77 %: docs/cycles.md). The
+    wall beads rest on the walls from the start, and no wall contact forms or opens."""
     cfg, path = small_cycles
     c = read_cycle_curve(path)
     rows = cycle_table(cycle_branches(c["strain"], c["stress"], c["branch"], c["cycle"],
@@ -309,24 +309,23 @@ def test_small_unloads_elastically_and_stiffens_with_its_wall_contacts(small_cyc
     with h5py.File(path) as f:
         assert f.attrs["completed"] == 1 and f.attrs["n_remeshes"] == 0
         assert float(f["curve/strain"][-1]) == pytest.approx(cfg.loading.final_strain)
-        contact = np.r_[0.0, f["curve/contact_length"][:]]
+        contact = f["curve/contact_length"][:]
     load = np.nonzero(c["branch"] == BRANCH_LOADING)[0]
     e_log = -np.log1p(-c["strain"])
     for r in rows:
         k = load[np.nonzero(c["cycle"][load] == r["cycle"])[0][-1]]     # the start row
         prev = load[np.searchsorted(load, k) - 1]                         # the load row before
         tangent = (c["stress"][k] - c["stress"][prev]) / (e_log[k] - e_log[prev])
-        assert r["M_unload_MPa"] > 1.2 * tangent
+        assert r["M_unload_MPa"] > tangent
         assert 0.45 <= r["bottom_stress_fraction"] <= 0.6
         # the reloading ends where the cycle started
         back = np.nonzero((c["cycle"] == r["cycle"]) & (c["branch"] == BRANCH_RELOADING))[0]
         assert c["strain"][back[-1]] == pytest.approx(r["strain"], abs=1e-12)
-    starts = [r["strain"] for r in rows]
-    assert np.all(np.diff([r["M_unload_MPa"] for r in rows]) > 0)
-    assert np.all(np.diff([r["d_static"] for r in rows]) < 0)
+    assert np.all(np.diff([r["M_unload_MPa"] for r in rows]) < 0)
+    assert np.all(np.diff([r["d_static"] for r in rows]) > 0)
+    assert rows[0]["d_static"] == pytest.approx(0.0, abs=0.02)     # an elastic cycle
     assert np.all(np.diff([r["d_ave"] for r in rows]) > 0)
-    at = [contact[np.argmin(np.abs(c["strain"] - s) + 10 * (c["branch"] != 0))] for s in starts]
-    assert np.all(np.diff(at) > 0)
+    assert np.all(contact == 0)
 
 
 def test_the_figures_draw_the_cycles():

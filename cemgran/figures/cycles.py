@@ -27,7 +27,7 @@ def plot_cycle_curve(strain, stress, branch, cycle, ax: Axes | None = None,
 
     The loading rows are one line; each cycle's unloading and reloading rows are drawn
     from the row it started from. With ``table`` (:func:`cemgran.cycles.cycle_table`) each
-    cycle also gets the line of its unloading modulus through its start.
+    cycle also gets the line of its unloading modulus through the bottom of its unloading.
 
     Parameters
     ----------
@@ -59,11 +59,13 @@ def plot_cycle_curve(strain, stress, branch, cycle, ax: Axes | None = None,
             ax.plot(100 * strain[rows], stress[rows], style, color=color, marker=".",
                     label=label if i == min(cycle[cycle >= 0]) else None)
     for r in table or ():
-        e0, m = r["strain"], r["M_unload_MPa"]
-        s0 = float(stress[np.nonzero((cycle == r["cycle"]) & load)[0][-1]])
-        e = np.linspace(r["bottom_strain"], e0, 2)
-        # the line of slope M_unload in log strain, drawn against ε
-        ax.plot(100 * e, s0 - m * (log_strain(e0) - log_strain(e)), ":", color="0.4",
+        m = r["M_unload_MPa"]
+        down = np.nonzero((cycle == r["cycle"]) & (branch == BRANCH_UNLOADING))[0]
+        eb, sb = float(strain[down[-1]]), float(stress[down[-1]])
+        e = np.linspace(eb, r["strain"], 2)
+        # the line of slope M_unload in log strain, drawn against ε through the bottom of
+        # the branch, which it was fitted to
+        ax.plot(100 * e, sb + m * (log_strain(e) - log_strain(eb)), ":", color="0.4",
                 label="M_unload" if r is table[0] else None)
     ax.set_xlabel("ε_macro (%)")
     ax.set_ylabel("σ_macro (MPa)")
