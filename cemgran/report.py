@@ -70,9 +70,14 @@ PAPER = (
                " last state", 1.0, "Fig. 14b (\"very close\")"),
     PaperValue("Vx0_mps", "Vx before loading (m/s)", 2740.0, "§4"),
     PaperValue("Vy0_mps", "Vy before loading (m/s)", 2690.0, "§4"),
-    PaperValue("dVx_over_Vx_final", "dVx/Vx at the last step (%)", -0.07, "§4, Fig. 16", 100),
-    PaperValue("dVx_over_dVy_final", "dVx/Vx over dVy/Vy at the last step", 2.0, "§4, Fig. 16"),
-    PaperValue("x_over_y_bond_damage_final", "x-bond / y-bond damage, last step", 3.0,
+    # §4 compresses along x: "along" is the loading axis, x there, whichever axis a run
+    # compresses along (a run along y gives the same ratios with x and y swapped)
+    PaperValue("dV_along_final", "dV/V along the compression at the last step (%)", -0.07,
+               "§4, Fig. 16", 100),
+    PaperValue("dV_along_over_across_final",
+               "dV/V along over across the compression, last step", 2.0, "§4, Fig. 16"),
+    PaperValue("bond_damage_along_over_across_final",
+               "damage of the bonds along / across the compression, last step", 3.0,
                "§4, Fig. 15d"),
 )
 
@@ -133,11 +138,15 @@ def run_values(cfg: RunConfig, out: Path, analysis: dict) -> dict[str, float | N
     if an:
         vals["Vx0_mps"], vals["Vy0_mps"] = an[0]["Vx_mps"], an[0]["Vy_mps"]
         last = an[-1]
-        vals["dVx_over_Vx_final"] = last.get("dVx_over_Vx")
-        if last.get("dVy_over_Vy"):
-            vals["dVx_over_dVy_final"] = last["dVx_over_Vx"] / last["dVy_over_Vy"]
-        if last.get("d_ave_y"):
-            vals["x_over_y_bond_damage_final"] = last["d_ave_x"] / last["d_ave_y"]
+        along, across = ("x", "y") if cfg.loading.axis == "x" else ("y", "x")
+        dv_along = last.get(f"dV{along}_over_V{along}")
+        dv_across = last.get(f"dV{across}_over_V{across}")
+        vals["dV_along_final"] = dv_along
+        if dv_along is not None and dv_across:
+            vals["dV_along_over_across_final"] = dv_along / dv_across
+        if last.get(f"d_ave_{across}"):
+            vals["bond_damage_along_over_across_final"] = (last[f"d_ave_{along}"]
+                                                           / last[f"d_ave_{across}"])
     return vals
 
 

@@ -263,3 +263,23 @@ def test_a_pair_mwcs_cannot_measure_skips_the_doublet_not_the_run(run_dir, monke
     assert analysis["doublet"] == []
     assert analysis["doublet_skipped"].startswith("doublet at 1.5 MHz skipped: mwcs:")
     assert analysis["states"][2]["V_mps"] == pytest.approx(1e3 * SPEEDS[2], rel=2e-3)
+
+
+def test_the_anisotropy_is_compared_along_and_across_the_compression(run_dir):
+    """§4 compresses along x; a run compressed along y compares its y-velocity and y-bonds
+    with the paper's x ones."""
+    from cemgran.config import with_value
+    from cemgran.report import run_values
+
+    an = [{"name": "initial", "strain": 0.0, "Vx_mps": 2650.0, "Vy_mps": 2620.0,
+           "dVx_over_Vx": 0.0, "dVy_over_Vy": 0.0, "d_ave_x": 0.0, "d_ave_y": 0.0},
+          {"name": "e0.0084", "strain": 0.0084, "Vx_mps": 2610.0, "Vy_mps": 2450.0,
+           "dVx_over_Vx": -0.014, "dVy_over_Vy": -0.066, "d_ave_x": 0.001, "d_ave_y": 0.004}]
+    for axis, along, ratio, bonds in (("y", -0.066, 0.066 / 0.014, 4.0),
+                                      ("x", -0.014, 0.014 / 0.066, 0.25)):
+        cfg = with_value(load_config("small"), "loading.axis", axis)
+        vals = run_values(cfg, run_dir, {"states": [], "anisotropy": an})
+        assert vals["dV_along_final"] == along
+        assert vals["dV_along_over_across_final"] == pytest.approx(ratio, rel=1e-12)
+        assert vals["bond_damage_along_over_across_final"] == pytest.approx(bonds, rel=1e-12)
+        assert (vals["Vx0_mps"], vals["Vy0_mps"]) == (2650.0, 2620.0)
