@@ -337,7 +337,9 @@ def test_the_figures_draw_the_cycles():
     s0 = m0 * -math.log1p(-e0)
     eps, sig = elastic_branch(9000.0, e0, s0, 4)
     strain = [0.0, 0.002, e0, *eps, *eps[::-1][1:], e0, 0.006]
-    stress = [0.0, m0 * -math.log1p(-0.002), s0, *sig, *sig[::-1][1:], s0, s0 + 20]
+    # the top of the unloading falls faster (bonds flowing on), its lower half is elastic
+    down = sig - np.array([10.0, 20.0, 30.0, 30.0])
+    stress = [0.0, m0 * -math.log1p(-0.002), s0, *down, *sig[::-1][1:], s0, s0 + 20]
     branch = [0, 0, 0] + [1] * 4 + [2] * 4 + [0]
     cycle = [-1, -1, 0] + [0] * 8 + [-1]
     rows = cycle_table(cycle_branches(strain, stress, branch, cycle, [0.0] * 12), m0,
@@ -346,7 +348,14 @@ def test_the_figures_draw_the_cycles():
     assert isinstance(fig, Figure)
     labels = [ln.get_label() for ln in fig.axes[0].get_lines()]
     assert {"loading", "unloading", "reloading", "M_unload"} <= set(labels)
-    fig = plot_cycle_damage(rows)
+    # the M_unload line goes through the bottom of the branch, the rows it was fitted to
+    line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label() == "M_unload")
+    np.testing.assert_allclose(line.get_xdata()[0], 100 * eps[-1], rtol=1e-12)
+    np.testing.assert_allclose(line.get_ydata()[0], down[-1], rtol=1e-12)
+    np.testing.assert_allclose(line.get_ydata()[-1], s0 - 30.0, rtol=1e-9)
+    fig = plot_cycle_damage(rows, d_ave_curve=([0.0, 0.002, e0], [0.0, 0.0, 0.0]))
     d = {ln.get_label(): ln.get_ydata() for ln in fig.axes[0].get_lines()}
     np.testing.assert_allclose(d["d_static = 1 − M_unload/M0"], [10.0], rtol=1e-9)
     np.testing.assert_allclose(d["d_macro (waves, eq. 1)"], [8.0])
+    legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert sum("d_ave" in t for t in legend) == 1, legend

@@ -92,14 +92,15 @@ def plot_cycle_damage(table: Sequence[dict], ax: Axes | None = None,
     """
     fig, ax = figure_and_axes(ax, (6.4, 4.4))
     e = np.array([r["strain"] for r in table], float) * 100
-    if d_ave_curve is not None:
+    if d_ave_curve is not None:     # one legend entry for d_ave: the points carry it
         ax.plot(100 * np.asarray(d_ave_curve[0]), 100 * np.asarray(d_ave_curve[1]), "-",
-                color="0.7", label="d_ave (loading)")
+                color="0.7")
     ax.plot(e, [100 * r["d_static"] for r in table], "o-", label="d_static = 1 − M_unload/M0")
     waves = [(x, r["d_macro"]) for x, r in zip(e, table) if r.get("d_macro") is not None]
     if waves:
         ax.plot(*zip(*[(x, 100 * d) for x, d in waves]), "s-", label="d_macro (waves, eq. 1)")
-    ax.plot(e, [100 * r["d_ave"] for r in table], "^-", label="d_ave")
+    ax.plot(e, [100 * r["d_ave"] for r in table], "^",
+            label="d_ave (the bonds' average; grey: the loading)")
     ax.axhline(0, color="0.8", lw=0.8)
     ax.set_xlabel("ε_macro (%)")
     ax.set_ylabel("damage (%)")
