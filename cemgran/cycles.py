@@ -136,8 +136,7 @@ def default_fit_rows(n_rows: int) -> int:
     return max(2, math.ceil(n_rows / 2))
 
 
-def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
-                      n_fit: int | None = None) -> float:
+def unloading_modulus(strain, stress, n_fit: int | None = None) -> float:
     """The static unloading modulus M_unload, MPa, of one unloading branch.
 
     The least-squares slope of σ_macro against the logarithmic strain over the last
@@ -154,8 +153,6 @@ def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
 
     Parameters
     ----------
-    start_strain, start_stress : float
-        The row before unloading: strain (fraction) and σ_macro (MPa), used for the checks.
     strain, stress : array_like
         The unloading rows from the top down (fractions, MPa).
     n_fit : int, optional
@@ -178,7 +175,7 @@ def unloading_modulus(start_strain: float, start_stress: float, strain, stress,
                          f"the {len(strain)} unloading rows")
     e, s = log_strain(strain[-n_fit:]), stress[-n_fit:]
     if np.ptp(e) <= 0:
-        raise ValueError(f"the unloading rows from strain {start_strain} do not move the "
+        raise ValueError(f"the unloading rows from strain {strain[0]:g} do not move the "
                          "strain: no slope")
     return float(np.polyfit(e, s, 1)[0])
 
@@ -257,8 +254,7 @@ def cycle_table(branches: Sequence[CycleBranch], m0: float,
     rows = list(velocity_rows or [])
     out = []
     for b in branches:
-        m = unloading_modulus(b.start_strain, b.start_stress, b.unload_strain,
-                              b.unload_stress, n_fit=n_fit)
+        m = unloading_modulus(b.unload_strain, b.unload_stress, n_fit=n_fit)
         name = state_name(b.start_strain)
         probed = [r for r in rows if r.get("name") == name
                   or abs(float(r.get("strain", math.nan)) - b.start_strain) <= strain_tol]

@@ -26,6 +26,7 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from pathlib import Path
 
 from .config import RunConfig
+from .probing import probe_stage, state_probe_tasks
 
 Task = tuple[str, float, str, str]     # state, frequency (MHz), direction, polarisation
 
@@ -60,8 +61,6 @@ def _worker_init(parent_pid: int, poll_s: float = 1.0) -> None:
 
 
 def _probe_task(args) -> str:
-    from .probing import probe_stage
-
     cfg, out, state, f, d, pol = args
     return str(probe_stage(cfg, out, state, f, d, polarisation=pol))
 
@@ -143,12 +142,7 @@ class ProbeAhead:
         for s in written_states(self.out, self.since, self.kept):
             if not self.wanted(s):
                 continue
-            # a state's P probes before its S probes, as the probe stage orders them
-            for pol in self.cfg.probe.polarisations:
-                for f in self.cfg.probe.frequencies_MHz:
-                    for d in self.cfg.probe.directions:
-                        if (s, float(f), d, pol) not in self.futures:
-                            tasks.append((s, float(f), d, pol))
+            tasks += [t for t in state_probe_tasks(self.cfg, s) if t not in self.futures]
         return tasks
 
     def submit_ready(self) -> int:

@@ -1265,7 +1265,13 @@ def probe_tasks(cfg: RunConfig, out_dir: str | Path) -> list[tuple[str, float, s
         states = stored_states(out_dir)
         if "initial" not in states:
             states.insert(0, "initial")
-    return [(s, float(f), d, pol) for s in states for pol in cfg.probe.polarisations
+    return [t for s in states for t in state_probe_tasks(cfg, s)]
+
+
+def state_probe_tasks(cfg: RunConfig, state: str) -> list[tuple[str, float, str, str]]:
+    """(state, frequency, direction, polarisation) of the probes the configuration asks of
+    one state: its P probes before its S probes."""
+    return [(state, float(f), d, pol) for pol in cfg.probe.polarisations
             for f in cfg.probe.frequencies_MHz for d in cfg.probe.directions]
 
 

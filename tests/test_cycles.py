@@ -103,17 +103,17 @@ def elastic_branch(m, e0, s0, n):
 
 def test_unloading_modulus_is_the_slope_in_log_strain():
     eps, sig = elastic_branch(5000.0, 0.03, 120.0, 6)
-    assert unloading_modulus(0.03, 120.0, eps, sig) == pytest.approx(5000.0, rel=1e-12)
+    assert unloading_modulus(eps, sig) == pytest.approx(5000.0, rel=1e-12)
     # the engineering-strain slope would be higher by about 1/(1 - eps)
     eng = np.polyfit(np.r_[0.03, eps[:3]], np.r_[120.0, sig[:3]], 1)[0]
     assert eng / 5000.0 - 1 > 0.02
     # only the bottom of the branch counts: a top that falls faster (bonds flowing on after
     # the turn of the load) leaves it alone
     bent = sig - np.array([10.0, 20.0, 30.0, 30.0, 30.0, 30.0])
-    assert unloading_modulus(0.03, 120.0, eps, bent) == pytest.approx(5000.0, rel=1e-12)
-    assert unloading_modulus(0.03, 120.0, eps, bent, n_fit=6) > 5000.0 * 1.05
+    assert unloading_modulus(eps, bent) == pytest.approx(5000.0, rel=1e-12)
+    assert unloading_modulus(eps, bent, n_fit=6) > 5000.0 * 1.05
     with pytest.raises(ValueError, match="n_fit = 7"):
-        unloading_modulus(0.03, 120.0, eps, sig, n_fit=7)
+        unloading_modulus(eps, sig, n_fit=7)
 
 
 def test_static_damage_and_the_table_join_the_waves_of_the_start_state():
