@@ -822,7 +822,7 @@ def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
 
 
 REMESH_FIELDS = ("step", "d_int_before", "d_int_transferred", "d_int_balanced", "residual",
-                 "balanced", "ndof")
+                 "balanced", "undone", "ndof")
 
 
 def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
@@ -839,6 +839,7 @@ def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
         if not line.startswith("REMESH "):
             continue
         rec = dict(kv.split("=", 1) for kv in line.split()[1:] if "=" in kv)
+        rec.setdefault("undone", "0")      # logs of programs that never undid a re-mesh
         try:
             row = {k: float(rec[k]) for k in REMESH_FIELDS}
         except (KeyError, ValueError):
@@ -990,8 +991,11 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         remesh = read_remesh_records(work / "freefem.log", int(curve["step"][-1]))
         rg = f.create_group("remesh")
         rg.attrs["description"] = ("one row per re-mesh: the damage integral before it, after "
-                                   "the transfer and after the balancing solve, and that "
-                                   "solve's relative residual")
+                                   "the transfer and after the balancing solve, that "
+                                   "solve's relative residual, whether it balanced, and "
+                                   "whether the re-mesh was undone for want of balance "
+                                   "(the run then went on from the previous mesh); ndof: "
+                                   "the new mesh's")
         for key in REMESH_FIELDS:
             rg[key] = np.array([r[key] for r in remesh], dtype=float)
         for key in ("d_int_before", "d_int_transferred", "d_int_balanced"):

@@ -12,7 +12,8 @@ from cemgran.vtu import triangle_areas
 
 # Float datasets that are counts or flags (no unit): the solver's counters per load step.
 COUNTS = {"curve/nt", "curve/ndof", "curve/iterations", "curve/remeshed", "curve/substeps",
-          "curve/body_contacts", "remesh/step", "remesh/balanced", "remesh/ndof"}
+          "curve/body_contacts", "remesh/step", "remesh/balanced", "remesh/undone",
+          "remesh/ndof"}
 
 
 @pytest.fixture(scope="module")

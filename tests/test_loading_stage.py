@@ -443,6 +443,54 @@ def test_a_remesh_alone_keeps_the_damage(tmp_path):
     assert np.all(np.diff(d_ave) >= -1e-12)
 
 
+def test_a_remesh_that_cannot_be_balanced_is_undone(tmp_path, monkeypatch):
+    """A re-mesh whose balancing solve fails is undone: the run goes on from the mesh and
+    the balanced state it started from, so its curve is the curve of the same loading
+    never re-meshed. The failure is forced by a copy of the step control in which no
+    balance counts as reached."""
+    import cemgran.freefem as freefem
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    lib = tmp_path / "edp"
+    shutil.copytree(freefem.EDP_DIR, lib, ignore=shutil.ignore_patterns("plugin"))
+    control = (lib / "stepcontrol.idp").read_text()
+    assert control.count("bool balanced = stepOK;") == 1
+    (lib / "stepcontrol.idp").write_text(control.replace("bool balanced = stepOK;",
+                                                         "bool balanced = false;"))
+    cfg = preset("small")
+    for key, value in (("loading.final_strain", 0.004), ("loading.n_steps", 10),
+                       ("loading.states", (0.0, 0.004))):
+        cfg = with_value(cfg, key, value)
+    curves = {}
+    for adapt_every in (0, 3):
+        run = tmp_path / f"adapt{adapt_every}"
+        run_cfg = validate(with_value(cfg, "loading.adapt_every", adapt_every))
+        pack_stage(run_cfg, run)
+        mesh_stage(run_cfg, run)
+        with monkeypatch.context() as m:
+            if adapt_every:
+                m.setattr(freefem, "EDP_DIR", lib)
+            h5 = load_stage(run_cfg, run)
+        with h5py.File(h5) as f:
+            assert f.attrs["completed"] == 1
+            curves[adapt_every] = {k: f["curve"][k][()] for k in ("strain", "ndof", "d_ave")}
+            curves[adapt_every]["stress"] = macro_stress(f)
+            if adapt_every:
+                r = {k: f["remesh"][k][()] for k in f["remesh"]}
+                assert int(f.attrs["program_remeshes_undone"]) == 3
+    assert list(r["step"]) == [3, 6, 9]
+    assert np.all(r["undone"] == 1) and np.all(r["balanced"] == 0)
+    assert np.all(r["ndof"] != curves[0]["ndof"][0])          # a new mesh was made ...
+    undone, plain = curves[3], curves[0]
+    np.testing.assert_array_equal(undone["ndof"], plain["ndof"])   # ... and dropped
+    assert undone["d_ave"][-1] > 0                              # into the damaged part
+    np.testing.assert_allclose(undone["strain"], plain["strain"], rtol=1e-12)
+    np.testing.assert_allclose(undone["stress"], plain["stress"], rtol=1e-5)
+    np.testing.assert_allclose(undone["d_ave"], plain["d_ave"], rtol=1e-4,
+                               atol=1e-6 * plain["d_ave"].max())
+
+
 def test_a_resumed_loading_drops_the_states_and_probes_of_an_earlier_stop(tmp_path):
     """A stop state (``states/e<strain>``, not a configured one) and its probes are removed
     before a resumed loading goes past it; the configured states stay."""
