@@ -80,6 +80,17 @@ bead core) from SICN 0.235 to 0.279, for about 20 % more meshing time."""
 LC_INTEGRATION_PRECISION = 1e-3
 """gmsh's precision of the size integration along curves (see :func:`mesh_geometry`)."""
 
+FREEFEM_MIN_TRIANGLE_AREA = 1e-8
+"""The smallest triangle area (mm²) FreeFEM's ``gmshload`` accepts in a gmsh mesh file: it
+stops the program (``bug : mes < 1e-8 !``, exit 1) on any smaller one. The floor is absolute,
+in the file's unit: a bond 0.25 µm thin meshed at 2 elements across has triangles of
+6e-9 mm². The meshing stage refuses such a mesh before FreeFEM reads it."""
+
+
+class MeshTooFineError(ValueError):
+    """A mesh has triangles below what FreeFEM reads (:data:`FREEFEM_MIN_TRIANGLE_AREA`)."""
+
+
 # gmsh is a process-wide singleton and not thread-safe: serialise every session.
 _GMSH_LOCK = threading.Lock()
 
@@ -667,6 +678,14 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
         tmp.unlink()
         raise RuntimeError(f"{path}: {int(np.sum(areas <= 0))} triangles are not "
                            "counter-clockwise after reorientation")
+    if areas.min() < FREEFEM_MIN_TRIANGLE_AREA:
+        tmp.unlink()
+        n_small = int(np.sum(areas < FREEFEM_MIN_TRIANGLE_AREA))
+        raise MeshTooFineError(
+            f"{path.name}: {n_small} triangles are smaller than the "
+            f"{FREEFEM_MIN_TRIANGLE_AREA:g} mm2 FreeFEM's gmsh reader accepts (the smallest: "
+            f"{areas.min():.2g} mm2), in the thinnest bond sections; raise packing.g_min "
+            "(the thinnest gap) or lower mesh.bond_elements_across")
     tmp.replace(path)
     return {"file": path.name, "triangles": len(msh.triangles),
             "nodes": len(msh.nodes), "edges": len(msh.edges),

@@ -250,6 +250,42 @@ def test_mesh_stage_needs_the_packing(tmp_path):
         mesh_stage(_small(), tmp_path)
 
 
+def test_a_mesh_finer_than_freefem_reads_is_refused_with_the_keys_to_change(tmp_path):
+    """Gaps from 0.25 µm, 8 elements across the thinnest bond sections: triangles far below
+    gmshload's 1e-8 mm² floor."""
+    from cemgran.meshing import MeshTooFineError
+
+    cfg = with_value(with_value(preset("small"), "packing.g_min", 0.00025),
+                     "mesh.bond_elements_across", 8.0)
+    pack_stage(cfg, tmp_path)
+    with pytest.raises(MeshTooFineError, match="packing.g_min.*bond_elements_across"):
+        mesh_stage(cfg, tmp_path)
+    assert not list((tmp_path / "mesh").glob("*.msh"))
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_freefem_reads_a_gmsh_triangle_down_to_the_floor_the_meshing_stage_checks(tmp_path):
+    """gmshload stops on a triangle below FREEFEM_MIN_TRIANGLE_AREA and reads one above."""
+    from cemgran import freefem
+    from cemgran.meshing import FREEFEM_MIN_TRIANGLE_AREA
+
+    for factor, ok in ((0.5, False), (2.0, True)):
+        side = (2 * factor * FREEFEM_MIN_TRIANGLE_AREA) ** 0.5     # right triangle's legs
+        msh = tmp_path / f"t{factor}.msh"
+        msh.write_text("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n$Nodes\n3\n"
+                       f"1 0 0 0\n2 {side!r} 0 0\n3 0 {side!r} 0\n$EndNodes\n"
+                       "$Elements\n1\n1 2 2 1 1 1 2 3\n$EndElements\n")
+        prog = tmp_path / f"t{factor}.edp"
+        prog.write_text(f'load "gmsh"\nmesh Th = gmshload("{msh.name}");\n'
+                        'cout << "AREA " << Th.measure << endl;\n')
+        if ok:
+            assert "AREA" in freefem.run(prog)
+        else:
+            with pytest.raises(freefem.FreeFemError):
+                freefem.run(prog)
+
+
 def test_read_msh_rejects_other_formats(tmp_path):
     bad = tmp_path / "bad.msh"
     bad.write_text("$MeshFormat\n4.1 0 8\n$EndMeshFormat\n")
