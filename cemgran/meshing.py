@@ -607,6 +607,32 @@ class _UniformSize:
         return self.h
 
 
+class _GuardedSize:
+    """gmsh's size callback, made interruptible.
+
+    An exception raised inside a ctypes callback cannot reach the caller: ctypes prints
+    it and gmsh goes on meshing, so a Ctrl-C or a SIGTERM (which cemgran turns into
+    SystemExit) arriving during the callback, where meshing spends its time, was lost and
+    the mesher ran on for minutes. The first exception is kept, every later call returns
+    the coarsest size so that gmsh finishes at once, and :func:`mesh_geometry` raises it
+    when ``generate`` returns.
+    """
+
+    COARSEST = 1e22
+
+    def __init__(self, size):
+        self.size = size
+        self.error: BaseException | None = None
+
+    def __call__(self, dim: int, tag: int, x: float, y: float, z: float, lc: float) -> float:
+        if self.error is None:
+            try:
+                return self.size(dim, tag, x, y, z, lc)
+            except BaseException as exc:          # noqa: BLE001 -- re-raised after generate
+                self.error = exc
+        return self.COARSEST
+
+
 def _orient_ccw(gmsh) -> int:
     """Reverse the triangles of every surface whose mesh is clockwise; return how many."""
     reversed_ = 0
@@ -660,9 +686,15 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
     # made ~5000 callback calls a curve (1.6 M for the small sample, 95 % of the time),
     # 1e-3 about 300, for the same mesh (31 497 triangles against 31 487 there).
     gmsh.option.setNumber("Mesh.LcIntegrationPrecision", LC_INTEGRATION_PRECISION)
-    gmsh.model.mesh.setSizeCallback(size)
-    gmsh.model.mesh.generate(2)
-    gmsh.model.mesh.removeSizeCallback()
+    guarded = _GuardedSize(size)
+    gmsh.model.mesh.setSizeCallback(guarded)
+    try:
+        gmsh.model.mesh.generate(2)
+    finally:
+        gmsh.model.mesh.removeSizeCallback()
+    if guarded.error is not None:
+        gmsh.model.mesh.clear()
+        raise guarded.error
     n_reversed = _orient_ccw(gmsh)
     gmsh.option.setNumber("Mesh.MshFileVersion", 2.2)
     gmsh.option.setNumber("Mesh.Binary", 0)

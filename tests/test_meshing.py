@@ -215,10 +215,11 @@ def _two_bead_packing(gap: float):
                    height=H, wall_cut=cut, g_min=0.001, lam=0.0, seed=0)
 
 
-@pytest.mark.parametrize("gap", [0.002, 0.1])
+@pytest.mark.parametrize("gap", [0.003, 0.1])
 def test_bond_area_and_neck_converge_under_refinement(tmp_path, gap):
-    """One short (2 µm) and one long (100 µm) bond meshed at h_fine = 40, 20, 10 µm with
-    3, 6, 12 elements across (the size halved everywhere): the meshed bond area
+    """One short (3 µm) and one long (100 µm) bond meshed at h_fine = 40, 20, 10 µm with
+    3, 6, 12 elements across (the size halved everywhere; at 12 across a 2-µm bond's
+    triangles would fall below the 1e-8 mm² FreeFEM reads): the meshed bond area
     converges to the analytic one at second order (chords of arcs), and the neck has its
     elements across at every size."""
     from cemgran.packing import write_packing
@@ -242,7 +243,7 @@ def test_bond_area_and_neck_converge_under_refinement(tmp_path, gap):
         assert rep["loading"]["min_sicn"] > 0.3
     # second order: halving h divides the error by about 4 (at least 2.5 here)
     assert errors[0] / errors[1] > 2.5 and errors[1] / errors[2] > 2.5, errors
-    assert errors[2] < 1e-3, errors   # measured 1.0e-4 (short bond), 3.2e-4 (long bond)
+    assert errors[2] < 1e-3, errors   # measured 1.8e-4 (short bond), 4.5e-4 (long bond)
 
 
 def test_mesh_stage_needs_the_packing(tmp_path):
@@ -284,6 +285,29 @@ def test_freefem_reads_a_gmsh_triangle_down_to_the_floor_the_meshing_stage_check
         else:
             with pytest.raises(freefem.FreeFemError):
                 freefem.run(prog)
+
+
+def test_an_interrupt_inside_gmsh_s_size_callback_stops_the_meshing(tmp_path, monkeypatch):
+    """A Ctrl-C (or cemgran's SystemExit on SIGTERM) raised inside the size callback
+    reaches the caller: ctypes alone would print it and let gmsh mesh on."""
+    from cemgran import meshing
+
+    cfg = _small()
+    pack_stage(cfg, tmp_path)
+    plain = meshing._SizeField.__call__
+    calls = []
+
+    def interrupted(self, *args):
+        calls.append(1)
+        if len(calls) == 200:
+            raise KeyboardInterrupt
+        return plain(self, *args)
+
+    monkeypatch.setattr(meshing._SizeField, "__call__", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        mesh_stage(cfg, tmp_path)
+    assert len(calls) == 200                  # no size asked for after the interrupt
+    assert not list((tmp_path / "mesh").glob("*.msh"))
 
 
 def test_read_msh_rejects_other_formats(tmp_path):
