@@ -271,26 +271,36 @@ def test_the_contact_search_finds_the_pairs_a_brute_force_search_finds(tmp_path)
     from cemgran.meshing import mesh_stage
     from cemgran.packing import pack_stage
 
+    # With -wild 1 a node is also thrown across a grid ten times the cell (603 x 303 cells
+    # of 0.1 mm), as a diverging Newton iterate throws one: its two segments' boxes then
+    # cover the whole grid. When every segment looped over the largest box, this search
+    # took the grid's cells times the segments (about 1e9 steps: past the time limit).
     cfg = preset("small")
     pack_stage(cfg, tmp_path)
     mesh_stage(cfg, tmp_path)
     prog = _program(tmp_path, "verify_contact_search.edp")
-    run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
-                    "-width", str(cfg.cell.width), "-height", str(cfg.cell.height),
-                    "-out", "search.txt"], timeout=120)
-    lines = (tmp_path / "search.txt").read_text().splitlines()
-    head = lines[0].split()
-    par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
-    n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
-    assert len(lines) == 1 + n_nodes + n_seg + n_pairs
-    nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
-    segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
-    pairs = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
-    # the displacement brings many surfaces close (measured 123 pairs)
-    assert n_pairs > 100
-    found = {tuple(int(v) for v in r) for r in pairs}
-    assert len(found) == n_pairs
-    assert found == brute_force_pairs(nodes, segments, par["delta"], par["tol"])
+    for wild in (0, 1):
+        out = f"search{wild}.txt"
+        scale = 10 if wild else 1
+        run(prog, args=["-mesh", str(tmp_path / "mesh" / "loading.msh"), "-amp", "0.03",
+                        "-width", str(scale * cfg.cell.width),
+                        "-height", str(scale * cfg.cell.height),
+                        "-wild", str(wild), "-out", out], timeout=120)
+        lines = (tmp_path / out).read_text().splitlines()
+        head = lines[0].split()
+        par = {head[i]: float(head[i + 1]) for i in range(0, len(head), 2)}
+        n_nodes, n_seg, n_pairs = int(par["nodes"]), int(par["segments"]), int(par["pairs"])
+        assert len(lines) == 1 + n_nodes + n_seg + n_pairs
+        nodes = np.loadtxt(lines[1:1 + n_nodes], ndmin=2)
+        segments = np.loadtxt(lines[1 + n_nodes:1 + n_nodes + n_seg], ndmin=2)
+        pairs = np.loadtxt(lines[1 + n_nodes + n_seg:], ndmin=2, dtype=int)
+        if wild:
+            assert np.abs(nodes[:, 1]).max() > 5 * cfg.cell.width   # the node is thrown
+        # the displacement brings many surfaces close (measured 123 pairs)
+        assert n_pairs > 100
+        found = {tuple(int(v) for v in r) for r in pairs}
+        assert len(found) == n_pairs
+        assert found == brute_force_pairs(nodes, segments, par["delta"], par["tol"])
 
 
 def _key_values(words):
