@@ -355,6 +355,13 @@ class LoadingConfig:
         Wall-clock limit of the FreeFEM program, s. The default 4 h covers the ``paper``
         loading (1 h 08 min wall beside another paper-scale run, ``docs/performance.md``)
         with margin; ``paper-x`` sets 12 h.
+    silence_timeout_s : float
+        Longest time the loading program may print nothing, s: past it the program is
+        taken for hung, killed, and the stage fails saying so (an ensemble's member is
+        then tried again from its checkpoint). The program prints a line at every load
+        step, at every cut step and around every re-mesh; 1800 s is several times the
+        longest silence of a ``paper`` loading (docs/performance.md), and catches a hang
+        hours before ``timeout_s`` would.
     """
 
     axis: str = "y"
@@ -377,6 +384,7 @@ class LoadingConfig:
     tolerance: float = 1e-6
     checkpoint_every: int = 5
     timeout_s: float = 4 * 3600.0
+    silence_timeout_s: float = 1800.0
 
 
 @dataclass(frozen=True)
@@ -1008,6 +1016,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(0 < ld.tolerance < 1, "loading.tolerance", ld.tolerance, "0 < value < 1")
     _check(ld.checkpoint_every >= 1, "loading.checkpoint_every", ld.checkpoint_every, ">= 1")
     _check(ld.timeout_s > 0, "loading.timeout_s", ld.timeout_s, "> 0 s")
+    _check(ld.silence_timeout_s > 0, "loading.silence_timeout_s", ld.silence_timeout_s,
+           "> 0 s")
 
     pr = cfg.probe
     _check(len(pr.frequencies_MHz) >= 1, "probe.frequencies_MHz", list(pr.frequencies_MHz),

@@ -475,7 +475,7 @@ def _die_with_parent() -> None:
 def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = None,
         progress: Callable[[dict[str, str]], None] | None = None,
         log: str | Path | None = None, echo: Callable[[str], None] | None = None,
-        env: dict | None = None) -> str:
+        env: dict | None = None, silence_timeout: float | None = None) -> str:
     """Run a FreeFEM program in its own directory.
 
     Parameters
@@ -496,6 +496,9 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
         Extra environment variables. Unless they say otherwise, FreeFEM runs with
         ``OMP_NUM_THREADS=1`` and glibc's allocator set by :data:`MALLOC_ENV`
         (``CEMGRAN_MALLOC=system``: glibc's defaults).
+    silence_timeout : float, optional
+        Seconds the program may go without printing a line before it is taken for hung
+        and killed (a :class:`FreeFemError` with code 124 that says so).
 
     Returns
     -------
@@ -523,20 +526,32 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     tail: deque[str] = deque(maxlen=40)
     logf = open(log, "a", buffering=1) if log else None  # line-buffered: tail -f works
     timed_out = threading.Event()
+    silent = threading.Event()
+    ended = threading.Event()
+    last_line = [time.monotonic()]
 
-    def _kill():
-        timed_out.set()
+    def _kill(flag: threading.Event = timed_out):
+        flag.set()
         with contextlib.suppress(OSError):
             os.killpg(proc.pid, signal.SIGKILL)
+
+    def _watch_silence():
+        while not ended.wait(min(5.0, silence_timeout / 4)):
+            if time.monotonic() - last_line[0] > silence_timeout:
+                _kill(silent)
+                return
 
     timer = threading.Timer(timeout, _kill) if timeout else None
     if timer:
         timer.daemon = True
         timer.start()
+    if silence_timeout:
+        threading.Thread(target=_watch_silence, daemon=True).start()
     t0 = time.monotonic()
     try:
         assert proc.stdout is not None
         for raw in proc.stdout:
+            last_line[0] = time.monotonic()
             line = raw.rstrip("\n")
             lines.append(line)
             tail.append(line)
@@ -556,11 +571,15 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
         proc.wait()
         raise
     finally:
+        ended.set()
         if timer:
             timer.cancel()
         if logf:
             logf.close()
     output = "\n".join(lines)
+    if silent.is_set():
+        raise FreeFemError(program, 124, None, f"printed nothing for {silence_timeout:.0f} s "
+                           "and was taken for hung", "\n".join(tail))
     if timed_out.is_set():
         raise FreeFemError(program, 124, None, f"timed out after {timeout:.0f} s",
                            "\n".join(tail))

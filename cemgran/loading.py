@@ -1197,7 +1197,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
 
     try:
         output = run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
-                     log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"})
+                     log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"},
+                     silence_timeout=cfg.loading.silence_timeout_s)
     except FreeFemError as exc:
         curve = work / "curve.txt"
         if exc.returncode != EXIT_NO_CONVERGENCE or not curve.is_file() \

@@ -1,6 +1,7 @@
 """FreeFEM runner: the pref fix, rendering, progress, errors with their line."""
 
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -99,6 +100,29 @@ def test_runtime_error_and_timeout(tmp_path):
     slow.write_text("real s = 0; for (int i = 0; i < 2000000000; i++) s += i;\n")
     with pytest.raises(freefem.FreeFemError, match="timed out"):
         freefem.run(slow, timeout=1.0)
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_a_silent_program_is_taken_for_hung_and_a_talking_one_is_not(tmp_path):
+    """The silence limit counts from the last line printed, not from the start."""
+    talking = tmp_path / "talking.edp"
+    talking.write_text("real t0 = clock(), s = 0;\n"
+                       "for (int k = 1; k <= 8; k++) {\n"
+                       "  while (clock() - t0 < 0.5 * k) s += 1;\n"
+                       "  cout << \"tick \" << k << endl; cout.flush;\n"
+                       "}\n")
+    t0 = time.monotonic()
+    out = freefem.run(talking, timeout=120, silence_timeout=3.0)
+    assert "tick 8" in out and time.monotonic() - t0 > 3.0     # ran past the limit
+    silent = tmp_path / "silent.edp"
+    silent.write_text('cout << "started" << endl; cout.flush;\n'
+                      "real s = 0; for (int i = 0; i < 2000000000; i++) s += i;\n")
+    t0 = time.monotonic()
+    with pytest.raises(freefem.FreeFemError, match="printed nothing for 3 s") as err:
+        freefem.run(silent, timeout=120, silence_timeout=3.0)
+    assert err.value.returncode == 124 and "started" in err.value.tail
+    assert time.monotonic() - t0 < 30
 
 
 def test_render_copies_libraries_and_pref(tmp_path, monkeypatch):
