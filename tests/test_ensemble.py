@@ -2,9 +2,10 @@
 and the report's statistics and bands.
 
 Most tests run members through the real pipeline with fake stages (as
-tests/test_pipeline.py's ``fake_stages``) on a Dask cluster of threads; one runs three
-``block`` members through FreeFEM on a local cluster of processes, kills the ensemble
-while a member's FreeFEM program runs and resumes it.
+tests/test_pipeline.py's ``fake_stages``) on a Dask cluster of threads. Two run members
+through FreeFEM on a local cluster of processes, kill the ensemble while a member's FreeFEM
+program runs and resume it: three ``block`` members (fast tier), and three ``small``
+packings with one failed member and the report's bands (slow tier).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from cemgran import ensemble, pipeline
 from cemgran.cli import main
 from cemgran.config import ConfigError
 from cemgran.freefem import MALLOC_ENV
+from cemgran.loading import latest_checkpoint
 from cemgran.rundir import RunDirError
 
 # ----------------------------------------------------------------------------- definitions
@@ -504,3 +506,95 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
     assert "- seed1_timeout_s-0.2: failed at stage load: FreeFEM timeout" in md
     for name in ("stress_strain", "dvv_strain", "d_macro_strain"):
         assert (root / "figures" / f"{name}.png").is_file()
+
+
+def _hold_lock(run_dir: Path) -> subprocess.Popen:
+    """Another process that holds the writer's lock on ``run_dir`` until it is killed."""
+    code = ("import sys, time; from cemgran.rundir import RunLock; "
+            "lock = RunLock(sys.argv[1]).__enter__(); print('held', flush=True); "
+            "time.sleep(3600)")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(run_dir)],
+                              stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def _member_files(member: Path) -> dict[Path, int]:
+    return {p: p.stat().st_mtime_ns for p in member.rglob("*") if p.is_file()}
+
+
+@pytest.mark.slow       # three small pipelines, one of them run twice: about 5 min on 2 cores
+@pytest.mark.freefem
+def test_small_ensemble_with_a_failure_a_kill_and_a_resume(tmp_path, frozen_sources):
+    """Three ``small`` packings (seeds 1-3) on a local cluster of two workers. Seed 3's
+    directory is held by another writer: the member fails twice at its start and is
+    reported, while the two others finish and make the report's bands. Then the writer
+    goes, the ensemble is resumed in a subprocess killed (-9) once seed 3's loading has
+    written a checkpoint, and resumed again: seed 3's loading goes on from its checkpoint,
+    seeds 1 and 2 are not run again, and the bands count three packings."""
+    import psutil
+
+    root = tmp_path / "ens"
+    ens = ensemble.define("small", overrides=["probe.frequencies_MHz=[1.5]",
+                                              "loading.states=[0.0,0.008,0.0158]"],
+                          seeds="1-3")
+    third = root / "members" / "seed3"
+    holder = _hold_lock(third)
+    try:
+        said: list[str] = []
+        out = ensemble.run_ensemble(ens, root, workers=2, say=said.append)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert sorted(out.finished) == ["seed1", "seed2"]
+    stage, reason = out.failed["seed3"]
+    assert stage == "start" and f"PID {holder.pid}" in reason
+    assert ensemble.read_status(root)["seed3"]["attempts"] == 2
+    md = (root / "ensemble.md").read_text()
+    assert "- seed3: failed at stage start:" in md
+    data = json.loads((root / "ensemble.json").read_text())
+    (case,) = data["cases"]
+    assert case["reported"] == 2
+    stress = next(b for b in case["bands"] if b["quantity"] == "stress_MPa")
+    assert max(stress["n"]) == 2
+    # two packings: the band has a width where their curves differ
+    assert max(hi - lo for hi, lo in zip(stress["hi"], stress["lo"])
+               if hi is not None and lo is not None) > 1.0          # MPa
+    for name in ("stress_strain", "d_ave_strain", "dvv_strain", "d_macro_strain"):
+        assert (root / "figures" / f"{name}.png").is_file()
+    finished = {m: _member_files(root / "members" / m) for m in ("seed1", "seed2")}
+
+    # resumed in a subprocess, killed once seed 3's loading has a checkpoint
+    cmd = [sys.executable, "-c", "import sys; from cemgran.cli import main; "
+           "sys.exit(main(sys.argv[1:]))", "ensemble", "--out", str(root), "--resume",
+           "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                            cwd=tmp_path)
+    t0 = time.monotonic()
+    while not (third / "loading" / "ckpt").is_dir() or \
+            latest_checkpoint(third / "loading") is None:
+        assert proc.poll() is None
+        assert time.monotonic() - t0 < 300
+        time.sleep(0.1)
+    assert _freefem_under(third), "seed 3's loading ended before the kill"
+    workers = psutil.Process(proc.pid).children(recursive=True)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while _freefem_under(root) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _freefem_under(root) == []
+    assert not [w for w in workers if w.is_running() and w.status() != "zombie"]
+    assert not (third / "report" / "summary.json").exists()
+
+    said = []
+    out = ensemble.run_ensemble(ensemble.read_definition(root), root, workers=2, resume=True,
+                                say=said.append)
+    assert sorted(out.skipped) == ["seed1", "seed2"] and out.finished == ["seed3"]
+    assert {m: _member_files(root / "members" / m) for m in finished} == finished
+    with h5py.File(third / "loading.h5", "r") as f:
+        assert f.attrs["resumed_from_step"] > 0 and f.attrs["completed"] == 1
+    data = json.loads((root / "ensemble.json").read_text())
+    assert data["cases"][0]["reported"] == 3
+    stress = next(b for b in data["cases"][0]["bands"] if b["quantity"] == "stress_MPa")
+    assert max(stress["n"]) == 3
