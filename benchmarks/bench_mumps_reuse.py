@@ -33,9 +33,11 @@ load "gmsh"
 load "MUMPS_seq"
 load "cemgran_mumps"
 include "getARGV.idp"
+include "mesh_file.idp"
 string meshFile = getARGV("-mesh", "loading.msh");
 int nf = getARGV("-nf", 4), reuse = getARGV("-reuse", 1);
-mesh Th = gmshload(meshFile);
+mesh Th = square(1, 1);
+ReadMeshAnyFormat(Th, meshFile)
 fespace Vh(Th, [P2, P2]);
 Vh [u, v], [f1, f2] = [0., -1.];
 real lambda = 30e3, mu = 25e3, skew = 1e3;    // MPa
@@ -67,9 +69,12 @@ VARIANTS = {"MUMPS_seq": 0, "MUMPSREUSE": 1}
 
 def run_job(work: Path, mesh: Path, reuse: int, nf: int) -> list[tuple]:
     """One process: ``nf`` factorisations in the same FE space, ``nf`` after mesh moves."""
-    from cemgran.freefem import run
+    import shutil
+
+    from cemgran.freefem import EDP_DIR, run
 
     work.mkdir(parents=True, exist_ok=True)
+    shutil.copy(EDP_DIR / "mesh_file.idp", work)       # the reader of cemgran's meshes
     prog = work / "factorise.edp"
     prog.write_text(FACTORISE_EDP)
     out = run(prog, ["-mesh", str(mesh), "-nf", str(nf), "-reuse", str(reuse)])

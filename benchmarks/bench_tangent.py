@@ -31,7 +31,7 @@ def run_job(work: Path, mesh: Path, assemblies: int) -> dict[str, float]:
     from cemgran.freefem import EDP_DIR, run, write_pref
 
     work.mkdir(parents=True, exist_ok=True)
-    for name in ("verify_tangent.edp", "tangent.idp"):
+    for name in ("verify_tangent.edp", "tangent.idp", "mesh_file.idp"):
         shutil.copy(EDP_DIR / name, work / name)
     write_pref(work)
     run(work / "verify_tangent.edp",

@@ -151,9 +151,8 @@ class PackingConfig:
         and the jammed contacts end at their targets, so the bond lengths form a
         continuous distribution down to ``g_min`` (the paper's "tend towards zero",
         §2.2). ``g_min`` 1 µm: below the paper's thinnest visible bonds and still meshed
-        with at least ``mesh.bond_elements_across`` elements; near 0.25 µm the thinnest
-        sections' triangles fall below the 1e-8 mm² FreeFEM reads, which the meshing
-        stage refuses (:data:`cemgran.meshing.FREEFEM_MIN_TRIANGLE_AREA`). ``g_max`` 0.06 mm: wide
+        with at least ``mesh.bond_elements_across`` elements (lower gaps are meshed too:
+        :data:`cemgran.meshing.MESH_FILE_SCALE`). ``g_max`` 0.06 mm: wide
         enough that no 2-µm window holds more than 5 % of the bonds, narrow enough that
         most bonds stay below 0.05 mm (Fig. 2c).
     bond_contact_angle : float

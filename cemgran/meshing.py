@@ -1,4 +1,5 @@
-"""gmsh meshes of the cemented sample, written as MSH 2.2 for FreeFEM's ``gmshload``.
+"""gmsh meshes of the cemented sample, written as MSH 2.2 for FreeFEM's ``gmshload``
+(coordinates times :data:`MESH_FILE_SCALE`, read back by ``ReadMeshAnyFormat``).
 
 Two meshes per run, both conforming at every bead/bond interface:
 
@@ -81,10 +82,17 @@ LC_INTEGRATION_PRECISION = 1e-3
 """gmsh's precision of the size integration along curves (see :func:`mesh_geometry`)."""
 
 FREEFEM_MIN_TRIANGLE_AREA = 1e-8
-"""The smallest triangle area (mm²) FreeFEM's ``gmshload`` accepts in a gmsh mesh file: it
-stops the program (``bug : mes < 1e-8 !``, exit 1) on any smaller one. The floor is absolute,
-in the file's unit: a bond 0.25 µm thin meshed at 2 elements across has triangles of
-6e-9 mm². The meshing stage refuses such a mesh before FreeFEM reads it."""
+"""The smallest triangle area FreeFEM's ``gmshload`` accepts in a gmsh mesh file, in the
+file's unit: it stops the program (``bug : mes < 1e-8 !``, exit 1) on any smaller one. In mm,
+a bond 0.25 µm thin meshed at 2 elements across has triangles of 6e-9 mm²; so the files are
+written in units of mm / :data:`MESH_FILE_SCALE` (:func:`write_scaled_msh`)."""
+
+MESH_FILE_SCALE = 2.0 ** 20
+"""Factor the meshes' coordinates are written times, with a ``$CemgranScale`` section that
+says so (as the FreeFEM programs write theirs, ``edp/mesh_file.idp``; their
+``ReadMeshAnyFormat`` and :func:`read_msh` divide it back). It lowers FreeFEM's floor to
+:data:`FREEFEM_MIN_TRIANGLE_AREA` / 2⁴⁰ = 9e-21 mm², a triangle 0.1 nm across; a power of
+two keeps the multiplication and the division exact."""
 
 
 class MeshTooFineError(ValueError):
@@ -196,6 +204,38 @@ def triangle_signed_areas(nodes: np.ndarray, triangles: np.ndarray) -> np.ndarra
     p0, p1, p2 = (nodes[triangles[:, k]] for k in range(3))
     return 0.5 * ((p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1])
                   - (p2[:, 0] - p0[:, 0]) * (p1[:, 1] - p0[:, 1]))
+
+
+def write_scaled_msh(src: str | Path, dst: str | Path, scale: float = MESH_FILE_SCALE) -> None:
+    """Copy gmsh's MSH 2.2 ASCII file ``src`` to ``dst`` with every node's coordinates
+    times ``scale`` and a ``$CemgranScale`` section after the format's (where
+    ``ReadMeshAnyFormat`` of ``edp/mesh_file.idp`` looks for it).
+
+    The coordinates are written with 17 significant digits, so that ``dst`` divided by a
+    power of two gives back the doubles of ``src`` exactly.
+    """
+    lines = Path(src).read_text().split("\n")
+    out: list[str] = []
+    i = 0
+    while i < len(lines):
+        head = lines[i].strip()
+        out.append(lines[i])
+        if head == "$EndMeshFormat":
+            out += ["$CemgranScale", repr(float(scale)), "$EndCemgranScale"]
+        elif head == "$CemgranScale":
+            raise ValueError(f"{src}: already scaled")
+        elif head == "$Nodes":
+            n = int(lines[i + 1])
+            block = np.array(" ".join(lines[i + 2:i + 2 + n]).split(), dtype=float)
+            block = block.reshape(n, 4)
+            out.append(str(n))
+            out += [f"{int(k)} {x:.17g} {y:.17g} {z:.17g}" for k, x, y, z in
+                    zip(block[:, 0], block[:, 1] * scale, block[:, 2] * scale,
+                        block[:, 3] * scale)]
+            i += 2 + n
+            continue
+        i += 1
+    Path(dst).write_text("\n".join(out))
 
 
 def read_msh(path: str | Path) -> Msh:
@@ -701,8 +741,11 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
     gmsh.option.setNumber("Mesh.SaveAll", 0)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.msh")
-    gmsh.write(str(tmp))
+    raw = path.with_name(f".{path.stem}.gmsh.msh")
+    gmsh.write(str(raw))
     min_q = _min_sicn(gmsh)
+    write_scaled_msh(raw, tmp)
+    raw.unlink()
     elapsed = time.perf_counter() - t0
     msh = read_msh(tmp)
     areas = msh.signed_areas()
@@ -710,14 +753,15 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
         tmp.unlink()
         raise RuntimeError(f"{path}: {int(np.sum(areas <= 0))} triangles are not "
                            "counter-clockwise after reorientation")
-    if areas.min() < FREEFEM_MIN_TRIANGLE_AREA:
+    floor = FREEFEM_MIN_TRIANGLE_AREA / MESH_FILE_SCALE ** 2
+    if areas.min() < floor:
         tmp.unlink()
-        n_small = int(np.sum(areas < FREEFEM_MIN_TRIANGLE_AREA))
+        n_small = int(np.sum(areas < floor))
         raise MeshTooFineError(
-            f"{path.name}: {n_small} triangles are smaller than the "
-            f"{FREEFEM_MIN_TRIANGLE_AREA:g} mm2 FreeFEM's gmsh reader accepts (the smallest: "
-            f"{areas.min():.2g} mm2), in the thinnest bond sections; raise packing.g_min "
-            "(the thinnest gap) or lower mesh.bond_elements_across")
+            f"{path.name}: {n_small} triangles are smaller than the {floor:.2g} mm2 "
+            f"FreeFEM's gmsh reader accepts (the smallest: {areas.min():.2g} mm2), in the "
+            "thinnest bond sections; raise packing.g_min (the thinnest gap) or lower "
+            "mesh.bond_elements_across")
     tmp.replace(path)
     return {"file": path.name, "triangles": len(msh.triangles),
             "nodes": len(msh.nodes), "edges": len(msh.edges),

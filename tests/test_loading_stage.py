@@ -412,6 +412,28 @@ def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     assert n_dm[-1] >= 5
 
 
+def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path):
+    """Gaps from 0.25 µm (seed 1 of small): triangles below the 1e-8 mm² gmshload reads in
+    mm, which stopped the loading program with ``bug : mes < 1e-8 !`` before the meshes
+    were written times MESH_FILE_SCALE. Its first steps load, with the thinnest bond."""
+    from cemgran.meshing import FREEFEM_MIN_TRIANGLE_AREA, mesh_stage, read_msh
+    from cemgran.packing import pack_stage
+
+    cfg = preset("small")
+    for key, value in (("packing.g_min", 0.00025), ("loading.final_strain", 0.0004),
+                       ("loading.n_steps", 2), ("loading.checkpoint_every", 1),
+                       ("loading.states", (0.0, 0.0004))):
+        cfg = with_value(cfg, key, value)
+    pack_stage(cfg, tmp_path)
+    mesh_stage(cfg, tmp_path)
+    areas = read_msh(tmp_path / "mesh" / "loading.msh").signed_areas()
+    assert areas.min() < FREEFEM_MIN_TRIANGLE_AREA
+    with h5py.File(load_stage(validate(cfg), tmp_path)) as f:
+        assert f.attrs["completed"] == 1
+        assert f["curve/nt"][0] == len(areas)                 # every triangle read
+        assert np.all(macro_stress(f)[1:] > 0)
+
+
 def test_a_remesh_alone_keeps_the_damage(tmp_path):
     """adaptmesh on |D^p| (the paper's fine/coarse ratio 1/4) in the plastic part of small:
     the transfer keeps every bond's damage integral (a conservative limiter and a per-bond

@@ -251,37 +251,65 @@ def test_mesh_stage_needs_the_packing(tmp_path):
         mesh_stage(_small(), tmp_path)
 
 
-def test_a_mesh_finer_than_freefem_reads_is_refused_with_the_keys_to_change(tmp_path):
-    """Gaps from 0.25 µm, 8 elements across the thinnest bond sections: triangles far below
-    gmshload's 1e-8 mm² floor."""
-    from cemgran.meshing import MeshTooFineError
+def test_a_mesh_finer_than_freefem_reads_is_refused_with_the_keys_to_change(tmp_path,
+                                                                          monkeypatch):
+    """Gaps from 0.25 µm, 8 elements across the thinnest bond sections, written in mm
+    (no scale): triangles far below gmshload's 1e-8 floor."""
+    from cemgran import meshing
 
+    monkeypatch.setattr(meshing, "MESH_FILE_SCALE", 1.0)
     cfg = with_value(with_value(preset("small"), "packing.g_min", 0.00025),
                      "mesh.bond_elements_across", 8.0)
     pack_stage(cfg, tmp_path)
-    with pytest.raises(MeshTooFineError, match="packing.g_min.*bond_elements_across"):
+    with pytest.raises(meshing.MeshTooFineError, match="packing.g_min.*bond_elements_across"):
         mesh_stage(cfg, tmp_path)
     assert not list((tmp_path / "mesh").glob("*.msh"))
+
+
+def test_scaled_mesh_files_give_back_the_coordinates_exactly(tmp_path):
+    from cemgran.meshing import MESH_FILE_SCALE, write_scaled_msh
+
+    xy = [(0.1, 0.3), (29.999999999999996, 1e-7), (1 / 3, 2 / 3)]
+    src = tmp_path / "gmsh.msh"
+    src.write_text("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n$Nodes\n3\n"
+                   + "".join(f"{k + 1} {x!r} {y!r} 0\n" for k, (x, y) in enumerate(xy))
+                   + "$EndNodes\n$Elements\n1\n1 2 2 7 7 1 2 3\n$EndElements\n")
+    dst = tmp_path / "scaled.msh"
+    write_scaled_msh(src, dst)
+    text = dst.read_text()
+    assert text.startswith("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n$CemgranScale\n")
+    x1 = float(text.split("$Nodes\n")[1].split("\n")[2].split()[1])
+    assert x1 == 29.999999999999996 * MESH_FILE_SCALE
+    m = read_msh(dst)
+    assert m.nodes.tolist() == [list(p) for p in xy]          # exactly, not approximately
+    assert m.triangles.tolist() == [[0, 1, 2]] and m.triangle_tags.tolist() == [7]
+    with pytest.raises(ValueError, match="already scaled"):
+        write_scaled_msh(dst, tmp_path / "twice.msh")
 
 
 @needs_freefem
 @pytest.mark.freefem
 def test_freefem_reads_a_gmsh_triangle_down_to_the_floor_the_meshing_stage_checks(tmp_path):
-    """gmshload stops on a triangle below FREEFEM_MIN_TRIANGLE_AREA and reads one above."""
+    """gmshload stops on a triangle below FREEFEM_MIN_TRIANGLE_AREA and reads one above;
+    written times MESH_FILE_SCALE, the one below is read, to its area."""
     from cemgran import freefem
-    from cemgran.meshing import FREEFEM_MIN_TRIANGLE_AREA
+    from cemgran.meshing import FREEFEM_MIN_TRIANGLE_AREA, write_scaled_msh
 
-    for factor, ok in ((0.5, False), (2.0, True)):
+    for factor, scaled, ok in ((0.5, False, False), (2.0, False, True), (0.5, True, True)):
         side = (2 * factor * FREEFEM_MIN_TRIANGLE_AREA) ** 0.5     # right triangle's legs
-        msh = tmp_path / f"t{factor}.msh"
+        msh = tmp_path / f"t{factor}{scaled}.msh"
         msh.write_text("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n$Nodes\n3\n"
                        f"1 0 0 0\n2 {side!r} 0 0\n3 0 {side!r} 0\n$EndNodes\n"
                        "$Elements\n1\n1 2 2 1 1 1 2 3\n$EndElements\n")
-        prog = tmp_path / f"t{factor}.edp"
-        prog.write_text(f'load "gmsh"\nmesh Th = gmshload("{msh.name}");\n'
-                        'cout << "AREA " << Th.measure << endl;\n')
+        if scaled:
+            write_scaled_msh(msh, msh)
+        prog = tmp_path / f"t{factor}{scaled}.edp"
+        prog.write_text(f'load "gmsh"\ninclude "{freefem.EDP_DIR / "mesh_file.idp"}"\n'
+                        f'mesh Th = square(1, 1);\nReadMeshAnyFormat(Th, "{msh.name}")\n'
+                        'cout.precision(17);\ncout << "AREA " << Th.measure << endl;\n')
         if ok:
-            assert "AREA" in freefem.run(prog)
+            area = float(freefem.run(prog).split("AREA ")[1].split()[0])
+            assert area == pytest.approx(side * side / 2, rel=1e-14)
         else:
             with pytest.raises(freefem.FreeFemError):
                 freefem.run(prog)

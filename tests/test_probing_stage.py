@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cemgran.config import preset, with_value
-from cemgran.freefem import run
+from cemgran.freefem import EDP_DIR, run
 from cemgran.probing import (
     WaveMaterials,
     bead_gathers,
@@ -58,7 +58,8 @@ def make_state(run_dir, name: str, damage: str, strain: float, more: str = "") -
     d = run_dir / "loading" / "states" / name
     d.mkdir(parents=True, exist_ok=True)
     (d / "make.edp").write_text(
-        'load "gmsh"\nmesh Th = gmshload("../../../mesh/loading.msh");\n'
+        f'load "gmsh"\ninclude "{EDP_DIR / "mesh_file.idp"}"\n'
+        'mesh Th = square(1, 1);\nReadMeshAnyFormat(Th, "../../../mesh/loading.msh")\n'
         f'Th = movemesh(Th, [x, y * (1 - {strain!r})]);\n{more}\n'
         'savemesh(Th, "mesh.msh");\nfespace Dh(Th, P1dc);\n'
         f'Dh d = {damage};\n{{ ofstream f("damage.txt"); f << d[]; }}\n')

@@ -27,7 +27,7 @@ pytestmark = [pytest.mark.freefem,
 @pytest.fixture(scope="module")
 def checks(tmp_path_factory):
     d = tmp_path_factory.mktemp("tangent")
-    for name in ("verify_tangent.edp", "tangent.idp"):
+    for name in ("verify_tangent.edp", "tangent.idp", "mesh_file.idp"):
         shutil.copy(EDP_DIR / name, d / name)
     write_pref(d)
     run(d / "verify_tangent.edp", args=["-out", "out.txt"], timeout=300)
