@@ -744,7 +744,7 @@ def mesh_geometry(gmsh, geo: Geometry, path: Path, size) -> dict:
     raw = path.with_name(f".{path.stem}.gmsh.msh")
     gmsh.write(str(raw))
     min_q = _min_sicn(gmsh)
-    write_scaled_msh(raw, tmp)
+    write_scaled_msh(raw, tmp, MESH_FILE_SCALE)
     raw.unlink()
     elapsed = time.perf_counter() - t0
     msh = read_msh(tmp)

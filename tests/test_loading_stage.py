@@ -412,11 +412,12 @@ def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     assert n_dm[-1] >= 5
 
 
-def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path):
+def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path, monkeypatch):
     """Gaps from 0.25 µm (seed 1 of small): triangles below the 1e-8 mm² gmshload reads in
-    mm, which stopped the loading program with ``bug : mes < 1e-8 !`` before the meshes
-    were written times MESH_FILE_SCALE. Its first steps load, with the thinnest bond."""
-    from cemgran.meshing import FREEFEM_MIN_TRIANGLE_AREA, mesh_stage, read_msh
+    mm. Written in mm, the mesh is refused with the keys to change (the loading program
+    stopped on it with ``bug : mes < 1e-8 !``); written times MESH_FILE_SCALE, it is meshed
+    and its first steps load."""
+    from cemgran import meshing
     from cemgran.packing import pack_stage
 
     cfg = preset("small")
@@ -425,9 +426,15 @@ def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path):
                        ("loading.states", (0.0, 0.0004))):
         cfg = with_value(cfg, key, value)
     pack_stage(cfg, tmp_path)
-    mesh_stage(cfg, tmp_path)
-    areas = read_msh(tmp_path / "mesh" / "loading.msh").signed_areas()
-    assert areas.min() < FREEFEM_MIN_TRIANGLE_AREA
+    with monkeypatch.context() as m:
+        m.setattr(meshing, "MESH_FILE_SCALE", 1.0)
+        with pytest.raises(meshing.MeshTooFineError,
+                           match="packing.g_min.*bond_elements_across"):
+            meshing.mesh_stage(cfg, tmp_path)
+    assert not list((tmp_path / "mesh").glob("*.msh"))
+    meshing.mesh_stage(cfg, tmp_path)
+    areas = meshing.read_msh(tmp_path / "mesh" / "loading.msh").signed_areas()
+    assert areas.min() < meshing.FREEFEM_MIN_TRIANGLE_AREA
     with h5py.File(load_stage(validate(cfg), tmp_path)) as f:
         assert f.attrs["completed"] == 1
         assert f["curve/nt"][0] == len(areas)                 # every triangle read

@@ -251,21 +251,6 @@ def test_mesh_stage_needs_the_packing(tmp_path):
         mesh_stage(_small(), tmp_path)
 
 
-def test_a_mesh_finer_than_freefem_reads_is_refused_with_the_keys_to_change(tmp_path,
-                                                                          monkeypatch):
-    """Gaps from 0.25 µm, 8 elements across the thinnest bond sections, written in mm
-    (no scale): triangles far below gmshload's 1e-8 floor."""
-    from cemgran import meshing
-
-    monkeypatch.setattr(meshing, "MESH_FILE_SCALE", 1.0)
-    cfg = with_value(with_value(preset("small"), "packing.g_min", 0.00025),
-                     "mesh.bond_elements_across", 8.0)
-    pack_stage(cfg, tmp_path)
-    with pytest.raises(meshing.MeshTooFineError, match="packing.g_min.*bond_elements_across"):
-        mesh_stage(cfg, tmp_path)
-    assert not list((tmp_path / "mesh").glob("*.msh"))
-
-
 def test_scaled_mesh_files_give_back_the_coordinates_exactly(tmp_path):
     from cemgran.meshing import MESH_FILE_SCALE, write_scaled_msh
 
