@@ -475,7 +475,8 @@ def _die_with_parent() -> None:
 def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = None,
         progress: Callable[[dict[str, str]], None] | None = None,
         log: str | Path | None = None, echo: Callable[[str], None] | None = None,
-        env: dict | None = None, silence_timeout: float | None = None) -> str:
+        env: dict | None = None, silence_timeout: float | None = None,
+        stats: dict | None = None) -> str:
     """Run a FreeFEM program in its own directory.
 
     Parameters
@@ -499,6 +500,10 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     silence_timeout : float, optional
         Seconds the program may go without printing a line before it is taken for hung
         and killed (a :class:`FreeFemError` with code 124 that says so).
+    stats : dict, optional
+        Filled, also when the program fails, with ``longest_silence_s``: the longest time
+        the program printed nothing (from its start to its first line, between two lines
+        or from its last line to its end), s.
 
     Returns
     -------
@@ -529,6 +534,7 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     silent = threading.Event()
     ended = threading.Event()
     last_line = [time.monotonic()]
+    longest = [0.0]
 
     def _kill(flag: threading.Event = timed_out):
         flag.set()
@@ -551,7 +557,9 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     try:
         assert proc.stdout is not None
         for raw in proc.stdout:
-            last_line[0] = time.monotonic()
+            now = time.monotonic()
+            longest[0] = max(longest[0], now - last_line[0])
+            last_line[0] = now
             line = raw.rstrip("\n")
             lines.append(line)
             tail.append(line)
@@ -572,6 +580,9 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
         raise
     finally:
         ended.set()
+        if stats is not None:
+            stats["longest_silence_s"] = round(max(longest[0],
+                                                   time.monotonic() - last_line[0]), 2)
         if timer:
             timer.cancel()
         if logf:

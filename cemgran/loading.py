@@ -1195,10 +1195,11 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     t0 = time.monotonic()
     from .freefem import FreeFemError
 
+    run_stats: dict = {}
     try:
         output = run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
                      log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"},
-                     silence_timeout=cfg.loading.silence_timeout_s)
+                     silence_timeout=cfg.loading.silence_timeout_s, stats=run_stats)
     except FreeFemError as exc:
         curve = work / "curve.txt"
         if exc.returncode != EXIT_NO_CONVERGENCE or not curve.is_file() \
@@ -1214,7 +1215,9 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
             "resumed_from_step": start if start else 0, "completed": 0,
             "stopped_at_strain": reached, "stop_reason": reason,
             "stop_state": stop_state or "",
-            "freefem_seconds": round(time.monotonic() - t0, 2)}, stop_state=stop_state)
+            "freefem_seconds": round(time.monotonic() - t0, 2),
+            "freefem_longest_silence_s": run_stats["longest_silence_s"]},
+            stop_state=stop_state)
         raise LoadingIncomplete(path, reached, cfg.loading.final_strain, reason) from None
     if "DONE steps=" not in output:
         # MUMPS aborts through MPI_ABORT with exit status 0: never trust a silent end.
@@ -1226,6 +1229,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     return write_loading_h5(cfg, run_dir, sha, {"resumed_from_step": start if start else 0,
                                                 "completed": 1,
                                                 "freefem_seconds": round(elapsed, 2),
+                                                "freefem_longest_silence_s":
+                                                    run_stats["longest_silence_s"],
                                                 **program_counts(output, "DONE")})
 
 

@@ -113,15 +113,18 @@ def test_a_silent_program_is_taken_for_hung_and_a_talking_one_is_not(tmp_path):
                        "  cout << \"tick \" << k << endl; cout.flush;\n"
                        "}\n")
     t0 = time.monotonic()
-    out = freefem.run(talking, timeout=120, silence_timeout=3.0)
+    stats: dict = {}
+    out = freefem.run(talking, timeout=120, silence_timeout=3.0, stats=stats)
     assert "tick 8" in out and time.monotonic() - t0 > 3.0     # ran past the limit
+    assert 0.4 < stats["longest_silence_s"] < 3.0              # ticks 0.5 CPU-s apart
     silent = tmp_path / "silent.edp"
     silent.write_text('cout << "started" << endl; cout.flush;\n'
                       "real s = 0; for (int i = 0; i < 2000000000; i++) s += i;\n")
     t0 = time.monotonic()
     with pytest.raises(freefem.FreeFemError, match="printed nothing for 3 s") as err:
-        freefem.run(silent, timeout=120, silence_timeout=3.0)
+        freefem.run(silent, timeout=120, silence_timeout=3.0, stats=stats)
     assert err.value.returncode == 124 and "started" in err.value.tail
+    assert stats["longest_silence_s"] >= 3.0
     assert time.monotonic() - t0 < 30
 
 

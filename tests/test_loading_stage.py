@@ -439,6 +439,7 @@ def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path, 
         assert f.attrs["completed"] == 1
         assert f["curve/nt"][0] == len(areas)                 # every triangle read
         assert np.all(macro_stress(f)[1:] > 0)
+        assert 0 < f.attrs["freefem_longest_silence_s"] < f.attrs["freefem_seconds"]
 
 
 def test_a_remesh_alone_keeps_the_damage(tmp_path):
