@@ -358,10 +358,11 @@ class LoadingConfig:
         Longest time the loading program may print nothing, s: past it the program is
         taken for hung, killed, and the stage fails saying so (an ensemble's member is
         then tried again from its checkpoint). The program prints a line at every load
-        step, at every cut step and around every re-mesh; 1800 s is several times the
-        longest silence of a ``paper`` loading (docs/performance.md; every run records its
-        own as the ``loading.h5`` attribute ``freefem_longest_silence_s``), and catches a
-        hang hours before ``timeout_s`` would.
+        step, at every cut step and after every re-mesh; 1800 s is three times the longest
+        silence measured in a ``paper`` loading beside other jobs (602 s, a re-mesh and its
+        balance: docs/performance.md; every run records its own as the ``loading.h5``
+        attribute ``freefem_longest_silence_s``), and catches a hang hours before
+        ``timeout_s`` would.
     """
 
     axis: str = "y"
