@@ -493,8 +493,10 @@ class RunConfig:
     dvv: DvvConfig = field(default_factory=DvvConfig)
 
     def section(self, name: str) -> dict:
-        """One section as a plain dict (hashed to decide whether a stage re-runs)."""
-        return to_dict(getattr(self, name))
+        """One section as a plain dict, without its :data:`TIME_LIMIT_KEYS` (hashed to
+        decide whether a stage re-runs)."""
+        return {k: v for k, v in to_dict(getattr(self, name)).items()
+                if f"{name}.{k}" not in TIME_LIMIT_KEYS}
 
     def to_toml(self) -> str:
         """The full configuration as TOML text."""
@@ -760,6 +762,12 @@ WAVE_REFINED_SHARE = 0.136
 MEMORY_SHARE = 0.8
 # A week, s: the longest a single FreeFEM program may be allowed to run.
 MAX_TIMEOUT_S = 7 * 24 * 3600.0
+
+TIME_LIMIT_KEYS = frozenset({"loading.timeout_s", "loading.silence_timeout_s",
+                             "probe.timeout_s"})
+"""Settings that bound how long a program may run and change none of its results: they are
+left out of the stages' cache keys and of the comparison that keeps a run directory to its
+configuration, so a run stopped by a limit goes on, with a longer one, from where it was."""
 
 
 def machine_memory_bytes() -> float:
