@@ -902,11 +902,10 @@ def _check_bounds(cfg: RunConfig) -> None:
            "<= 10000")
     _check(ld.checkpoint_every <= ld.n_steps, "loading.checkpoint_every",
            ld.checkpoint_every, f"<= loading.n_steps = {ld.n_steps}")
-    for key, sec in (("loading", ld), ("probe", cfg.probe)):
-        _check(sec.timeout_s <= MAX_TIMEOUT_S, f"{key}.timeout_s", sec.timeout_s,
+    values = dict(leaves(cfg))
+    for key in sorted(TIME_LIMIT_KEYS):
+        _check(values[key] <= MAX_TIMEOUT_S, key, values[key],
                f"<= {MAX_TIMEOUT_S:.0f} s (a week)")
-    _check(ld.silence_timeout_s <= MAX_TIMEOUT_S, "loading.silence_timeout_s",
-           ld.silence_timeout_s, f"<= {MAX_TIMEOUT_S:.0f} s (a week)")
     pr = cfg.probe
     _check(pr.n_receivers <= 1_000_000, "probe.n_receivers", pr.n_receivers, "<= 1000000")
     _check(pr.amplitude_MPa <= 1e4, "probe.amplitude_MPa", pr.amplitude_MPa,

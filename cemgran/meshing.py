@@ -206,6 +206,12 @@ def triangle_signed_areas(nodes: np.ndarray, triangles: np.ndarray) -> np.ndarra
                   - (p2[:, 0] - p0[:, 0]) * (p1[:, 1] - p0[:, 1]))
 
 
+def _node_block(lines: list[str], i: int) -> np.ndarray:
+    """The ``$Nodes`` section starting at ``lines[i]``: rows (id, x, y, z), (n, 4)."""
+    n = int(lines[i + 1])
+    return np.array(" ".join(lines[i + 2:i + 2 + n]).split(), dtype=float).reshape(n, 4)
+
+
 def write_scaled_msh(src: str | Path, dst: str | Path, scale: float = MESH_FILE_SCALE) -> None:
     """Copy gmsh's MSH 2.2 ASCII file ``src`` to ``dst`` with every node's coordinates
     times ``scale`` and a ``$CemgranScale`` section after the format's (where
@@ -225,9 +231,8 @@ def write_scaled_msh(src: str | Path, dst: str | Path, scale: float = MESH_FILE_
         elif head == "$CemgranScale":
             raise ValueError(f"{src}: already scaled")
         elif head == "$Nodes":
-            n = int(lines[i + 1])
-            block = np.array(" ".join(lines[i + 2:i + 2 + n]).split(), dtype=float)
-            block = block.reshape(n, 4)
+            block = _node_block(lines, i)
+            n = len(block)
             out.append(str(n))
             out += [f"{int(k)} {x:.17g} {y:.17g} {z:.17g}" for k, x, y, z in
                     zip(block[:, 0], block[:, 1] * scale, block[:, 2] * scale,
@@ -267,9 +272,8 @@ def read_msh(path: str | Path) -> Msh:
             scale = float(lines[i + 1])
             i += 2
         elif head == "$Nodes":
-            n = int(lines[i + 1])
-            block = np.array(" ".join(lines[i + 2:i + 2 + n]).split(), dtype=float)
-            block = block.reshape(n, 4)
+            block = _node_block(lines, i)
+            n = len(block)
             ids = block[:, 0].astype(np.int64)
             lookup = np.full(ids.max() + 1, -1, dtype=np.int64)
             lookup[ids] = np.arange(n)

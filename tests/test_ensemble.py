@@ -25,6 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from lockholder import start_holder
 
 from cemgran import ensemble, pipeline
 from cemgran.cli import main
@@ -508,17 +509,6 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
         assert (root / "figures" / f"{name}.png").is_file()
 
 
-def _hold_lock(run_dir: Path) -> subprocess.Popen:
-    """Another process that holds the writer's lock on ``run_dir`` until it is killed."""
-    code = ("import sys, time; from cemgran.rundir import RunLock; "
-            "lock = RunLock(sys.argv[1]).__enter__(); print('held', flush=True); "
-            "time.sleep(3600)")
-    holder = subprocess.Popen([sys.executable, "-c", code, str(run_dir)],
-                              stdout=subprocess.PIPE, text=True)
-    assert holder.stdout.readline().strip() == "held"
-    return holder
-
-
 def _member_files(member: Path) -> dict[Path, int]:
     return {p: p.stat().st_mtime_ns for p in member.rglob("*") if p.is_file()}
 
@@ -539,7 +529,7 @@ def test_small_ensemble_with_a_failure_a_kill_and_a_resume(tmp_path, frozen_sour
                                               "loading.states=[0.0,0.008,0.0158]"],
                           seeds="1-3")
     third = root / "members" / "seed3"
-    holder = _hold_lock(third)
+    holder = start_holder(third, seconds=3600)
     try:
         said: list[str] = []
         out = ensemble.run_ensemble(ens, root, workers=2, say=said.append)

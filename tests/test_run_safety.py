@@ -5,12 +5,11 @@ import math
 import os
 import re
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from lockholder import start_holder
 
 from cemgran import cli, pipeline
 from cemgran.config import ConfigError, RunConfig, load_config, to_dict
@@ -131,21 +130,6 @@ def test_a_run_goes_end_to_end_in_a_directory_with_spaces_quotes_and_accents(tmp
 
 
 # ----------------------------------------------------------------------------- one writer
-
-HOLDER = """
-import sys, time
-from cemgran.rundir import RunLock
-with RunLock(sys.argv[1]):
-    print("locked", flush=True)
-    time.sleep(60)
-"""
-
-
-def start_holder(run: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(run), "holder-of-the-lock"],
-                            stdout=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().strip() == "locked"
-    return proc
 
 
 def test_a_second_writer_refuses_at_once_naming_the_holder(tmp_path, fake_stages, capsys):
