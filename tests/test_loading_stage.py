@@ -412,6 +412,42 @@ def test_small_packing_loads_through_the_plateau_to_the_final_strain(tmp_path):
     assert n_dm[-1] >= 5
 
 
+def _peak_and_drop(cfg, d) -> tuple[float, float]:
+    """σ's first maximum (MPa) and its relative drop to the lowest stress after it."""
+    with h5py.File(load_stage(validate(cfg), d)) as f:
+        stress = macro_stress(f)
+    top = int(np.argmax(stress))
+    return float(stress[top]), float(stress[top:].min() / stress[top] - 1)
+
+
+@pytest.mark.slow      # three loadings of small to 1.1 %: about 5 min on one core
+def test_the_softening_after_the_peak_is_converged_in_mesh_and_step(tmp_path):
+    """small, seed 1, to 1.1 % at the preset's increment: the stress peaks and falls by a
+    quarter (measured: 88.3 MPa, −27.4 %), and neither a coarser section of the bonds (1
+    P2 element across instead of 2: −24.2 %) nor half the increment (−25.9 %) changes
+    that. The softening is the law's and the sample's, not the discretisation's."""
+    from cemgran.meshing import mesh_stage
+    from cemgran.packing import pack_stage
+
+    cfg = preset("small")
+    for key, value in (("loading.final_strain", 0.0111), ("loading.n_steps", 28),
+                       ("loading.states", (0.0, 0.0111))):
+        cfg = with_value(cfg, key, value)
+    runs = {"preset": cfg, "one element across": with_value(cfg, "mesh.bond_elements_across", 1.0),
+            "half the increment": with_value(cfg, "loading.n_steps", 56)}
+    result = {}
+    for name, c in runs.items():
+        d = tmp_path / name.replace(" ", "-")
+        pack_stage(c, d)
+        mesh_stage(c, d)
+        result[name] = _peak_and_drop(c, d)
+    peak, drop = result["preset"]
+    assert drop < -0.15                                       # it softens
+    for name in ("one element across", "half the increment"):
+        assert result[name][0] == pytest.approx(peak, rel=0.05), (name, result)
+        assert abs(result[name][1] - drop) < 0.04, (name, result)
+
+
 def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path, monkeypatch):
     """Gaps from 0.25 µm (seed 1 of small): triangles below the 1e-8 mm² gmshload reads in
     mm. Written in mm, the mesh is refused with the keys to change (the loading program
