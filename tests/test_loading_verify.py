@@ -324,6 +324,18 @@ def _vertex_program(tmp_path):
     return head, cases, pairs
 
 
+def test_the_pairs_stiffness_is_the_derivative_of_their_forces(tmp_path):
+    # KcV against central differences of the pairs' forces along a field that moves every
+    # node differently, at a vertex pair (cases 0 and 4) and an ordinary pair (case 2).
+    # The tangent of a frozen normal and projection, kPen l_s c c^T alone, misses the
+    # segment's turn and the node's slide: 30 %, 74 % and 12 times off on these three.
+    _, cases, _ = _vertex_program(tmp_path)
+    active = [case for case in cases if case["active"] > 0]
+    assert len(active) >= 3 and any(case["vertex"] > 0 for case in active)
+    for case in active:
+        assert case["kerr"] < 1e-6
+
+
 def test_a_node_inside_a_reflex_corner_is_pushed_towards_the_corner(tmp_path):
     # A wedge's tip moved into an L-shaped body past its reflex corner V = (1, 1), where
     # it projects onto neither of the corner's segments: the pair pushes it towards V by
@@ -458,6 +470,22 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     assert got["bridge_ok"] == 0 and got["bridge_nt_change"] == 0
 
 
+def test_the_tangent_check_finds_the_tangent_the_derivative_of_the_residual(tmp_path):
+    # -tangent-check 1 (mechanics.idp): after each solve, the tangent's product with the
+    # correction against central differences of the residual along it, material and body
+    # contact apart. At each step's first correction (a fresh consistent factorisation, the
+    # pairs' stiffness in it) both agree: measured 5e-12 - 7e-11 and 7e-7 - 2e-5.
+    prog = _program(tmp_path, "verify_contact.edp")
+    out = run(prog, args=["-tangent-check", "1", "-rigid", "0", "-out", "c.txt"], timeout=120)
+    checks = [_key_values(ln.replace("=", " ").split()[1:])
+              for ln in out.splitlines() if ln.startswith("TANGENT_CHECK")]
+    first = [c for c in checks if c["iteration"] == 0]
+    assert len(first) == 8 and all(c["mode"] == 2 for c in first)
+    assert max(c["material"] for c in first) < 1e-8
+    assert max(c["contact"] for c in first) < 1e-3
+    assert any(c["contact"] > 0 for c in first)
+
+
 def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
     # A 5 um gap within the search distance closed by 20 um in one step, the first guess
     # moving only the wall: the pairs are found but not active, so the first correction,
@@ -480,7 +508,7 @@ def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
 def test_contact_prediction_passes_a_step_plain_newton_does_not(tmp_path):
     # The step of the test above. Solved again with the pairs it closes in the tangent
     # (contact.idp, ContactPredictedSolve), the first correction stops the upper block at
-    # the clearance instead of 15 um inside the lower one: measured 7 iterations.
+    # the clearance instead of 15 um inside the lower one: measured 5 iterations.
     prog = _program(tmp_path, "verify_contact.edp")
     args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0"]
     run(prog, args=args + ["-predict", "4", "-out", "predicted.txt"], timeout=120)
@@ -493,8 +521,8 @@ def test_contact_prediction_passes_a_step_plain_newton_does_not(tmp_path):
 
 
 def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(tmp_path):
-    # The step of the tests above, predicted, converges in 7 iterations (0.66, 0.095,
-    # 2.8e-4, 1.5e-5, 4.4e-7, ...). With a budget of 5 it is still converging when the
+    # The step of the tests above, predicted, converges in 5 iterations (0.66, 0.095,
+    # 5.3e-5, 3.0e-7, 1.4e-9, 8.5e-12). With a budget of 3 it is still converging when the
     # budget runs out: mechanics.idp grants 10 more (the residual below 1e-3 and halved
     # over the last 4 iterations), where plain cutting would lose the whole attempt (on
     # paper-x without it, step 36 was cut at residuals of 9e-6 and 1.4e-6, 8 times in all,
@@ -503,12 +531,12 @@ def test_an_increment_converging_when_its_budget_runs_out_gets_more_iterations(t
     args = ["-n", "4", "-g0", "0.005", "-delta", "0.02", "-steps", "1", "-rigid", "0",
             "-predict", "4"]
     with pytest.raises(FreeFemError, match="exit 3"):
-        run(prog, args=args + ["-maxit", "5", "-graces", "0", "-out", "cut.txt"], timeout=120)
+        run(prog, args=args + ["-maxit", "3", "-graces", "0", "-out", "cut.txt"], timeout=120)
     with pytest.raises(FreeFemError, match="exit 3"):
         run(prog, args=args + ["-maxit", "1", "-out", "far.txt"], timeout=120)
-    run(prog, args=args + ["-maxit", "5", "-out", "grace.txt"], timeout=120)
+    run(prog, args=args + ["-maxit", "3", "-out", "grace.txt"], timeout=120)
     par, a = _contact_rows(tmp_path / "grace.txt")
-    assert 5 < a[0, 5] <= 15
+    assert 3 < a[0, 5] <= 13
     np.testing.assert_allclose(-a[0, 2:4], contact_stress(par, a[0, 1])[0], rtol=0.03)
 
 
