@@ -1,14 +1,19 @@
-"""Benchmark of the contact force's rounding (``contactBand``, ``edp/contact.idp``) on the
-load steps of a stored loading checkpoint.
+"""Benchmark of the contact on the load steps of a stored loading checkpoint: the force's
+rounding (``contactBand``, ``edp/contact.idp``), and the run's own libraries against this
+checkout's.
 
     python benchmarks/bench_contact_band.py RUN_DIR --step 70 [--steps 2] [--bands 0,2.5e-4]
+        [--checkout-libraries contact.idp]
 
 For each band (0 is the unrounded penalty k l max(c - g, 0)) it copies the run's loading
 program and libraries into a scratch directory, sets the band, and continues the loading
-from checkpoint ``--step`` for ``--steps`` steps with the Newton iterations printed. It
-reports, per step, the Newton iterations, the factorisations, how often the set of active
-pairs changed, the CPU seconds and the stress, and how far the stress and d_ave of the
-two bands differ. The runs are one after the other, each in a fresh FreeFEM process.
+from checkpoint ``--step`` for ``--steps`` steps with the Newton iterations printed. With
+``--checkout-libraries``, each band runs twice: with the run's libraries, and with those
+files taken from this checkout's ``edp/`` instead (``contact.idp``: the pairs' tangent of
+the code at hand against the one the run was made with). It reports, per step, the Newton
+iterations, the factorisations, how often the set of active pairs changed, the CPU
+seconds and the stress, and how far the stress and d_ave of each variant differ from the
+first. The runs are one after the other, each in a fresh FreeFEM process.
 Not a pass/fail test.
 """
 
@@ -38,8 +43,13 @@ def patched(text: str, pattern: str, repl: str, what: str) -> str:
     return new
 
 
-def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float) -> Path:
-    """A copy of the run's loading program that restarts from ``step`` with ``band``."""
+EDP_DIR = Path(__file__).resolve().parents[1] / "edp"
+
+
+def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float,
+            libraries: tuple[str, ...] = ()) -> Path:
+    """A copy of the run's loading program that restarts from ``step`` with ``band``, the
+    library files named in ``libraries`` taken from this checkout's ``edp/``."""
     src = run_dir / "loading"
     ckpt = src / "ckpt" / f"step_{step}"
     if not (ckpt / "state.txt").is_file():
@@ -48,6 +58,10 @@ def prepare(run_dir: Path, work: Path, step: int, steps: int, band: float) -> Pa
     for f in src.iterdir():     # the program, its libraries and the files it reads
         if f.is_file():
             shutil.copy(f, work / f.name)
+    for name in libraries:
+        if not (EDP_DIR / name).is_file():
+            sys.exit(f"no library {name} in {EDP_DIR}")
+        shutil.copy(EDP_DIR / name, work / name)
     (work / "ckpt").mkdir()
     shutil.copytree(ckpt, work / "ckpt" / ckpt.name)
     (work / "curve.txt").write_text("")
@@ -110,25 +124,33 @@ def main(argv=None) -> int:
     ap.add_argument("--step", type=int, default=70, help="the checkpoint to start from")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--bands", default="0,2.5e-4", help="mm, comma-separated")
+    ap.add_argument("--checkout-libraries", default="",
+                    help="comma-separated library files (e.g. contact.idp) to run again "
+                         "from this checkout's edp/")
     a = ap.parse_args(argv)
     if a.run_dir is None:
         print(f"{Path(__file__).name}: needs a run directory with loading states; skipped")
         return 0
+    checkout = tuple(n for n in a.checkout_libraries.split(",") if n)
+    variants = [(float(b), libs) for b in a.bands.split(",")
+                for libs in (((), checkout) if checkout else ((),))]
     results = {}
     with tempfile.TemporaryDirectory(prefix="cemgran-band-") as tmp:
-        for band in (float(b) for b in a.bands.split(",")):
-            prog = prepare(a.run_dir.resolve(), Path(tmp) / f"band-{band:g}", a.step,
-                           a.steps, band)
-            results[band] = parse(run(prog, ["-restart", str(a.step), "-newton-trace", "1"]))
-            for r in results[band]:
-                print(f"band {1e3 * band:5.2f} um  step {r['step']}: {r['iterations']:3d} "
+        for i, (band, libs) in enumerate(variants):
+            label = f"band {1e3 * band:5.2f} um, " + ("checkout " + ",".join(libs) if libs
+                                                       else "the run's libraries")
+            prog = prepare(a.run_dir.resolve(), Path(tmp) / f"variant-{i}", a.step, a.steps,
+                           band, libs)
+            results[label] = parse(run(prog, ["-restart", str(a.step), "-newton-trace", "1"]))
+            for r in results[label]:
+                print(f"{label}  step {r['step']}: {r['iterations']:3d} "
                       f"iterations, {r['set_changes']:3d} active-set changes, factorisations "
                       f"to {r['factor']}, {r['cpu_s']:6.1f} CPU-s, stress {r['stress']:.4f} "
                       f"MPa, d_ave {r['d_ave']:.6g}", flush=True)
-    bands = list(results)
-    for b in bands[1:]:
-        for r0, r in zip(results[bands[0]], results[b]):
-            print(f"step {r['step']}: band {1e3 * b:g} um vs {1e3 * bands[0]:g} um: iterations "
+    labels = list(results)
+    for b in labels[1:]:
+        for r0, r in zip(results[labels[0]], results[b]):
+            print(f"step {r['step']}: {b} vs {labels[0]}: iterations "
                   f"{r['iterations']} / {r0['iterations']}, CPU {r['cpu_s']:.0f} / "
                   f"{r0['cpu_s']:.0f} s, stress {relative(r['stress'], r0['stress'])}, d_ave "
                   f"{relative(r['d_ave'], r0['d_ave'])}")
