@@ -822,7 +822,7 @@ def remove_stop_states(cfg: RunConfig, work: Path) -> list[str]:
 
 
 REMESH_FIELDS = ("step", "d_int_before", "d_int_transferred", "d_int_balanced", "residual",
-                 "balanced", "undone", "ndof")
+                 "balanced", "undone", "ndof", "pieces")
 
 
 def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
@@ -840,6 +840,7 @@ def read_remesh_records(log: Path, last_step: int) -> list[dict[str, float]]:
             continue
         rec = dict(kv.split("=", 1) for kv in line.split()[1:] if "=" in kv)
         rec.setdefault("undone", "0")      # logs of programs that never undid a re-mesh
+        rec.setdefault("pieces", "1")      # ... or balanced in one piece
         try:
             row = {k: float(rec[k]) for k in REMESH_FIELDS}
         except (KeyError, ValueError):
@@ -995,7 +996,8 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                                    "solve's relative residual, whether it balanced, and "
                                    "whether the re-mesh was undone for want of balance "
                                    "(the run then went on from the previous mesh); ndof: "
-                                   "the new mesh's")
+                                   "the new mesh's; pieces: the converged fractions the "
+                                   "balance released the transfer's defect in")
         for key in REMESH_FIELDS:
             rg[key] = np.array([r[key] for r in remesh], dtype=float)
         for key in ("d_int_before", "d_int_transferred", "d_int_balanced"):

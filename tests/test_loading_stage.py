@@ -478,26 +478,40 @@ def test_bonds_thinner_than_freefems_gmsh_floor_are_meshed_and_loaded(tmp_path, 
         assert 0 < f.attrs["freefem_longest_silence_s"] < f.attrs["freefem_seconds"]
 
 
-def test_a_remesh_alone_keeps_the_damage(tmp_path):
+@pytest.mark.parametrize("first, pieces", [(1.0, 1), (0.25, 3)])
+def test_a_remesh_alone_keeps_the_damage(tmp_path, monkeypatch, first, pieces):
     """adaptmesh on |D^p| (the paper's fine/coarse ratio 1/4) in the plastic part of small:
     the transfer keeps every bond's damage integral (a conservative limiter and a per-bond
     correction of the projection's quadrature error), and the balancing solve restores
-    equilibrium to the Newton tolerance without committing plastic flow of its own."""
+    equilibrium to the Newton tolerance without committing plastic flow of its own, whether
+    it releases the transfer's defect at once or in fractions (a first fraction of 1/4,
+    then 1/4 and 1/2: a copy of the step control that starts so)."""
+    import cemgran.freefem as freefem
     from cemgran.meshing import mesh_stage
     from cemgran.packing import pack_stage
 
+    if first < 1:
+        lib = tmp_path / "edp"
+        shutil.copytree(freefem.EDP_DIR, lib, ignore=shutil.ignore_patterns("plugin"))
+        control = (lib / "stepcontrol.idp").read_text()
+        line = 'real balanceFirst = getARGV("-balance-first", 1.);'
+        assert control.count(line) == 1
+        (lib / "stepcontrol.idp").write_text(control.replace(line, f"real balanceFirst = {first};"))
+        monkeypatch.setattr(freefem, "EDP_DIR", lib)
     cfg = preset("small")
     for key, value in (("loading.final_strain", 0.008), ("loading.n_steps", 20),
                        ("loading.states", (0.0, 0.008)), ("loading.adapt_every", 10)):
         cfg = with_value(cfg, key, value)
-    pack_stage(cfg, tmp_path)
-    mesh_stage(cfg, tmp_path)
-    with h5py.File(load_stage(validate(cfg), tmp_path)) as f:
+    run = tmp_path / "run"
+    pack_stage(cfg, run)
+    mesh_stage(cfg, run)
+    with h5py.File(load_stage(validate(cfg), run)) as f:
         assert f.attrs["completed"] == 1
         r = {k: f["remesh"][k][()] for k in f["remesh"]}
         ndof0 = f["curve/ndof"][0]
         d_ave = f["curve/d_ave"][()]
     assert list(r["step"]) == [10, 20]
+    assert np.all(r["pieces"] == pieces)
     assert np.all(r["ndof"] != ndof0)                         # the mesh was adapted
     assert r["d_int_before"][-1] > 0                          # into the damaged part
     assert np.all(r["balanced"] == 1)
