@@ -13,7 +13,7 @@ from cemgran.vtu import triangle_areas
 # Float datasets that are counts or flags (no unit): the solver's counters per load step.
 COUNTS = {"curve/nt", "curve/ndof", "curve/iterations", "curve/remeshed", "curve/substeps",
           "curve/body_contacts", "remesh/step", "remesh/balanced", "remesh/undone",
-          "remesh/ndof"}
+          "remesh/ndof", "remesh/pieces"}
 
 
 @pytest.fixture(scope="module")

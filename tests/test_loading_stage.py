@@ -320,9 +320,10 @@ def test_erosion_removes_the_crushed_cement_where_the_bond_is_squeezed_flat(tmp_
     """The same case with the erosion of crushed cement (capped at 5 % of the bond here:
     the cell has a single thin bond): where every halving inverts the squeezed rim, those
     triangles are removed and the state balanced (measured: 6 triangles, 1.3e-5 mm2, at
-    2.108 %; without the contact of the cement on the beads the next increments then stop
-    converging). What was removed is counted, in the curve and the program counts, and
-    nothing is removed before the bond is crushed."""
+    2.108 %, the removal's defect balanced in two halves; without the contact of the cement
+    on the beads the rim inverts again under every halving from 2.7 % on). What was
+    removed is counted, in the curve and the program counts, and nothing is removed
+    before the bond is crushed."""
     from cemgran.loading import LoadingIncomplete
 
     cfg = with_value(squeezed_bond_case(tmp_path), "loading.erosion_max_fraction", 0.05)

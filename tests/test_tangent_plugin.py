@@ -69,12 +69,19 @@ def test_the_gradient_and_the_internal_force_are_freefems(checks):
     assert checks["internal_err"] < 1e-13
 
 
-def _load_both_ways(tmp_path, **options):
+def _load_both_ways(tmp_path, final_strain=None, **options):
+    """The squeezed bond loaded with the plugin's tangent and with FreeFEM's varf; with
+    ``final_strain``, to that strain at the case's 0.1 % a step instead of to 3 %."""
     runs = {}
     for name, plugin in (("plugin", True), ("varf", False)):
         d = tmp_path / name
         d.mkdir()
         cfg = with_value(squeezed_bond_case(d), "loading.erosion_max_fraction", 0.05)
+        if final_strain is not None:
+            for key, value in (("loading.final_strain", final_strain),
+                               ("loading.n_steps", round(final_strain / 0.001)),
+                               ("loading.states", (0.0, final_strain))):
+                cfg = with_value(cfg, key, value)
         try:
             path = load_stage(cfg, d, tangent_plugin=plugin, **options)
         except LoadingIncomplete as stop:   # both ways stop alike: the curves to the stop
@@ -92,10 +99,11 @@ def _load_both_ways(tmp_path, **options):
 def test_the_loading_gives_the_same_curve_through_erosions(tmp_path):
     """The squeezed bond eroded (each erosion a new topology, so a new varf): the plugin's
     curve is FreeFEM's forms' to round-off, with the same factorisations, every one after
-    the first of a topology a refill, to the same end (measured: both stop at 2.108 %,
-    where the balance after the erosion fails without the contact of cement on beads)."""
-    p, v = _load_both_ways(tmp_path, body_contact=False)
-    assert p["completed"] == v["completed"]
+    the first of a topology a refill. Loaded to 2.6 %, past the erosion at 2.108 % and
+    before the halvings of the squeezed rim from 2.7 % on, where round-off decides how
+    many factorisations a step's stop takes."""
+    p, v = _load_both_ways(tmp_path, final_strain=0.026, body_contact=False)
+    assert p["completed"] and v["completed"]
     assert p["eroded"] > 0 and p["eroded"] == v["eroded"]
     np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
     assert p["factorisations"] == v["factorisations"]
