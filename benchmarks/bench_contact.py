@@ -37,7 +37,7 @@ ReadMeshAnyFormat(Th, "{mesh}")
 fespace Vh(Th, [P2, P2]);
 Vh [du1, du2] = [{amp} * sin(40. * x) * cos(30. * y), {amp} * cos(35. * x) * sin(45. * y)];
 real kPen = {kpen}, W0 = {width}, H0 = {height}, contactDelta = 0.01;
-matrix KcV;
+matrix KcV, KcH;
 int nContact = 0, nContactSearch = 0, nKcPairs = 0;
 real contactSig = 0.;
 include "contact.idp"

@@ -473,17 +473,30 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
 def test_the_tangent_check_finds_the_tangent_the_derivative_of_the_residual(tmp_path):
     # -tangent-check 1 (mechanics.idp): after each solve, the tangent's product with the
     # correction against central differences of the residual along it, material and body
-    # contact apart. At each step's first correction (a fresh consistent factorisation, the
-    # pairs' stiffness in it) both agree: measured 5e-12 - 7e-11 and 7e-7 - 2e-5.
+    # contact apart. A step's first corrections find new pairs and are made with the
+    # pairs' penalty part alone (turn=0); the first made with the exact tangent (turn=1,
+    # a fresh factorisation) agrees with the differences: over the 8 steps, a median of
+    # 3e-6 (up to 1e-2 where a pair opens within the correction) against 2e-3 for the
+    # penalty part at the iteration before it.
     prog = _program(tmp_path, "verify_contact.edp")
     out = run(prog, args=["-tangent-check", "1", "-rigid", "0", "-out", "c.txt"], timeout=120)
     checks = [_key_values(ln.replace("=", " ").split()[1:])
               for ln in out.splitlines() if ln.startswith("TANGENT_CHECK")]
-    first = [c for c in checks if c["iteration"] == 0]
-    assert len(first) == 8 and all(c["mode"] == 2 for c in first)
-    assert max(c["material"] for c in first) < 1e-8
-    assert max(c["contact"] for c in first) < 1e-3
-    assert any(c["contact"] > 0 for c in first)
+    steps = []
+    for c in checks:
+        if c["iteration"] == 0:
+            steps.append([])
+        steps[-1].append(c)
+    assert len(steps) == 8
+    assert all(st[0]["mode"] == 2 and st[0]["turn"] == 0 for st in steps)
+    assert max(st[0]["material"] for st in steps) < 1e-8
+    exact, held = [], []
+    for st in steps:
+        k = next(i for i, c in enumerate(st) if c["turn"] == 1)
+        exact.append(st[k]["contact"])
+        held.append(st[k - 1]["contact"])
+    assert np.median(exact) < 1e-4
+    assert np.median(held) > 10 * np.median(exact)
 
 
 def test_contact_step_limit_passes_a_step_plain_newton_does_not(tmp_path):
