@@ -8,6 +8,7 @@
 ``edp/verify_contact_vertex.edp``: a wedge's tip in an L's reflex corner;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
+``edp/verify_surface_size.edp``: the re-mesh's size at the free surface it keeps;
 ``edp/verify_erosion.edp``: the erosion of crushed cement on a bead | bond | bead strip.
 """
 
@@ -433,6 +434,22 @@ def test_the_l2_transfer_keeps_a_rough_fields_moments_where_interpolation_does_n
         for q in ("rough_int", "rough_mx"):
             assert got[tag + q + "_l2"] < tol
             assert got[tag + q + "_l2"] < got[tag + q + "_ip"] / 3
+
+
+def test_the_remesh_size_at_a_kept_free_surface_avoids_slivers(tmp_path):
+    # A rectangle whose free surface (10 edges of 0.1, kept by adaptmesh) is re-meshed
+    # with an interior size a quarter of those edges. FreeSurfaceSize gives the edges'
+    # length at their vertices and nothing elsewhere; without it as a floor the triangles
+    # on the kept edges are slivers (measured least quality 0.089), with it they are
+    # well shaped (0.69).
+    prog = _program(tmp_path, "verify_surface_size.edp")
+    run(prog, args=["-out", "surface_size.txt"], timeout=60)
+    got = {k: float(v) for k, v in
+           (ln.split() for ln in (tmp_path / "surface_size.txt").read_text().splitlines())}
+    assert got["size_err"] < 1e-12 and got["size_off"] == 0
+    assert got["kept_plain"] == got["kept_floor"] == 10
+    assert got["qmin_floor"] > 0.5
+    assert got["qmin_plain"] < 0.2
 
 
 def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_else(tmp_path):
