@@ -391,8 +391,7 @@ def test_meshes_savemesh_refuses_or_truncates_are_written_in_msh22_and_read_back
     shutil.copy(DATA / "overlapping_bond_patch.msh", tmp_path)
     run(prog, args=["-out", "mesh_file.txt", "-patch", "overlapping_bond_patch.msh"],
         timeout=60)
-    got = {k: float(v) for k, v in
-           (ln.split() for ln in (tmp_path / "mesh_file.txt").read_text().splitlines())}
+    got = _key_values((tmp_path / "mesh_file.txt").read_text().split())
     # what savemesh makes of them: the valid mesh whole, the overlap refused, the patch cut
     assert got["ok_savemesh_nt"] == 144 and got["lap_savemesh_nt"] == -1
     assert got["patch_savemesh_nt"] < got["patch_nt0"] == 54
@@ -427,8 +426,7 @@ def test_the_l2_transfer_keeps_a_rough_fields_moments_where_interpolation_does_n
     # better than pointwise interpolation (measured 1.3e-4 vs 3.9e-3 for the integral).
     prog = _program(tmp_path, "verify_transfer.edp")
     run(prog, args=["-out", "transfer.txt"], timeout=60)
-    got = {k: float(v) for k, v in
-           (ln.split() for ln in (tmp_path / "transfer.txt").read_text().splitlines())}
+    got = _key_values((tmp_path / "transfer.txt").read_text().split())
     for tag, tol in (("", 1e-3), ("coarse_", 1e-2)):
         assert got[tag + "lin_l2"] < 1e-12 and got[tag + "lin_ip"] < 1e-12
         for q in ("rough_int", "rough_mx"):
@@ -444,8 +442,7 @@ def test_the_remesh_size_at_a_kept_free_surface_avoids_slivers(tmp_path):
     # well shaped (0.69).
     prog = _program(tmp_path, "verify_surface_size.edp")
     run(prog, args=["-out", "surface_size.txt"], timeout=60)
-    got = {k: float(v) for k, v in
-           (ln.split() for ln in (tmp_path / "surface_size.txt").read_text().splitlines())}
+    got = _key_values((tmp_path / "surface_size.txt").read_text().split())
     assert got["size_err"] < 1e-12 and got["size_off"] == 0
     assert got["kept_plain"] == got["kept_floor"] == 10
     assert got["qmin_floor"] > 0.5
@@ -456,8 +453,7 @@ def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_
     """edp/verify_erosion.edp on a bead | bond | bead strip (checks listed there)."""
     prog = _program(tmp_path, "verify_erosion.edp")
     run(prog, args=["-out", "erosion.txt"], timeout=60)
-    got = {k: float(v) for k, v in
-           (ln.split() for ln in (tmp_path / "erosion.txt").read_text().splitlines())}
+    got = _key_values((tmp_path / "erosion.txt").read_text().split())
     # a ring of 56 marked bond triangles: the 71 bond triangles inside it go with them
     # (measured: 127 removed, every bond triangle below y = 0.32), and no bead triangle
     assert got["cut_ok"] == 1
