@@ -75,8 +75,9 @@ def main(argv=None) -> int:
     p.add_argument("--frequencies", type=float, nargs="+", help="MHz (default: the preset's)")
     p.add_argument("--directions", nargs="+", default=["y"], choices=("x", "y"))
     p.add_argument("--mesh-source", nargs="+", default=["auto"],
-                   choices=("auto", "loading"), help="initial state from wave.msh (auto) "
-                   "or from an adaptmesh of loading.msh (the mesh-noise bias)")
+                   choices=("auto", "loading", "state"), help="initial state from wave.msh "
+                   "(auto), from an adaptmesh of loading.msh (loading: the mesh-noise bias) "
+                   "or on loading.msh as it is (state: the default source of the runs)")
     p.add_argument("--jobs", type=int, default=1,
                    help="also time the probes side by side with this many workers")
     args = p.parse_args(argv)

@@ -388,6 +388,10 @@ class LoadingConfig:
     silence_timeout_s: float = 1800.0
 
 
+# Where a probe's wave mesh comes from (ProbeConfig.mesh_source); "auto" is "wave".
+MESH_SOURCES = ("state", "loading", "wave", "auto")
+
+
 @dataclass(frozen=True)
 class ProbeConfig:
     """Elastic wave probing of stored states.
@@ -418,9 +422,18 @@ class ProbeConfig:
     snapshots_us : tuple of float
         Times at which the normal-stress field is saved (Figure 9), µs.
     mesh_source : str
-        Mesh of the ``initial`` state: ``"loading"`` re-meshes the loading stage's initial
-        state exactly as every deformed state is (a like-for-like dV/V series), ``"wave"``
-        uses the gmsh ``mesh/wave.msh`` as is.
+        The mesh the waves run on. ``"state"`` (the default): every state, the initial
+        one included, on its own loading mesh with the damage as the loading computed it.
+        ``"loading"``: every state re-meshed at ``mesh.h_wave`` (graded by
+        ``mesh.wave_bond_factor`` in the bonds), its damage interpolated, the initial
+        state re-meshed the same way; ``"wave"``: the same, with the gmsh
+        ``mesh/wave.msh`` as is for the initial state. The default because the damage
+        localises in bands finer than a wave re-mesh: on the ``paper`` sample (seed 4)
+        at 1.0 % the graded re-mesh gave dV/V = −5.72 % where the state's own mesh gives
+        −7.99 %, for the same ∫d within 0.6 % (docs/physics.md, the wave probing); the
+        own mesh also costs no more (1.2 M dofs, 118 s at 0.15 MHz, against 0.69 M,
+        111 s, and 1.3 M, 269 s, for the graded re-mesh that resolves the undamaged bonds
+        as well).
     timeout_s : float
         Wall-clock limit of one probe, s.
     """
@@ -434,7 +447,7 @@ class ProbeConfig:
     dt_us: float = 0.0
     duration_us: float = 0.0
     snapshots_us: tuple[float, ...] = (2.0, 2.64)
-    mesh_source: str = "loading"
+    mesh_source: str = "state"
     timeout_s: float = 3600.0
 
 
@@ -815,8 +828,11 @@ def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
     Returns
     -------
     dict
-        ``loading_dofs``, ``wave_dofs`` (P2 vector), ``wave_steps`` (time steps of the
-        longest probe), ``trace_bytes`` (one probe's records), ``snapshot_bytes``, and
+        ``loading_dofs``, ``wave_dofs`` (P2 vector: the wave mesh's, or with
+        ``probe.mesh_source = "state"`` the larger of it and the loading mesh, on which the
+        waves then run; the mesh stage makes ``mesh/wave.msh`` either way), ``wave_steps``
+        (time steps of the longest probe), ``trace_bytes`` (one probe's records),
+        ``snapshot_bytes``, and
         ``loading_bytes`` / ``wave_bytes``: the memory of the largest FreeFEM process of
         each stage (:data:`BYTES_PER_DOF`).
     """
@@ -831,9 +847,11 @@ def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
         tri_load = TRIANGLES_PER_H2 * (bond_area / m.h_fine**2
                                        + periphery / (m.periphery_factor * m.h_fine)**2
                                        + area / m.h_coarse**2)
+    pr = cfg.probe
     tri_wave = TRIANGLES_PER_H2 * area / m.h_wave**2 * (
         1 + WAVE_REFINED_SHARE / m.wave_bond_factor**2)
-    pr = cfg.probe
+    if pr.mesh_source == "state":        # the waves run on the loading meshes
+        tri_wave = max(tri_wave, tri_load)
     fmin, fmax = min(pr.frequencies_MHz), max(pr.frequencies_MHz)
     dt = pr.dt_us or 1 / (40 * fmax)
     duration = pr.duration_us or (3 * max(c.width, c.height) / cfg.bonds.cp + 2 / fmin)
@@ -1049,8 +1067,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(pr.amplitude_MPa > 0, "probe.amplitude_MPa", pr.amplitude_MPa, "> 0 MPa")
     _check(pr.dt_us >= 0, "probe.dt_us", pr.dt_us, ">= 0 µs (0: automatic)")
     _check(pr.duration_us >= 0, "probe.duration_us", pr.duration_us, ">= 0 µs (0: automatic)")
-    _check(pr.mesh_source in ("loading", "wave", "auto"), "probe.mesh_source", pr.mesh_source,
-           '"loading" or "wave"')
+    _check(pr.mesh_source in MESH_SOURCES, "probe.mesh_source", pr.mesh_source,
+           " or ".join(f'"{m}"' for m in MESH_SOURCES[:3]))
     for t in pr.snapshots_us:
         _check(t >= 0, "probe.snapshots_us", list(pr.snapshots_us), "times >= 0 µs")
     fmax = max(pr.frequencies_MHz)

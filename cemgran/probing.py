@@ -63,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, Material, RunConfig, state_name
+from .config import MESH_SOURCES, ConfigError, Material, RunConfig, state_name
 from .freefem import EDP_DIR, TEMPLATE_DIR, included_libraries, render, run
 from .store import STRESS_SIGN, atomic_h5, attach_axes, provenance, require_file, set_units
 
@@ -818,23 +818,29 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
 
     Parameters
     ----------
-    mesh_source : {"auto", "wave", "loading"}
-        For ``initial``: ``auto``/``wave`` uses ``DIR/mesh/wave.msh`` (uniform, d = 0) as is;
-        ``loading`` re-meshes the loading stage's own ``states/initial`` (or, before the
-        loading stage ran, ``DIR/mesh/loading.msh``) with adaptmesh, exactly as every
+    mesh_source : {"auto", "wave", "loading", "state"}
+        ``state``: every state, the initial one included, on its own loading mesh as the
+        loading stage stored it (``DIR/loading/states/<state>/{mesh.msh,damage.txt}``;
+        before the loading stage ran, the initial state is ``DIR/mesh/loading.msh``),
+        with the damage as the loading computed it: no re-mesh, no transfer.
+        Otherwise the states are re-meshed at ``mesh.h_wave`` and their damage
+        interpolated onto the new mesh; for ``initial``, ``auto``/``wave`` uses
+        ``DIR/mesh/wave.msh`` (uniform, d = 0) as is and ``loading`` re-meshes the loading
+        stage's own ``states/initial`` (or ``DIR/mesh/loading.msh``) exactly as every
         loading state is. Measured re-meshing bias of V (wave.msh → adaptmesh, 0.15 MHz,
         y, undeformed paper sample): −0.68 % with a uniform adaptmesh at h_wave (the thin
-        bonds are smeared), +0.01 % with the bonds refined to 0.3 h_wave (the default).
-        A dV/V series against the initial state is like-for-like with ``loading``.
-        Other states always come from
-        ``DIR/loading/states/<state>/{mesh.msh,damage.txt}`` re-meshed at ``mesh.h_wave``.
+        bonds are smeared), +0.01 % with the bonds refined to 0.3 h_wave. A damaged
+        state loses on the re-mesh part of its velocity drop, since the damage localises
+        in bands finer than the wave mesh (docs/physics.md, the wave probing).
     """
     out = Path(out_dir)
     h = cfg.mesh.h_wave
-    if mesh_source not in ("auto", "wave", "loading"):
-        raise ConfigError("mesh_source", mesh_source, '"auto", "wave" or "loading"')
+    if mesh_source not in MESH_SOURCES:
+        raise ConfigError("mesh_source", mesh_source, " or ".join(map(repr, MESH_SOURCES)))
+    if mesh_source == "state":
+        h = 0.0
     if state == "initial":
-        if mesh_source == "loading":
+        if mesh_source in ("loading", "state"):
             sdir = out / "loading" / "states" / "initial"
             if (sdir / "mesh.msh").is_file() and (sdir / "damage.txt").is_file():
                 return StateInput(sdir / "mesh.msh", mesh_file_format(sdir / "mesh.msh"),
@@ -1063,7 +1069,7 @@ def probe_stage(cfg: RunConfig, out_dir: str | Path, state: str, frequency_MHz: 
         Receives dicts ``{"step", "t", "nt", "state", "frequency", "direction", ...}``.
     materials : WaveMaterials, optional
         Override the phase properties (e.g. a glass block for verification).
-    mesh_source : {"auto", "wave", "loading"}, optional
+    mesh_source : {"state", "loading", "wave", "auto"}, optional
         See :func:`state_input`; default ``cfg.probe.mesh_source``.
     snapshots_us : tuple of float, optional
         Times at which the normal-stress field is saved (Figure 9); default

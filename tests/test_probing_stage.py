@@ -128,8 +128,9 @@ def test_a_finished_probe_is_kept_and_a_changed_one_rerun(block_run):
 
 def test_damaged_state_is_remeshed_and_slower(block_run):
     cfg, out = block_run
-    v0 = velocity(probe_stage(cfg, out, "initial", 1.5, "x"))
-    p = probe_stage(cfg, out, "e0.0300", 1.5, "x")
+    v0 = velocity(probe_stage(cfg, out, "initial", 1.5, "x", mesh_source="loading",
+                              tag="-remeshed"))
+    p = probe_stage(cfg, out, "e0.0300", 1.5, "x", mesh_source="loading", tag="-remeshed")
     a = read_probe(p)["attrs"]
     assert a["strain"] == pytest.approx(0.03)
     # adaptmesh re-meshed the (coarse) loading mesh uniformly at mesh.h_wave
@@ -138,10 +139,40 @@ def test_damaged_state_is_remeshed_and_slower(block_run):
     assert velocity(p) / v0 == pytest.approx(math.sqrt(1 - 0.36), rel=0.005)
 
 
+def test_a_thin_damaged_band_delays_the_wave_as_layers_in_series(block_run):
+    # A band of d = 0.5, 50 um thick (the wave re-mesh's size) across the whole width, on
+    # the loading mesh split 8 times (12.5 um). Normal to a wave 28 times longer it is a
+    # layer in series: 1/M = (1 - phi)/M0 + phi/((1 - d) M0), phi its share of the
+    # thickness, so V/V0 = (1 - phi + phi/(1 - d))^(-1/2) = 0.9759. On the state's own
+    # mesh (the default source) the probe gives 0.9782. Re-meshed at h_wave, with its
+    # damage interpolated, the same state keeps its damage integral (0.0512 against
+    # 0.05 mm2) but loses a third of the delay (0.9842): the band is smeared.
+    cfg, out = block_run
+    split = "Th = trunc(Th, 1, split=8);"
+    band, d, strain = 0.05, 0.5, 0.001
+    mid = 0.5 * (1 - strain)
+    make_state(out, "e0.0005", "0.", 0.0005, more=split)
+    make_state(out, "e0.0010", f"(abs(y - {mid}) < {band / 2}) ? {d} : 0.", strain, more=split)
+    v0 = velocity(probe_stage(cfg, out, "e0.0005", 1.5, "y"))
+    p = probe_stage(cfg, out, "e0.0010", 1.5, "y")
+    a = read_probe(p)["attrs"]
+    assert a["fem_wave_mesh_kind"] == 0 and a["mesh_source"] == "state"
+    assert a["fem_n_triangles"] == a["fem_n_triangles_state"]       # the mesh as stored
+    assert a["fem_damage_integral_mm2"] == pytest.approx(d * band * 2.0, rel=0.02)
+    phi = band / (1 - strain)
+    expected = (1 - phi + phi / (1 - d)) ** -0.5
+    assert velocity(p) / v0 == pytest.approx(expected, abs=0.003)
+    remeshed = probe_stage(cfg, out, "e0.0010", 1.5, "y", mesh_source="loading", tag="-r")
+    ar = read_probe(remeshed)["attrs"]
+    assert ar["fem_damage_integral_mm2"] == pytest.approx(d * band * 2.0, rel=0.05)
+    assert 1 - velocity(remeshed) / v0 < 0.8 * (1 - velocity(p) / v0)
+
+
 def test_remeshing_bias_on_the_undeformed_block(block_run):
     # wave.msh (gmsh, uniform) vs adaptmesh of loading.msh: same sample, same speed.
     cfg, out = block_run
-    v_wave = velocity(probe_stage(cfg, out, "initial", 1.5, "y"))
+    v_wave = velocity(probe_stage(cfg, out, "initial", 1.5, "y", mesh_source="wave",
+                                  tag="-wavemesh"))
     v_adapt = velocity(probe_stage(cfg, out, "initial", 1.5, "y", mesh_source="loading",
                                    tag="-loadingmesh"))
     assert v_adapt == pytest.approx(v_wave, rel=0.003)

@@ -48,16 +48,25 @@ def fig2(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path
 
 
 def fig3_8(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Path]:
-    """Figures 3 and 8: the loading and the wave meshes (a zoom on the lower-left corner)."""
+    """Figures 3 and 8: the loading and the wave meshes (a zoom on the lower-left corner).
+
+    With ``probe.mesh_source = "state"`` the waves run on the states' own loading meshes,
+    and Figure 8 shows the initial state's."""
     from .packing import plot_mesh
 
     side = min(cfg.cell.width, cfg.cell.height)
     window = (0.0, side / 2, 0.0, side / 4) if cfg.packing.kind == "disks" else None
+    wave = (run_dir / "mesh" / "wave.msh", "wave mesh")
+    if cfg.probe.mesh_source == "state":
+        own = run_dir / "loading" / "states" / "initial" / "mesh.msh"
+        wave = (own if own.is_file() else run_dir / "mesh" / "loading.msh",
+                "wave mesh: the states' own loading meshes (initial state)")
     out = []
-    for fig, name, title in (("fig03", "loading", "loading mesh"), ("fig08", "wave", "wave mesh")):
-        msh = require_file(run_dir / "mesh" / f"{name}.msh", "cemgran mesh")
-        out.append(save_figure(plot_mesh(msh, window=window, title=title),
-                               rdir / f"{fig}_{name}_mesh.png"))
+    for fig, name, (msh, title) in (("fig03", "loading", (run_dir / "mesh" / "loading.msh",
+                                                           "loading mesh")),
+                                    ("fig08", "wave", wave)):
+        out.append(save_figure(plot_mesh(require_file(msh, "cemgran mesh"), window=window,
+                                         title=title), rdir / f"{fig}_{name}_mesh.png"))
     return out
 
 
