@@ -430,10 +430,9 @@ class ProbeConfig:
         ``mesh/wave.msh`` as is for the initial state. The default because the damage
         localises in bands finer than a wave re-mesh: on the ``paper`` sample (seed 4)
         at 1.0 % the graded re-mesh gave dV/V = −5.72 % where the state's own mesh gives
-        −7.99 %, for the same ∫d within 0.6 % (docs/physics.md, the wave probing); the
-        own mesh also costs no more (1.2 M dofs, 118 s at 0.15 MHz, against 0.69 M,
-        111 s, and 1.3 M, 269 s, for the graded re-mesh that resolves the undamaged bonds
-        as well).
+        −7.99 %, for the same ∫d within 0.6 % (docs/physics.md, the wave probing). It
+        has more dofs (1.1–1.2 M against 0.67–0.69 M): a probe takes 118 s against 111 s
+        at 0.15 MHz, 537 s against 294 s at 1.5 MHz.
     timeout_s : float
         Wall-clock limit of one probe, s.
     """
