@@ -13,6 +13,7 @@ from cemgran.config import (
     preset,
     state_name,
     validate,
+    with_value,
 )
 
 
@@ -159,3 +160,16 @@ def test_runconfig_is_frozen():
 
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.name = "x"  # type: ignore[misc]
+
+
+def test_the_memory_estimate_counts_the_mesh_the_waves_run_on():
+    from cemgran.config import estimated_sizes
+
+    cfg = preset("paper")
+    remeshed = estimated_sizes(with_value(cfg, "probe.mesh_source", "loading"))
+    own = estimated_sizes(cfg)                       # "state": on the loading meshes
+    assert remeshed["wave_dofs"] < remeshed["loading_dofs"]
+    assert own["wave_dofs"] == own["loading_dofs"]
+    # a wave mesh finer than the loading's still counts: the mesh stage makes it
+    fine = with_value(cfg, "mesh.h_wave", 0.06)
+    assert estimated_sizes(fine)["wave_dofs"] > estimated_sizes(fine)["loading_dofs"]

@@ -7,6 +7,7 @@ no FreeFEM. Layout checks measure the drawn text and arrows with the Agg rendere
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -273,3 +274,31 @@ def test_report_figures_are_written_once_into_the_report(tmp_path, loading_h5):
     assert [p.name for p in paths] == ["fig04_stress_strain.png", "fig05_stress_maps.png",
                                        "fig06_damage.png"]
     assert sorted(p.name for p in tmp_path.rglob("*.png")) == sorted(p.name for p in paths)
+
+
+def test_figure_8_shows_the_mesh_the_waves_run_on(tmp_path, monkeypatch):
+    from cemgran.config import preset, with_value
+    from cemgran.figures import packing as fpack
+
+    drawn = []
+
+    def plot_mesh(path, window=None, title=None):
+        drawn.append((str(Path(path).relative_to(run)), title))
+        return Figure()
+
+    monkeypatch.setattr(fpack, "plot_mesh", plot_mesh)
+    run = tmp_path / "run"
+    (run / "mesh").mkdir(parents=True)
+    for name in ("loading.msh", "wave.msh"):
+        (run / "mesh" / name).write_text("")
+    cfg = preset("small")                        # probe.mesh_source = "state"
+    report_figures.fig3_8(cfg, run, {}, tmp_path)
+    assert drawn[1][0] == "mesh/loading.msh" and "own loading meshes" in drawn[1][1]
+    own = run / "loading" / "states" / "initial" / "mesh.msh"
+    own.parent.mkdir(parents=True)
+    own.write_text("")
+    report_figures.fig3_8(cfg, run, {}, tmp_path)
+    assert drawn[3][0] == "loading/states/initial/mesh.msh"
+    report_figures.fig3_8(with_value(cfg, "probe.mesh_source", "loading"), run, {}, tmp_path)
+    assert drawn[4] == ("mesh/loading.msh", "loading mesh")
+    assert drawn[5] == ("mesh/wave.msh", "wave mesh")
