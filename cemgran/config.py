@@ -1067,7 +1067,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(pr.dt_us >= 0, "probe.dt_us", pr.dt_us, ">= 0 µs (0: automatic)")
     _check(pr.duration_us >= 0, "probe.duration_us", pr.duration_us, ">= 0 µs (0: automatic)")
     _check(pr.mesh_source in MESH_SOURCES, "probe.mesh_source", pr.mesh_source,
-           " or ".join(f'"{m}"' for m in MESH_SOURCES[:3]))
+           " or ".join(map(repr, MESH_SOURCES)))
     for t in pr.snapshots_us:
         _check(t >= 0, "probe.snapshots_us", list(pr.snapshots_us), "times >= 0 µs")
     fmax = max(pr.frequencies_MHz)

@@ -834,11 +834,9 @@ def state_input(cfg: RunConfig, out_dir: str | Path, state: str,
         in bands finer than the wave mesh (docs/physics.md, the wave probing).
     """
     out = Path(out_dir)
-    h = cfg.mesh.h_wave
     if mesh_source not in MESH_SOURCES:
         raise ConfigError("mesh_source", mesh_source, " or ".join(map(repr, MESH_SOURCES)))
-    if mesh_source == "state":
-        h = 0.0
+    h = 0.0 if mesh_source == "state" else cfg.mesh.h_wave
     if state == "initial":
         if mesh_source in ("loading", "state"):
             sdir = out / "loading" / "states" / "initial"

@@ -297,6 +297,7 @@ def test_figure_8_shows_the_mesh_the_waves_run_on(tmp_path, monkeypatch):
     own = run / "loading" / "states" / "initial" / "mesh.msh"
     own.parent.mkdir(parents=True)
     own.write_text("")
+    (own.parent / "damage.txt").write_text("")     # a stored state: its mesh and damage
     report_figures.fig3_8(cfg, run, {}, tmp_path)
     assert drawn[3][0] == "loading/states/initial/mesh.msh"
     report_figures.fig3_8(with_value(cfg, "probe.mesh_source", "loading"), run, {}, tmp_path)

@@ -52,18 +52,19 @@ def fig3_8(cfg: RunConfig, run_dir: Path, analysis: dict, rdir: Path) -> list[Pa
 
     With ``probe.mesh_source = "state"`` the waves run on the states' own loading meshes,
     and Figure 8 shows the initial state's."""
+    from ..probing import state_input
     from .packing import plot_mesh
 
     side = min(cfg.cell.width, cfg.cell.height)
     window = (0.0, side / 2, 0.0, side / 4) if cfg.packing.kind == "disks" else None
-    wave = (run_dir / "mesh" / "wave.msh", "wave mesh")
+    loading = run_dir / "mesh" / "loading.msh"
     if cfg.probe.mesh_source == "state":
-        own = run_dir / "loading" / "states" / "initial" / "mesh.msh"
-        wave = (own if own.is_file() else run_dir / "mesh" / "loading.msh",
+        wave = (state_input(cfg, run_dir, "initial", "state").mesh_file,
                 "wave mesh: the states' own loading meshes (initial state)")
+    else:
+        wave = (run_dir / "mesh" / "wave.msh", "wave mesh")
     out = []
-    for fig, name, (msh, title) in (("fig03", "loading", (run_dir / "mesh" / "loading.msh",
-                                                           "loading mesh")),
+    for fig, name, (msh, title) in (("fig03", "loading", (loading, "loading mesh")),
                                     ("fig08", "wave", wave)):
         out.append(save_figure(plot_mesh(require_file(msh, "cemgran mesh"), window=window,
                                          title=title), rdir / f"{fig}_{name}_mesh.png"))
