@@ -1089,12 +1089,18 @@ class LoadingIncomplete(RuntimeError):
                          f"the states reached")
 
 
-def explain_stop(reason: str, packing_file: str | Path | None) -> str:
-    """The program's ``ERROR`` line, with the bond or bead its ``region=`` tag names.
+def explain_stop(reason: str, packing_file: str | Path | None,
+                 state_file: str | Path | None = None) -> str:
+    """The program's ``ERROR`` line, with what its ``region=`` tag is and how it looks.
 
-    The loading program ends a distorted-mesh stop with ``region=R at=(x,y) area=A of A0``
-    (the triangle the move inverts). This adds what ``R`` is in the packing: a bond, its
-    two beads and its initial gap, or a bead, so a user can find it on the figures.
+    The loading program ends a stop with ``region=R at=(x,y)``: for a distorted mesh the
+    triangle the move inverts, for an increment that does not converge the node where the
+    last iterate's residual is largest. This adds what ``R`` is in the packing (a bond,
+    its two beads and its initial gap, or a bead) so a user can find it on the figures,
+    and, from the state the program stopped in, how far that bond has gone: the share of
+    its packed area its cement still covers (below 100 % where the damaged cement is
+    compacted, (1 − d) softening its bulk modulus too), and its largest accumulated
+    plastic strain and damage.
 
     Parameters
     ----------
@@ -1102,6 +1108,9 @@ def explain_stop(reason: str, packing_file: str | Path | None) -> str:
         The ``ERROR`` line.
     packing_file : path-like or None
         The run's ``packing.h5``; without it the line is returned as it is.
+    state_file : path-like or None
+        The ``fields.txt`` of the state the program stopped in; without it (or when it
+        cannot be read) the bond's state is left out.
 
     Returns
     -------
@@ -1120,15 +1129,40 @@ def explain_stop(reason: str, packing_file: str | Path | None) -> str:
                 return reason
             a, b = (int(i) for i in f["bonds/pair"][j])
             gap = float(f["bonds/length"][j])
-            what = (f"the triangle is in bond {j}, between beads {a} and {b}, initial gap "
-                    f"{1e3 * gap:.1f} µm: the bond is squeezed flat where neither the ALE "
-                    "motion nor a re-mesh can follow it (thicker bonds, a larger "
-                    "packing.g_min, the thinnest bond length, delay this)")
+            packed_area = float(f["bonds/area"][j]) if "bonds/area" in f else None
+            what = f"bond {j}, between beads {a} and {b}, initial gap {1e3 * gap:.1f} µm"
+            state = _bond_at_stop(state_file, tag, j, packed_area)
+            if state:
+                what += f"; at the stop {state}"
         elif 1 <= tag <= len(f["beads/radius"]):
             what = f"bead {tag - 1}"
         else:
             return reason
-    return f"{reason} [{what}]"
+    where = ("the triangle the move inverts is in" if "distorted mesh" in reason
+             else "the residual is largest in")
+    return f"{reason} [{where} {what}]"
+
+
+def _bond_at_stop(state_file, tag: int, j: int, packed_area: float | None) -> str:
+    """How bond ``j`` (region ``tag``) looks in the stored state ``state_file``: its
+    meshed area against its packed area, its largest εp and d; "" when unknown."""
+    if state_file is None or not Path(state_file).is_file():
+        return ""
+    try:
+        st = read_state_fields(state_file)
+    except (ValueError, IndexError, OSError):
+        return ""
+    if j >= len(st.bond_eps_p_max):
+        return ""
+    parts = []
+    if packed_area:
+        from .meshing import triangle_signed_areas
+
+        area = float(np.abs(triangle_signed_areas(
+            st.vertices, st.triangles[st.region == tag])).sum())
+        parts.append(f"its cement covers {100 * area / packed_area:.0f} % of its packed area")
+    parts.append(f"εp reaches {st.bond_eps_p_max[j]:.3g} and d {st.bond_d_max[j]:.2f}")
+    return ", ".join(parts)
 
 
 # The program's exit code when a step does not converge after its cuts (or the mesh stays
@@ -1209,7 +1243,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
             raise
         reason = next((ln.strip() for ln in reversed(exc.tail.splitlines())
                        if ln.startswith("ERROR")), exc.message)
-        reason = explain_stop(reason, run_dir / "packing.h5")
+        reason = explain_stop(reason, run_dir / "packing.h5",
+                              work / STOP_STATE_DIR / "fields.txt")
         reached = float(read_curve(curve)["strain"][-1])
         stop_state = adopt_stop_state(cfg, work)
         path = write_loading_h5(cfg, run_dir, sha, {

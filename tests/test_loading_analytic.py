@@ -141,7 +141,22 @@ def test_initial_modulus_through_origin():
     assert initial_modulus(e, s, n_pl) == pytest.approx(12600.0, rel=1e-12)
 
 
-def test_explain_stop_names_the_crushed_bond_and_its_beads(tmp_path):
+def _write_state_fields(path, vertices, triangles, regions, bonds):
+    """A ``fields.txt`` as the loading program writes it: zero fields, the per-bond rows
+    (∫d, max εp, max d) given."""
+    lines = ["strain 0.0154 d_int 0 d_int_clipped 0",
+             f"nv {len(vertices)} nt {len(triangles)} nbonds {len(bonds)}"]
+    lines += [f"{x} {y} 0" for x, y in vertices]
+    lines += [f"{a} {b} {c} {r}" for (a, b, c), r in zip(triangles, regions)]
+    lines.append(f"dof {3 * len(triangles)}")
+    lines += ["0 0 0 0 0 0"] * (3 * len(triangles))
+    lines.append("bonds")
+    lines += [" ".join(str(v) for v in row) for row in bonds]
+    lines.append("END")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_explain_stop_names_the_crushed_bond_its_beads_and_its_state(tmp_path):
     import h5py
 
     from cemgran.loading import explain_stop
@@ -151,12 +166,29 @@ def test_explain_stop_names_the_crushed_bond_and_its_beads(tmp_path):
         f["beads/radius"] = np.array([0.3, 0.4, 0.5])
         f["bonds/pair"] = np.array([[0, 1], [1, 2]])
         f["bonds/length"] = np.array([0.02, 0.0125])
+        f["bonds/area"] = np.array([0.01, 0.02])
     line = ("ERROR step=41 strain=0.008 residual=1e-07 distorted mesh region=100002 at=(1,2)"
             " area=-1e-07 of 1e-06")
     got = explain_stop(line, pk)
     assert got.startswith(line)
-    assert "bond 1, between beads 1 and 2, initial gap 12.5 µm" in got
+    assert ("the triangle the move inverts is in bond 1, between beads 1 and 2, initial gap "
+            "12.5 µm]") in got
     assert "bead 2" in explain_stop(line.replace("100002", "3"), pk)
+    # A stop on a residual names where it is largest; the stop state says how the bond
+    # looks: two triangles of 0.1 x 0.15 mm (0.015 mm2 of the packed 0.02), a bead's
+    # triangle apart.
+    state = tmp_path / "fields.txt"
+    _write_state_fields(state, [(0, 0), (0.1, 0), (0.1, 0.15), (0, 0.15), (1, 1)],
+                        [(0, 1, 2), (0, 2, 3), (1, 4, 2)], [100002, 100002, 2],
+                        [(0.0, 0.1, 0.0), (0.004, 12.5, 0.8)])
+    residual = "ERROR step=78 strain=0.0154 residual=0.00146 cuts=7 region=100002 at=(0.05,0.1)"
+    got = explain_stop(residual, pk, state)
+    assert ("[the residual is largest in bond 1, between beads 1 and 2, initial gap 12.5 µm; "
+            "at the stop its cement covers 75 % of its packed area, εp reaches 12.5 and "
+            "d 0.80]") in got
+    # an unreadable state leaves its part out
+    (tmp_path / "cut.txt").write_text(state.read_text().replace("END", ""))
+    assert explain_stop(residual, pk, tmp_path / "cut.txt").endswith("12.5 µm]")
     # Nothing to add: no region, an unknown tag, or no packing file.
     assert explain_stop("ERROR step=3 cuts=7", pk) == "ERROR step=3 cuts=7"
     unknown = line.replace("100002", "100009")

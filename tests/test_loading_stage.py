@@ -237,11 +237,13 @@ def test_a_step_no_halving_converges_stops_the_loading_after_max_cuts(tmp_path):
 
     d = tmp_path / "stop"
     cfg = two_bead_case(d, 0.04, **{"loading.tolerance": 1e-300})
-    with pytest.raises(FreeFemError, match=r"ERROR step=1 strain=0 residual=\S+ cuts=3"):
+    with pytest.raises(FreeFemError, match=r"ERROR step=1 strain=0 residual=\S+ cuts=3 "
+                                           r"region=[12] at=\("):
         load_stage(cfg, d, max_cuts=2)
     log = (d / "loading" / "freefem.log").read_text()
     cuts = re.findall(r"WARNING step 1: no convergence in (\d+) iterations \(residual \S+, "
-                      r"best (\S+)\), cutting the increment", log)
+                      r"best (\S+), largest in region \d+ at \(\S+, \S+\)\), cutting the "
+                      r"increment", log)
     # the whole increment and its two halvings, each given its iterations
     assert len(cuts) == 3
     assert all(int(n) >= cfg.loading.max_iterations for n, _ in cuts)
@@ -314,6 +316,30 @@ def test_a_bond_squeezed_flat_stops_the_loading_cleanly_and_names_the_bond(tmp_p
 
     assert name in stored_states(tmp_path)
     assert not (tmp_path / "loading" / "stop_state").exists()
+
+
+def test_a_stop_on_the_residual_names_the_plastic_bond_where_it_is_largest(tmp_path):
+    """Two Newton iterations an increment: the elastic steps converge in one, the first
+    plastic one cannot, so the loading stops there. The residual left is the plastic
+    bond's (the beads are linear), and the stop must say so: the bond, its beads, its
+    state at the stop, and a position on the bond."""
+    from cemgran.loading import LoadingIncomplete
+
+    cfg = with_value(squeezed_bond_case(tmp_path), "loading.max_iterations", 2)
+    with pytest.raises(LoadingIncomplete) as info:
+        load_stage(cfg, tmp_path, max_cuts=2)
+    stop = info.value
+    assert "the residual is largest in bond 0, between beads 0 and 1, initial gap 10.0 µm" \
+        in stop.reason
+    assert re.search(r"at the stop its cement covers \d+ % of its packed area, εp reaches "
+                     r"\S+ and d \S+\]", stop.reason)
+    at = re.search(r"cuts=3 region=100001 at=\((\S+),(\S+)\)", stop.reason)
+    # on the bond: within its half-width (0.1 mm) of the midpoint of the beads' centres
+    with h5py.File(tmp_path / "packing.h5") as f:
+        mid = f["beads/center"][...].mean(axis=0)
+    assert np.hypot(float(at.group(1)) - mid[0], float(at.group(2)) - mid[1]) < 0.12
+    log = (tmp_path / "loading" / "freefem.log").read_text()
+    assert re.search(r"largest in region 100001 at \(", log)
 
 
 def test_erosion_removes_the_crushed_cement_where_the_bond_is_squeezed_flat(tmp_path):
