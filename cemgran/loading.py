@@ -643,7 +643,7 @@ class StateFields:
 
     strain: float
     vertices: np.ndarray      # (nv, 2) mm
-    vertex_label: np.ndarray  # (nv,)
+    vertex_label: np.ndarray  # (nv,) smallest label of the boundary edges it ends; 0 inside
     triangles: np.ndarray     # (nt, 3) 0-based
     region: np.ndarray        # (nt,)
     damage: np.ndarray        # (nt, 3) P1dc dofs
@@ -1041,6 +1041,9 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
             h["vertices"] = st.vertices
             set_units(h["vertices"], "mm")
             h["vertex_label"] = st.vertex_label
+            h["vertex_label"].attrs["description"] = (
+                "smallest label of the boundary edges the vertex ends (walls bottom 1, "
+                "right 2, top 3, left 4; bead/bond interface 5; free surface 6), 0 inside")
             h["triangles"] = st.triangles
             h["region"] = st.region
             h["damage"] = st.damage

@@ -229,6 +229,24 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
 
 
+def test_a_stored_state_labels_its_boundary_vertices_by_their_walls_and_surfaces(tmp_path):
+    """Each stored vertex carries the smallest label of the boundary edges it ends (walls
+    1-4, interfaces 5, free surface 6) and 0 inside, after the mesh has moved."""
+    d = tmp_path / "labels"
+    cfg = two_bead_case(d, 0.04)
+    with h5py.File(load_stage(cfg, d)) as f:
+        last = max(f["states"], key=lambda n: f[f"states/{n}"].attrs["strain"])
+        st = f[f"states/{last}"]
+        assert st.attrs["strain"] > 0
+        xy, lab = st["vertices"][...], st["vertex_label"][...]
+    assert set(np.unique(lab)) == {0, 1, 3, 4, 5, 6}   # no bead is cut by the right wall
+    assert np.abs(xy[lab == 1, 1]).max() < 1e-9                  # bottom wall, held
+    assert np.abs(xy[lab == 4, 0]).max() < 1e-9                  # left wall, held
+    top = xy[lab == 3, 1]
+    assert top.max() - top.min() < 1e-9 and top[0] < cfg.cell.height   # the moved piston
+    assert (lab == 0).sum() > (lab > 0).sum()
+
+
 def test_a_step_no_halving_converges_stops_the_loading_after_max_cuts(tmp_path):
     """A tolerance no iterate reaches (1e-300) on the two-bead case: the increment is
     halved ``max_cuts`` times, each attempt failing, and the loading then stops with the
