@@ -1101,9 +1101,9 @@ def explain_stop(reason: str, packing_file: str | Path | None,
     last iterate's residual is largest. This adds what ``R`` is in the packing (a bond,
     its two beads and its initial gap, or a bead) so a user can find it on the figures,
     and, from the state the program stopped in, how far that bond has gone: the share of
-    its packed area its cement still covers (below 100 % where the damaged cement is
-    compacted, (1 − d) softening its bulk modulus too), and its largest accumulated
-    plastic strain and damage.
+    its packed area its cement still covers (the plastic flow keeps the volume, so what
+    is lost is elastic compression: a crushed bond), and its largest accumulated plastic
+    strain and damage.
 
     Parameters
     ----------
