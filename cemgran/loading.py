@@ -762,6 +762,30 @@ def write_vtu(path: Path, st: StateFields) -> Path:
 
 STOP_STATE_DIR = "stop_state"
 
+CRUSHED_BOND_AREA = 0.9
+"""A bond whose meshed area at a state is below this fraction of its packed area is
+counted as crushed (``loading.h5`` ``states/*`` attribute ``crushed_bonds``, the report).
+The plastic flow keeps the volume, so a bond loses area only by elastic compression, and
+a tenth of it needs a mean stress of about a tenth of the cement's bulk modulus (3.4 GPa,
+so 360 MPa, 2.7 times its yield limit): a bond squeezed between two beads that close in
+along a chain. The meshed area of an unloaded bond is within about 1 % of the packed one;
+`small` loses at most 6 % in any bond by 1.58 %; on `paper` seed 4, three bonds were below
+0.9 when the loading stopped at 1.54 %, the most crushed at 0.71."""
+
+
+def bond_area_ratios(st: StateFields, packed_area: np.ndarray) -> np.ndarray:
+    """Each bond's meshed area at a stored state over its packed area (``packing.h5``
+    ``bonds/area``), one value per bond; NaN for a bond with no packed area."""
+    from .meshing import triangle_signed_areas
+
+    n = len(packed_area)
+    bond = st.region - BOND_TAG0
+    inside = (bond >= 0) & (bond < n)
+    area = np.abs(triangle_signed_areas(st.vertices, st.triangles[inside]))
+    meshed = np.bincount(bond[inside], weights=area, minlength=n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(packed_area > 0, meshed / packed_area, np.nan)
+
 
 def adopt_stop_state(cfg: RunConfig, work: Path) -> str | None:
     """Make the state a stopped loading program wrote (``DIR/loading/stop_state``) one of
@@ -939,6 +963,13 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         return np.concatenate([[first], curve[name]])
 
     area0 = cfg.cell.width * cfg.cell.height
+    packed_bond_area = None
+    if (run_dir / "packing.h5").is_file():
+        import h5py
+
+        with h5py.File(run_dir / "packing.h5", "r") as pk:
+            if "bonds/area" in pk:
+                packed_bond_area = pk["bonds/area"][...]
     bead0 = curve["bead_area"][0] if len(curve["bead_area"]) else 0.0
     pf0 = bead0 / area0 if cfg.packing.kind != "block" else 0.0
     stress = col("stress")
@@ -1056,6 +1087,12 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
             set_units(h["bond_damage"], "mm2", long_name="integral of d over each bond")
             h["bond_eps_p_max"] = st.bond_eps_p_max
             set_units(h["bond_eps_p_max"], "1")
+            if packed_bond_area is not None and len(packed_bond_area):
+                ratio = bond_area_ratios(st, packed_bond_area)
+                h["bond_area_ratio"] = ratio
+                set_units(h["bond_area_ratio"], "1",
+                          long_name="meshed area of each bond over its packed area")
+                h.attrs["crushed_bonds"] = int(np.sum(ratio < CRUSHED_BOND_AREA))
             vtu = write_vtu(work / "states" / name / "state.vtu", st)
             # Relative to the run directory: the attribute survives a copy of the run.
             h.attrs["vtu"] = vtu.relative_to(run_dir).as_posix()
@@ -1132,9 +1169,9 @@ def explain_stop(reason: str, packing_file: str | Path | None,
                 return reason
             a, b = (int(i) for i in f["bonds/pair"][j])
             gap = float(f["bonds/length"][j])
-            packed_area = float(f["bonds/area"][j]) if "bonds/area" in f else None
+            packed_area = f["bonds/area"][...] if "bonds/area" in f else None
             what = f"bond {j}, between beads {a} and {b}, initial gap {1e3 * gap:.1f} µm"
-            state = _bond_at_stop(state_file, tag, j, packed_area)
+            state = _bond_at_stop(state_file, j, packed_area)
             if state:
                 what += f"; at the stop {state}"
         elif 1 <= tag <= len(f["beads/radius"]):
@@ -1146,9 +1183,10 @@ def explain_stop(reason: str, packing_file: str | Path | None,
     return f"{reason} [{where} {what}]"
 
 
-def _bond_at_stop(state_file, tag: int, j: int, packed_area: float | None) -> str:
-    """How bond ``j`` (region ``tag``) looks in the stored state ``state_file``: its
-    meshed area against its packed area, its largest εp and d; "" when unknown."""
+def _bond_at_stop(state_file, j: int, packed_area: np.ndarray | None) -> str:
+    """How bond ``j`` looks in the stored state ``state_file``: its meshed area against
+    its packed area (``packed_area``, every bond's), its largest εp and d; "" when
+    unknown."""
     if state_file is None or not Path(state_file).is_file():
         return ""
     try:
@@ -1158,12 +1196,9 @@ def _bond_at_stop(state_file, tag: int, j: int, packed_area: float | None) -> st
     if j >= len(st.bond_eps_p_max):
         return ""
     parts = []
-    if packed_area:
-        from .meshing import triangle_signed_areas
-
-        area = float(np.abs(triangle_signed_areas(
-            st.vertices, st.triangles[st.region == tag])).sum())
-        parts.append(f"its cement covers {100 * area / packed_area:.0f} % of its packed area")
+    if packed_area is not None and j < len(packed_area) and packed_area[j] > 0:
+        ratio = bond_area_ratios(st, packed_area)[j]
+        parts.append(f"its cement covers {100 * ratio:.0f} % of its packed area")
     parts.append(f"εp reaches {st.bond_eps_p_max[j]:.3g} and d {st.bond_d_max[j]:.2f}")
     return ", ".join(parts)
 

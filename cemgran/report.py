@@ -260,8 +260,51 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
         reason = str(f.attrs.get("stop_reason", ""))
         eroded = erosion_record(f)
         contacts = contact_record(f)
+        crushed = crush_record(f)
     return {"completed": done, "strain_reached": reached,
-            "final_strain": cfg.loading.final_strain, "reason": reason, **eroded, **contacts}
+            "final_strain": cfg.loading.final_strain, "reason": reason, **eroded, **contacts,
+            **crushed}
+
+
+def crush_record(f: h5py.File) -> dict:
+    """The crushed bonds of the stored states (meshed area below
+    :data:`cemgran.loading.CRUSHED_BOND_AREA` of the packed one), from ``loading.h5``:
+    ``{crushed_bonds_last, crushed_state_last, strain_first_crushed, most_crushed_bond,
+    most_crushed_ratio}``, of the last state (by load step) and the first that had one;
+    every value None in a file whose states carry no ``bond_area_ratio``."""
+    out = dict.fromkeys(("crushed_bonds_last", "crushed_state_last", "strain_first_crushed",
+                         "most_crushed_bond", "most_crushed_ratio"))
+    states = [(int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
+              for name, g in f["states"].items() if "bond_area_ratio" in g] \
+        if "states" in f else []
+    if not states:
+        return out
+    states.sort(key=lambda t: (t[0], t[1]))
+    _, _, name, g = states[-1]
+    ratio = g["bond_area_ratio"][...]
+    j = int(np.nanargmin(ratio))
+    out.update(crushed_bonds_last=int(g.attrs["crushed_bonds"]), crushed_state_last=name,
+               most_crushed_bond=j, most_crushed_ratio=float(ratio[j]))
+    first = [e for _, e, _, h in states if int(h.attrs["crushed_bonds"]) > 0]
+    out["strain_first_crushed"] = first[0] if first else None
+    return out
+
+
+def crush_markdown(status: dict) -> str:
+    """One paragraph on the crushed bonds (:func:`crush_record`) for ``summary.md``; ""
+    where the states do not say."""
+    n = status.get("crushed_bonds_last")
+    if n is None:
+        return ""
+    from .loading import CRUSHED_BOND_AREA
+
+    text = (f"Crushed bonds (meshed area below {100 * CRUSHED_BOND_AREA:.0f} % of the "
+            f"packed one): {n} at the last stored state ({status['crushed_state_last']})")
+    if status.get("strain_first_crushed") is not None:
+        text += f", the first from ε = {100 * status['strain_first_crushed']:.2f} %"
+    text += (f"; the most crushed, bond {status['most_crushed_bond']}, covers "
+             f"{100 * status['most_crushed_ratio']:.0f} % of its packed area")
+    return text + ".\n\n"
 
 
 def erosion_record(f: h5py.File) -> dict:
@@ -460,7 +503,7 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             f"{ls['eroded_area_mm2']:.3g} mm² in all, from ε = "
             f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
             "`loading.h5`).\n\n"), 1)
-    md = md.replace("\n\n", "\n\n" + contacts_markdown(ls), 1)
+    md = md.replace("\n\n", "\n\n" + contacts_markdown(ls) + crush_markdown(ls), 1)
     md += "\n" + states_markdown(analysis)
     if text := shear_markdown(analysis):
         md += "\n" + text + "\n"

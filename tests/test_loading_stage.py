@@ -229,9 +229,10 @@ def test_two_bead_reaction_converges_under_refinement(tmp_path):
     assert abs(forces[0] - forces[2]) / forces[2] < 0.05, forces
 
 
-def test_a_stored_state_labels_its_boundary_vertices_by_their_walls_and_surfaces(tmp_path):
+def test_a_stored_state_labels_its_boundary_vertices_and_measures_its_bonds(tmp_path):
     """Each stored vertex carries the smallest label of the boundary edges it ends (walls
-    1-4, interfaces 5, free surface 6) and 0 inside, after the mesh has moved."""
+    1-4, interfaces 5, free surface 6) and 0 inside, after the mesh has moved; each bond
+    its meshed area over its packed one."""
     d = tmp_path / "labels"
     cfg = two_bead_case(d, 0.04)
     with h5py.File(load_stage(cfg, d)) as f:
@@ -239,6 +240,11 @@ def test_a_stored_state_labels_its_boundary_vertices_by_their_walls_and_surfaces
         st = f[f"states/{last}"]
         assert st.attrs["strain"] > 0
         xy, lab = st["vertices"][...], st["vertex_label"][...]
+        # the bond's meshed area against its packed one: within the meshing's 2 % at the
+        # start, and not crushed at 0.4 %
+        first = f["states/initial/bond_area_ratio"][...]
+        assert first.shape == (1,) and abs(first[0] - 1) < 0.02, first
+        assert 0.9 < st["bond_area_ratio"][0] <= first[0] and st.attrs["crushed_bonds"] == 0
     assert set(np.unique(lab)) == {0, 1, 3, 4, 5, 6}   # no bead is cut by the right wall
     assert np.abs(xy[lab == 1, 1]).max() < 1e-9                  # bottom wall, held
     assert np.abs(xy[lab == 4, 0]).max() < 1e-9                  # left wall, held

@@ -1,12 +1,13 @@
-"""Values of the report that come from the loading curve: the wave modulus ρV0², the
-body-to-body contacts."""
+"""Values of the report that come from the loading curve and states: the wave modulus ρV0²,
+the body-to-body contacts, the crushed bonds."""
 
 import h5py
 import numpy as np
 import pytest
 
 from cemgran.config import load_config
-from cemgran.report import contact_record, contacts_markdown, loading_status, wave_modulus
+from cemgran.report import (contact_record, contacts_markdown, crush_markdown, crush_record,
+                            loading_status, wave_modulus)
 
 
 def write_curve(path, strain, body_contacts, packing_fraction, area):
@@ -50,3 +51,30 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
     text = contacts_markdown(status)
     assert "4 pairs of bodies" in text and "1 bead against bead" in text
     assert "from ε = 0.200 %" in text and "at most 5 contact points" in text
+
+
+def test_crushed_bonds_are_counted_from_the_states(tmp_path):
+    """Three stored states out of step order: the last by load step has two bonds below
+    90 % of their packed area, the first crushed bond appears at 1.2 %."""
+    write_curve(tmp_path / "loading.h5", [0.0, 1e-3], [0, 0], [0.77] * 2, [1.0] * 2)
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        for name, step, strain, ratio in (("e0.0154-stop", 78, 0.0154, [0.71, 0.99, 0.88]),
+                                          ("initial", 0, 0.0, [1.01, 0.99, 1.0]),
+                                          ("e0.0120", 60, 0.012, [0.89, 0.99, 0.95])):
+            g = f.create_group(f"states/{name}")
+            g.attrs["step"], g.attrs["strain"] = step, strain
+            g["bond_area_ratio"] = np.array(ratio)
+            g.attrs["crushed_bonds"] = int(np.sum(np.array(ratio) < 0.9))
+        rec = crush_record(f)
+    assert rec == {"crushed_bonds_last": 2, "crushed_state_last": "e0.0154-stop",
+                   "strain_first_crushed": 0.012, "most_crushed_bond": 0,
+                   "most_crushed_ratio": 0.71}
+    assert crush_markdown(rec) == (
+        "Crushed bonds (meshed area below 90 % of the packed one): 2 at the last stored "
+        "state (e0.0154-stop), the first from ε = 1.20 %; the most crushed, bond 0, covers "
+        "71 % of its packed area.\n\n")
+    assert loading_status(load_config("small"), tmp_path)["crushed_bonds_last"] == 2
+    # a file whose states do not carry the ratios says nothing
+    write_curve(tmp_path / "old.h5", [0.0, 1e-3], [0, 0], [0.77] * 2, [1.0] * 2)
+    with h5py.File(tmp_path / "old.h5") as f:
+        assert crush_markdown(crush_record(f)) == ""
