@@ -768,9 +768,10 @@ counted as crushed (``loading.h5`` ``states/*`` attribute ``crushed_bonds``, the
 The plastic flow keeps the volume, so a bond loses area only by elastic compression, and
 a tenth of it needs a mean stress of about a tenth of the cement's bulk modulus (3.4 GPa,
 so 360 MPa, 2.7 times its yield limit): a bond squeezed between two beads that close in
-along a chain. The meshed area of an unloaded bond is within about 1 % of the packed one;
-`small` loses at most 6 % in any bond by 1.58 %; on `paper` seed 4, three bonds were below
-0.9 when the loading stopped at 1.54 %, the most crushed at 0.71."""
+along a chain. An unloaded bond's meshed area is 0.6-1.8 % above its packed one (the
+chords of its menisci; `paper` seed 4); `small` loses at most 6 % in any bond by 1.58 %;
+on `paper` seed 4, three bonds were below 0.9 when the loading stopped at 1.54 %, the
+most crushed at 0.71."""
 
 
 def bond_area_ratios(st: StateFields, packed_area: np.ndarray) -> np.ndarray:
