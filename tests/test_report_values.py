@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from cemgran.config import load_config
-from cemgran.report import (contact_record, contacts_markdown, crush_markdown, crush_record,
-                            loading_status, wave_modulus)
+from cemgran.report import (
+    contact_record,
+    contacts_markdown,
+    crush_markdown,
+    crush_record,
+    loading_status,
+    wave_modulus,
+)
 
 
 def write_curve(path, strain, body_contacts, packing_fraction, area):
