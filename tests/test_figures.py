@@ -250,6 +250,15 @@ def drawings(loading_h5, tmp_path):
     ]
 
 
+def test_figure_6_titles_each_zoom_with_its_bonds_damage_and_area(loading_h5):
+    fig = fload.fig6_damage_map(loading_h5)
+    assert fig.axes[2].get_title() == "1: bond 0, ∫d = 2.00e-02 mm²"
+    with h5py.File(loading_h5, "a") as h:
+        h["states/e0.0120/bond_area_ratio"] = np.array([0.714])
+    fig = fload.fig6_damage_map(loading_h5)
+    assert fig.axes[2].get_title() == "1: bond 0, ∫d = 2.00e-02 mm², area 71 %"
+
+
 def test_every_figure_draws_into_the_figure_given_and_returns_it(loading_h5, tmp_path):
     for name, draw in drawings(loading_h5, tmp_path):
         user = Figure(figsize=(8, 5))

@@ -142,7 +142,9 @@ def fig5_stress_maps(h5: str | Path, state: str | None = None,
 
 def fig6_damage_map(h5: str | Path, state: str | None = None, n_zoom: int = 4,
                     bond_tag0: int = 100001, fig: Figure | None = None) -> Figure:
-    """Figure 6: damage map (top) and zooms on the most damaged bonds coloured by εᵖ.
+    """Figure 6: damage map (top) and zooms on the most damaged bonds coloured by εᵖ, each
+    titled with its ∫d and, where the state has it, its meshed area over its packed area
+    (below 100 % where the bond is crushed).
 
     Parameters
     ----------
@@ -168,6 +170,7 @@ def fig6_damage_map(h5: str | Path, state: str | None = None, n_zoom: int = 4,
         v = g["vertices"][:]
         t = g["triangles"][:]
         bond_d = g["bond_damage"][:]
+        area_ratio = g["bond_area_ratio"][:] if "bond_area_ratio" in g else None
         name, strain = g.name.split("/")[-1], float(g.attrs["strain"])
     if fig is None:
         fig = Figure(figsize=(11, 7.5))
@@ -196,7 +199,10 @@ def fig6_damage_map(h5: str | Path, state: str | None = None, n_zoom: int = 4,
         zx.set_xlim(box[0], box[1])
         zx.set_ylim(box[2], box[3])
         zx.set_aspect("equal")
-        zx.set_title(f"{i + 1}: bond {j}, ∫d = {bond_d[j]:.2e} mm²", fontsize=7)
+        title = f"{i + 1}: bond {j}, ∫d = {bond_d[j]:.2e} mm²"
+        if area_ratio is not None:
+            title += f", area {100 * area_ratio[j]:.0f} %"   # of its packed area: crushing
+        zx.set_title(title, fontsize=7)
         zx.tick_params(labelsize=6)
         fig.colorbar(zc, ax=zx, label="εᵖ", shrink=0.8)
     return fig
