@@ -363,6 +363,15 @@ class LoadingConfig:
         balance: docs/performance.md; every run records its own as the ``loading.h5``
         attribute ``freefem_longest_silence_s``), and catches a hang hours before
         ``timeout_s`` would.
+    memory_share : float
+        Largest share of this machine's physical memory the loading program may hold
+        resident (a fraction). Past it the program is stopped, and the run goes on with the
+        states reached, as after any other stop; ``cemgran run --resume`` continues the
+        loading from its last checkpoint. Without this limit the kernel's out-of-memory
+        killer would end the program, or a process beside it, and the stage would fail.
+        The default 0.5 (11.7 GiB on a 24-GiB machine) is 1.5 times the largest resident
+        memory measured in a ``paper`` loading (7.7 GiB, its ``resources.json``), and
+        leaves the rest to the probes that run beside the loading.
     """
 
     axis: str = "y"
@@ -386,6 +395,7 @@ class LoadingConfig:
     checkpoint_every: int = 5
     timeout_s: float = 4 * 3600.0
     silence_timeout_s: float = 1800.0
+    memory_share: float = 0.5
 
 
 # Where a probe's wave mesh comes from (ProbeConfig.mesh_source); "auto" is "wave".
@@ -505,10 +515,10 @@ class RunConfig:
     dvv: DvvConfig = field(default_factory=DvvConfig)
 
     def section(self, name: str) -> dict:
-        """One section as a plain dict, without its :data:`TIME_LIMIT_KEYS` (hashed to
-        decide whether a stage re-runs)."""
+        """One section as a plain dict, without its :data:`RESOURCE_LIMIT_KEYS` (hashed
+        to decide whether a stage re-runs)."""
         return {k: v for k, v in to_dict(getattr(self, name)).items()
-                if f"{name}.{k}" not in TIME_LIMIT_KEYS}
+                if f"{name}.{k}" not in RESOURCE_LIMIT_KEYS}
 
     def to_toml(self) -> str:
         """The full configuration as TOML text."""
@@ -781,6 +791,11 @@ TIME_LIMIT_KEYS = frozenset({"loading.timeout_s", "loading.silence_timeout_s",
 left out of the stages' cache keys and of the comparison that keeps a run directory to its
 configuration, so a run stopped by a limit goes on, with a longer one, from where it was."""
 
+RESOURCE_LIMIT_KEYS = TIME_LIMIT_KEYS | {"loading.memory_share"}
+"""Settings that bound what a program may use, time or memory, and change none of its
+results: left out of the stages' cache keys and of the run directory's configuration
+check, like :data:`TIME_LIMIT_KEYS`."""
+
 
 def machine_memory_bytes() -> float:
     """Physical memory of this machine, bytes (what the size checks compare with)."""
@@ -873,10 +888,13 @@ def _check_sizes(cfg: RunConfig) -> None:
     est = estimated_sizes(cfg)
     m = cfg.mesh
     have = f"{MEMORY_SHARE:.0%} of this machine's {_gib(machine_memory_bytes())}"
-    _check(est["loading_bytes"] <= budget, "mesh.h_fine", m.h_fine,
+    # the loading program is also held to its own limit (loading.memory_share)
+    share = min(MEMORY_SHARE, cfg.loading.memory_share)
+    _check(est["loading_bytes"] <= share * machine_memory_bytes(), "mesh.h_fine", m.h_fine,
            f"a loading mesh that fits in memory: about {est['loading_dofs']:.3g} P2 dofs, "
-           f"{_gib(est['loading_bytes'])} at {BYTES_PER_DOF:.0f} B a dof, against {have} "
-           "(coarser mesh.h_fine / h_coarse, or a smaller cell)")
+           f"{_gib(est['loading_bytes'])} at {BYTES_PER_DOF:.0f} B a dof, against "
+           f"{share:.0%} of this machine's {_gib(machine_memory_bytes())} (coarser "
+           "mesh.h_fine / h_coarse, a smaller cell, or a larger loading.memory_share)")
     _check(est["wave_bytes"] + est["trace_bytes"] + est["snapshot_bytes"] <= budget,
            "mesh.h_wave" if est["wave_bytes"] > est["trace_bytes"] else "probe.n_receivers",
            m.h_wave if est["wave_bytes"] > est["trace_bytes"] else cfg.probe.n_receivers,
@@ -1045,6 +1063,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check(ld.timeout_s > 0, "loading.timeout_s", ld.timeout_s, "> 0 s")
     _check(ld.silence_timeout_s > 0, "loading.silence_timeout_s", ld.silence_timeout_s,
            "> 0 s")
+    _check(0 < ld.memory_share <= 1, "loading.memory_share", ld.memory_share,
+           "0 < value <= 1 (a share of this machine's memory)")
 
     pr = cfg.probe
     _check(len(pr.frequencies_MHz) >= 1, "probe.frequencies_MHz", list(pr.frequencies_MHz),

@@ -74,7 +74,13 @@ PREF_TEXT = (
 # FreeFEM's exit codes as seen on Debian bookworm.
 EXIT_MEANING = {-11: "crash (segmentation fault)", -6: "abort", 1: "compile error",
                 2: "plugin load error", 5: "mesher error", 6: "assertion failed",
-                8: "runtime error", -9: "killed", 124: "timeout"}
+                8: "runtime error", -9: "killed", 124: "timeout",
+                125: "stopped at its memory limit"}
+# The code run() gives a program it stopped for holding more memory than its limit.
+EXIT_MEMORY_LIMIT = 125
+# Seconds between two looks at the resident memory of a program with a memory limit: a
+# paper-scale factorisation takes tens of seconds, and the memory grows with it.
+MEMORY_POLL_S = 1.0
 
 
 class FreeFemNotFound(RuntimeError):
@@ -476,7 +482,7 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
         progress: Callable[[dict[str, str]], None] | None = None,
         log: str | Path | None = None, echo: Callable[[str], None] | None = None,
         env: dict | None = None, silence_timeout: float | None = None,
-        stats: dict | None = None) -> str:
+        stats: dict | None = None, memory_limit_mib: float | None = None) -> str:
     """Run a FreeFEM program in its own directory.
 
     Parameters
@@ -503,7 +509,12 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     stats : dict, optional
         Filled, also when the program fails, with ``longest_silence_s``: the longest time
         the program printed nothing (from its start to its first line, between two lines
-        or from its last line to its end), s.
+        or from its last line to its end), s; with a memory limit, also
+        ``peak_resident_mib``, the largest resident memory seen, MiB.
+    memory_limit_mib : float, optional
+        Resident memory the program may hold, MiB, looked at every :data:`MEMORY_POLL_S`.
+        Past it the program is killed (a :class:`FreeFemError` with code
+        :data:`EXIT_MEMORY_LIMIT` that says how much it held).
 
     Returns
     -------
@@ -547,12 +558,26 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
                 _kill(silent)
                 return
 
+    over_memory = threading.Event()
+    peak_kib = [0]
+
+    def _watch_memory():
+        from .resources import process_rss_kib
+
+        while not ended.wait(MEMORY_POLL_S):
+            peak_kib[0] = max(peak_kib[0], process_rss_kib(proc.pid))
+            if peak_kib[0] > 1024 * memory_limit_mib:
+                _kill(over_memory)
+                return
+
     timer = threading.Timer(timeout, _kill) if timeout else None
     if timer:
         timer.daemon = True
         timer.start()
     if silence_timeout:
         threading.Thread(target=_watch_silence, daemon=True).start()
+    if memory_limit_mib:
+        threading.Thread(target=_watch_memory, daemon=True).start()
     t0 = time.monotonic()
     try:
         assert proc.stdout is not None
@@ -583,6 +608,8 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
         if stats is not None:
             stats["longest_silence_s"] = round(max(longest[0],
                                                    time.monotonic() - last_line[0]), 2)
+            if memory_limit_mib:
+                stats["peak_resident_mib"] = round(peak_kib[0] / 1024, 1)
         if timer:
             timer.cancel()
         if logf:
@@ -591,6 +618,10 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
     if silent.is_set():
         raise FreeFemError(program, 124, None, f"printed nothing for {silence_timeout:.0f} s "
                            "and was taken for hung", "\n".join(tail))
+    if over_memory.is_set():
+        raise FreeFemError(program, EXIT_MEMORY_LIMIT, None,
+                           f"held {peak_kib[0] / 2**20:.1f} GiB resident, more than its "
+                           f"limit of {memory_limit_mib / 1024:.1f} GiB", "\n".join(tail))
     if timed_out.is_set():
         raise FreeFemError(program, 124, None, f"timed out after {timeout:.0f} s",
                            "\n".join(tail))

@@ -51,7 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import RunConfig, state_name, validate
+from .config import RunConfig, machine_memory_bytes, state_name, validate
+from .freefem import EXIT_MEMORY_LIMIT
 from .store import (
     STRESS_SIGN,
     atomic_h5,
@@ -1120,11 +1121,16 @@ class LoadingIncomplete(RuntimeError):
     final_strain : float
         The strain the configuration asked for.
     reason : str
-        The program's own ``ERROR`` line (step, strain, residual).
+        The program's own ``ERROR`` line (step, strain, residual), or what stopped it.
+    resumable : bool
+        The program was stopped from outside (its memory limit, a kill): a resumed run
+        goes on from its last checkpoint instead of taking the stop as the result.
     """
 
-    def __init__(self, path: Path, strain: float, final_strain: float, reason: str):
+    def __init__(self, path: Path, strain: float, final_strain: float, reason: str,
+                 resumable: bool = False):
         self.path, self.strain, self.final_strain, self.reason = path, strain, final_strain, reason
+        self.resumable = resumable
         super().__init__(f"loading stopped at strain {100 * strain:.3f} % of "
                          f"{100 * final_strain:.3f} %: {reason}; {path} holds the curve and "
                          f"the states reached")
@@ -1207,6 +1213,11 @@ def _bond_at_stop(state_file, j: int, packed_area: np.ndarray | None) -> str:
 # The program's exit code when a step does not converge after its cuts (or the mesh stays
 # distorted): what it reached is kept, the run is not lost.
 EXIT_NO_CONVERGENCE = 4
+# Ends that come from outside the program, with what they were: the states reached are
+# kept as for a stop, and a resumed run goes on from the last checkpoint, since the same
+# program given more memory (or left alone) would go further.
+RESUMABLE_EXITS = {EXIT_MEMORY_LIMIT: "stopped at its memory limit (loading.memory_share)",
+                   -9: "killed (signal 9: the kernel's out-of-memory killer, or a kill -9)"}
 
 
 def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
@@ -1271,30 +1282,44 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     from .freefem import FreeFemError
 
     run_stats: dict = {}
+    memory_limit_mib = cfg.loading.memory_share * machine_memory_bytes() / 2**20
     try:
         output = run(program, args=args, timeout=cfg.loading.timeout_s, progress=progress,
                      log=work / "freefem.log", echo=echo, env={"OMP_NUM_THREADS": "1"},
-                     silence_timeout=cfg.loading.silence_timeout_s, stats=run_stats)
+                     silence_timeout=cfg.loading.silence_timeout_s, stats=run_stats,
+                     memory_limit_mib=memory_limit_mib)
     except FreeFemError as exc:
         curve = work / "curve.txt"
-        if exc.returncode != EXIT_NO_CONVERGENCE or not curve.is_file() \
+        resumable = exc.returncode in RESUMABLE_EXITS
+        if (exc.returncode != EXIT_NO_CONVERGENCE and not resumable) or not curve.is_file() \
                 or len(read_curve(curve)["step"]) == 0:
             raise
-        reason = next((ln.strip() for ln in reversed(exc.tail.splitlines())
-                       if ln.startswith("ERROR")), exc.message)
-        reason = explain_stop(reason, run_dir / "packing.h5",
-                              work / STOP_STATE_DIR / "fields.txt")
+        if resumable:
+            # Stopped from outside: no stop state, the states and checkpoints reached stay.
+            last = latest_checkpoint(work)
+            said = f": {exc.message}" if exc.returncode == EXIT_MEMORY_LIMIT else ""
+            reason = (f"the loading program was {RESUMABLE_EXITS[exc.returncode]}{said}; "
+                      "a resumed run (--resume) goes on from "
+                      + (f"the checkpoint of step {last}" if last else "the start"))
+            stop_state = None
+        else:
+            reason = next((ln.strip() for ln in reversed(exc.tail.splitlines())
+                           if ln.startswith("ERROR")), exc.message)
+            reason = explain_stop(reason, run_dir / "packing.h5",
+                                  work / STOP_STATE_DIR / "fields.txt")
+            stop_state = adopt_stop_state(cfg, work)
         reached = float(read_curve(curve)["strain"][-1])
-        stop_state = adopt_stop_state(cfg, work)
         path = write_loading_h5(cfg, run_dir, sha, {
             **program_counts(exc.tail, "COUNTS"),
             "resumed_from_step": start if start else 0, "completed": 0,
             "stopped_at_strain": reached, "stop_reason": reason,
-            "stop_state": stop_state or "",
+            "stop_state": stop_state or "", "resumable": int(resumable),
             "freefem_seconds": round(time.monotonic() - t0, 2),
-            "freefem_longest_silence_s": run_stats["longest_silence_s"]},
+            "freefem_longest_silence_s": run_stats["longest_silence_s"],
+            "freefem_peak_resident_mib": run_stats.get("peak_resident_mib", 0.0)},
             stop_state=stop_state)
-        raise LoadingIncomplete(path, reached, cfg.loading.final_strain, reason) from None
+        raise LoadingIncomplete(path, reached, cfg.loading.final_strain, reason,
+                                resumable=resumable) from None
     if "DONE steps=" not in output:
         # MUMPS aborts through MPI_ABORT with exit status 0: never trust a silent end.
         from .freefem import FreeFemError, parse_error
@@ -1307,6 +1332,8 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
                                                 "freefem_seconds": round(elapsed, 2),
                                                 "freefem_longest_silence_s":
                                                     run_stats["longest_silence_s"],
+                                                "freefem_peak_resident_mib":
+                                                    run_stats["peak_resident_mib"],
                                                 **program_counts(output, "DONE")})
 
 

@@ -223,7 +223,10 @@ def run_pipeline(cfg: RunConfig, out: str | Path, jobs: int = 1, resume: bool = 
     Returns
     -------
     dict
-        Stage name → ``"ran"`` or ``"cached"`` (or ``"skipped"`` for pack on a block).
+        Stage name → ``"ran"`` or ``"cached"`` (or ``"skipped"`` for pack on a block, and
+        ``"stopped"`` for a loading stopped from outside: by its memory limit
+        ``loading.memory_share`` or a kill; the later stages take what it reached, and a
+        resumed run continues it).
 
     Raises
     ------
@@ -283,8 +286,8 @@ def _run_locked(cfg: RunConfig, out: Path, jobs: int, resume: bool,
                                                                                     used))
         try:
             with meter:
-                _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume, reporter=rep,
-                            probe_ahead="probe" in wanted)
+                final = _call_stage(stage.name, cfg, out, jobs=jobs, resume=resume,
+                                    reporter=rep, probe_ahead="probe" in wanted)
         except (KeyboardInterrupt, SystemExit):   # Ctrl-C, or a kill (the CLI's SIGTERM)
             _record_unfinished(out, stage.name, meter.result)
             rep.info(f"{stage.name}: interrupted; continue with the same command and --resume")
@@ -298,6 +301,14 @@ def _run_locked(cfg: RunConfig, out: Path, jobs: int, resume: bool,
                 f"stage '{stage.name}' failed: {exc}\n"
                 f"The run directory {out} is kept (log: {out / 'run.log'}). After fixing the "
                 f"cause, resume with: cemgran run --out {shlex.quote(str(out))} --resume") from exc
+        if not final:
+            _record_unfinished(out, stage.name, meter.result)
+            status[stage.name] = "stopped"
+            upstream_ran = True
+            rep.info(f"{stage.name}: stopped after {format_duration(rep.elapsed(stage.name))}; "
+                     f"the run goes on with what it reached, and `cemgran run --out "
+                     f"{shlex.quote(str(out))} --resume` continues it")
+            continue
         done[stage.name] = {"key": keys[stage.name],
                             "outputs": {o: file_fingerprint(out / o)
                                         for o in _stage_outputs(stage, out)}}
@@ -410,8 +421,11 @@ def _report_blas(rep: Reporter) -> None:
 
 
 def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
-                reporter: Reporter, probe_ahead: bool = False) -> None:
+                reporter: Reporter, probe_ahead: bool = False) -> bool:
+    """Run stage ``name``; False when its result is not final (a loading stopped from
+    outside, by its memory limit or a kill), so that a resumed run runs it again."""
     func = _stage_function(name)
+    final = True
     if name == "load":
         from .loading import LoadingIncomplete, program_step_count
         from .probe_ahead import ProbeAhead
@@ -431,6 +445,8 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
         except LoadingIncomplete as exc:
             # What was reached is probed and reported; the report says where it stopped.
             reporter.info(f"load: WARNING: {exc}. The run goes on with the states reached.")
+            # Stopped from outside: the stage is not done, a resumed run continues it.
+            final = not exc.resumable
         except (KeyboardInterrupt, SystemExit):
             if ahead is not None:       # interrupted: the running probes are not waited for
                 ahead.abort()
@@ -447,3 +463,4 @@ def _call_stage(name: str, cfg: RunConfig, out: Path, jobs: int, resume: bool,
         func(cfg, out, reporter=reporter)
     else:
         func(cfg, out)
+    return final

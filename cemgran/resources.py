@@ -42,6 +42,14 @@ def _parent_map(proc: Path = PROC) -> dict[int, list[int]]:
     return children
 
 
+def process_rss_kib(pid: int, proc: Path = PROC) -> int:
+    """Resident memory of process ``pid``, KiB; 0 once it has ended."""
+    try:
+        return int((proc / str(pid) / "statm").read_text().split()[1]) * PAGE_KIB
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
 def tree_rss_kib(root: int, proc: Path = PROC) -> tuple[int, int]:
     """Resident memory of process ``root`` and all its descendants.
 
@@ -63,10 +71,7 @@ def tree_rss_kib(root: int, proc: Path = PROC) -> tuple[int, int]:
     while todo:
         pid = todo.pop()
         todo.extend(children.get(pid, ()))
-        try:
-            resident = int((proc / str(pid) / "statm").read_text().split()[1]) * PAGE_KIB
-        except (OSError, IndexError, ValueError):
-            continue
+        resident = process_rss_kib(pid, proc)
         total += resident
         largest = max(largest, resident)
     return total, largest

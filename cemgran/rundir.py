@@ -25,7 +25,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from .config import TIME_LIMIT_KEYS, RunConfig, from_dict, leaves, merge_tables, to_dict
+from .config import RESOURCE_LIMIT_KEYS, RunConfig, from_dict, leaves, merge_tables, to_dict
 
 LOGGER = logging.getLogger("cemgran")
 
@@ -177,7 +177,7 @@ def claim(run_dir: str | Path, cfg: RunConfig, force: bool = False, log=None) ->
     """Make ``run_dir`` the directory of ``cfg``, or refuse; call it holding the lock.
 
     A directory without ``config.toml`` is taken as is (a new run). One whose configuration
-    equals ``cfg`` but for :data:`cemgran.config.TIME_LIMIT_KEYS` is kept (its stages are
+    equals ``cfg`` but for :data:`cemgran.config.RESOURCE_LIMIT_KEYS` is kept (its stages are
     cached or resumed; ``config.toml`` takes the new limits). One with another configuration
     is refused with the keys that differ, unless ``force``: its files are then moved aside
     (:func:`move_aside`), not deleted.
@@ -191,8 +191,8 @@ def claim(run_dir: str | Path, cfg: RunConfig, force: bool = False, log=None) ->
     old = read_run_config(run_dir)
     if old is None:
         return
-    # a new time limit changes no result: the run keeps its directory and its cache
-    diff = [d for d in config_differences(old, cfg) if d[0] not in TIME_LIMIT_KEYS]
+    # a new time or memory limit changes no result: the run keeps its directory and its cache
+    diff = [d for d in config_differences(old, cfg) if d[0] not in RESOURCE_LIMIT_KEYS]
     if not diff:
         return
     if not force:

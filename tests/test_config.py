@@ -173,3 +173,17 @@ def test_the_memory_estimate_counts_the_mesh_the_waves_run_on():
     # a wave mesh finer than the loading's still counts: the mesh stage makes it
     fine = with_value(cfg, "mesh.h_wave", 0.06)
     assert estimated_sizes(fine)["wave_dofs"] > estimated_sizes(fine)["loading_dofs"]
+
+
+def test_a_loading_estimated_above_its_memory_limit_is_refused(monkeypatch):
+    """The paper loading (estimated from the configuration at 2.3 GiB) fits in half of a
+    24-GiB machine, not in a twentieth of it: refused before any computation, naming the
+    limit."""
+    import cemgran.config as config
+
+    monkeypatch.setattr(config, "machine_memory_bytes", lambda: 24 * 2.0**30)
+    cfg = preset("paper")
+    validate(cfg)
+    with pytest.raises(ConfigError, match=r"5% of this machine's 24 GiB.*"
+                       r"loading\.memory_share"):
+        validate(with_value(cfg, "loading.memory_share", 0.05))

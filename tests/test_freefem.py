@@ -215,3 +215,30 @@ def test_the_run_log_warns_about_the_reference_blas(tmp_path, monkeypatch):
         text = log.read_text()
         assert lib in text
         assert ("WARNING" in text and "libopenblas0-serial" in text) == warned
+
+
+@needs_freefem
+@pytest.mark.freefem
+def test_a_program_past_its_memory_limit_is_stopped_and_says_how_much_it_held(tmp_path):
+    """A program that keeps 400 MB resident is stopped at a 150-MiB limit, and one that
+    stays below its limit runs to its end and reports its peak."""
+    hungry = tmp_path / "hungry.edp"
+    # 5e7 reals touched (400 MB), then held for 30 CPU-s
+    hungry.write_text("real[int] a(50000000); a = 1;\n"
+                      'cout << "allocated" << endl; cout.flush;\n'
+                      "real t0 = clock(), s = 0; while (clock() - t0 < 30) s += a[1];\n")
+    stats: dict = {}
+    t0 = time.monotonic()
+    with pytest.raises(freefem.FreeFemError, match=r"held 0\.[2-4] GiB resident, more "
+                       r"than its limit of 0\.1 GiB") as err:
+        freefem.run(hungry, timeout=120, stats=stats, memory_limit_mib=150)
+    assert err.value.returncode == freefem.EXIT_MEMORY_LIMIT
+    assert "memory limit" in str(err.value)
+    assert 150 < stats["peak_resident_mib"] < 500
+    assert time.monotonic() - t0 < 25           # stopped, not left to its 30 s
+    small = tmp_path / "small.edp"
+    small.write_text("real[int] a(5000000); a = 1;\n"
+                     "real t0 = clock(), s = 0; while (clock() - t0 < 3) s += a[1];\n"
+                     'cout << "end" << endl;\n')
+    assert "end" in freefem.run(small, timeout=120, stats=stats, memory_limit_mib=1000)
+    assert 40 < stats["peak_resident_mib"] < 1000   # its 40 MB array, read while it ran

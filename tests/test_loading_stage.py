@@ -120,6 +120,62 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
                                    rtol=1e-10, atol=1e-14)
 
 
+def _freefem_in(directory: Path) -> int | None:
+    """The pid of the FreeFem++ process working in ``directory``, if any."""
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and "FreeFem" in (entry / "comm").read_text() \
+                    and Path(os.readlink(entry / "cwd")) == directory.resolve():
+                return int(entry.name)
+        except OSError:
+            continue
+    return None
+
+
+def test_a_loading_program_killed_keeps_what_it_reached_and_resumes(block_run, tmp_path):
+    """FreeFEM killed by signal 9 (what the kernel's out-of-memory killer sends) while the
+    loading runs: the stage ends as a stop, ``loading.h5`` holds the curve and states
+    reached and says how to go on, and a resume ends where the uninterrupted run did."""
+    import threading
+
+    from cemgran.loading import LoadingIncomplete
+
+    cfg, d0, path0, _ = block_run
+    d = tmp_path / "run"
+    mesh_block(cfg, d)
+    raised: list[BaseException] = []
+
+    def load():
+        try:
+            load_stage(cfg, d)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test's thread
+            raised.append(exc)
+
+    worker = threading.Thread(target=load)
+    worker.start()
+    target = d / "loading" / "ckpt" / "step_25" / "state.txt"
+    t0 = time.monotonic()
+    while not target.is_file() and time.monotonic() - t0 < 120 and worker.is_alive():
+        time.sleep(0.05)
+    pid = _freefem_in(d / "loading")
+    assert pid is not None, "no loading program to kill"
+    os.kill(pid, signal.SIGKILL)
+    worker.join(60)
+    assert len(raised) == 1 and isinstance(raised[0], LoadingIncomplete), raised
+    exc = raised[0]
+    assert exc.resumable and 0.025 <= exc.strain < cfg.loading.final_strain
+    assert "killed (signal 9" in exc.reason and "checkpoint of step" in exc.reason
+    with h5py.File(d / "loading.h5") as f:
+        assert f.attrs["completed"] == 0 and f.attrs["resumable"] == 1
+        assert f.attrs["stopped_at_strain"] == pytest.approx(exc.strain)
+        assert "initial" in f["states"] and "e0.0600" not in f["states"]
+        assert len(f["curve/step"]) >= 25
+    path = load_stage(cfg, d, resume=True)
+    with h5py.File(path) as f, h5py.File(path0) as g:
+        assert f.attrs["completed"] == 1 and f.attrs["resumed_from_step"] >= 25
+        np.testing.assert_allclose(f["curve/stress"][:], g["curve/stress"][:], rtol=1e-13)
+
+
 def test_resume_from_an_older_runs_savemesh_checkpoint_gives_the_same_curve(block_run, tmp_path):
     # The program writes every mesh in MSH 2.2 (edp/mesh_file.idp); an older run's
     # checkpoints hold savemesh files. A resume must read those too and end where the

@@ -111,6 +111,40 @@ def test_failure_names_stage_keeps_dir_and_says_how_to_resume(tmp_path, fake_sta
     assert [c[0] for c in calls] == ["load", "probe", "measure", "report"]
 
 
+@pytest.mark.parametrize("resumable", [True, False])
+def test_a_loading_stopped_from_outside_is_continued_by_a_resume(tmp_path, fake_stages,
+                                                                  resumable):
+    """A loading stopped by its memory limit or a kill (resumable) lets the later stages
+    take what it reached but is not recorded as done, so --resume runs it again; a stop
+    of the loading itself (no convergence) is its result, and --resume keeps it."""
+    from cemgran.loading import LoadingIncomplete
+
+    calls, table = fake_stages
+
+    def stopped(cfg, out, **kw):
+        calls.append(("load", kw.get("resume")))
+        (out / "loading.h5").write_text("reached")
+        raise LoadingIncomplete(out / "loading.h5", 0.01, 0.0158, "stopped",
+                                resumable=resumable)
+
+    loads, table["load"] = table["load"], stopped
+    cfg = load_config("small")
+    status = pipeline.run_pipeline(cfg, tmp_path, reporter=quiet(tmp_path))
+    assert status["load"] == ("stopped" if resumable else "ran")
+    assert status["probe"] == status["report"] == "ran"
+    done = json.loads((tmp_path / "stages.json").read_text())
+    assert ("load" in done) is not resumable
+    unfinished = json.loads((tmp_path / "resources.json").read_text()).get("unfinished", {})
+    assert ("load" in unfinished) is resumable
+    if resumable:
+        assert "--resume` continues it" in (tmp_path / "run.log").read_text()
+    calls.clear()
+    table["load"] = loads       # the fixture's: writes loading.h5 and returns
+    pipeline.run_pipeline(cfg, tmp_path, resume=True, reporter=quiet(tmp_path))
+    assert [c[0] for c in calls] == (["load", "probe", "measure", "report"] if resumable
+                                     else [])
+
+
 def test_block_skips_packing(tmp_path, fake_stages):
     status = pipeline.run_pipeline(load_config("block"), tmp_path, reporter=quiet(tmp_path))
     assert status["pack"] == "skipped" and status["mesh"] == "ran"

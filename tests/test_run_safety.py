@@ -226,20 +226,21 @@ def test_the_same_configuration_goes_on_with_its_cache(tmp_path, fake_stages):
     assert fake_stages == []
 
 
-def test_a_new_time_limit_keeps_the_run_and_its_cache(tmp_path, fake_stages):
-    """The time limits change no result: a run given other ones is not another run's, no
-    stage runs again, and its config.toml holds the new limits (a loading stopped by a
-    limit then goes on from its checkpoint with --resume)."""
+def test_a_new_time_or_memory_limit_keeps_the_run_and_its_cache(tmp_path, fake_stages):
+    """The time and memory limits change no result: a run given other ones is not another
+    run's, no stage runs again, and its config.toml holds the new limits (a loading stopped
+    by a limit then goes on from its checkpoint with --resume)."""
     run = tmp_path / "run"
     assert cli.main(["run", "--preset", "small", "--out", str(run)]) == 0
     fake_stages.clear()
     assert cli.main(["run", "--out", str(run), "--set", "loading.timeout_s=20000",
                      "--set", "loading.silence_timeout_s=900",
+                     "--set", "loading.memory_share=0.7",
                      "--set", "probe.timeout_s=100"]) == 0
     assert fake_stages == []
     text = (run / "config.toml").read_text()
     assert "timeout_s = 20000.0" in text and "silence_timeout_s = 900.0" in text
-    assert "timeout_s = 100.0" in text
+    assert "timeout_s = 100.0" in text and "memory_share = 0.7" in text
     # a setting that changes results is still another run's
     assert cli.main(["run", "--out", str(run), "--set", "loading.tolerance=1e-7"]) == 2
 
