@@ -369,9 +369,10 @@ class LoadingConfig:
         states reached, as after any other stop; ``cemgran run --resume`` continues the
         loading from its last checkpoint. Without this limit the kernel's out-of-memory
         killer would end the program, or a process beside it, and the stage would fail.
-        The default 0.5 (11.7 GiB on a 24-GiB machine) is 1.5 times the largest resident
-        memory measured in a ``paper`` loading (7.7 GiB, its ``resources.json``), and
-        leaves the rest to the probes that run beside the loading.
+        The default 0.5 (11.8 GiB on a 24-GiB machine) is 1.4 times the largest resident
+        memory measured in a ``paper`` loading (8.2 GiB, while a crushed bond's step was
+        halved: ``docs/results.md``), and leaves the rest to the probes that run beside
+        the loading.
     """
 
     axis: str = "y"
