@@ -369,10 +369,10 @@ class LoadingConfig:
         states reached, as after any other stop; ``cemgran run --resume`` continues the
         loading from its last checkpoint. Without this limit the kernel's out-of-memory
         killer would end the program, or a process beside it, and the stage would fail.
-        The default 0.5 (11.8 GiB on a 24-GiB machine) is 1.4 times the largest resident
-        memory measured in a ``paper`` loading (8.2 GiB, while a crushed bond's step was
-        halved: ``docs/results.md``), and leaves the rest to the probes that run beside
-        the loading.
+        The default 0.5 (11.8 GiB on a 24-GiB machine) is 1.5 times what a ``paper``
+        loading holds after its re-meshes (7.6 GiB, seed 1 at 1.52 %); beyond that the
+        memory grows only while the step of a crushed bond is halved, without end
+        (``docs/results.md``). It leaves the rest to the probes run beside the loading.
     """
 
     axis: str = "y"
