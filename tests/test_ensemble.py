@@ -369,6 +369,14 @@ def test_band_figures_draw_on_a_given_ax_without_pyplot():
 # ----------------------------------------------------------------------------- FreeFEM
 
 
+def _cmdline(pid: int) -> bytes:
+    """The command line of process ``pid``; empty once it has ended."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
 def _freefem_under(root: Path) -> list[int]:
     """PIDs of the FreeFem++ processes whose working directory is under ``root``."""
     found = []
@@ -448,8 +456,13 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
     while not _freefem_under(second):
         assert time.monotonic() - t0 < 300, "".join(seen)
         time.sleep(0.05)
-    # FreeFEM has cemgran's allocator settings, not those Dask gives its workers
-    env = dict(kv.split("=", 1) for kv in Path(f"/proc/{_freefem_under(second)[0]}/environ")
+    # A program FreeFEM runs (not the version query of the files' provenance) has
+    # cemgran's allocator settings, not those Dask gives its workers
+    programs = []
+    while not programs:
+        assert time.monotonic() - t0 < 300, "".join(seen)
+        programs = [p for p in _freefem_under(second) if b".edp" in _cmdline(p)]
+    env = dict(kv.split("=", 1) for kv in Path(f"/proc/{programs[0]}/environ")
                .read_text().split("\0") if "=" in kv)
     assert env["MALLOC_TRIM_THRESHOLD_"] == MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"]
     workers = psutil.Process(proc.pid).children(recursive=True)
