@@ -373,6 +373,9 @@ class LoadingConfig:
         loading holds after its re-meshes (7.6 GiB, seed 1 at 1.52 %); beyond that the
         memory grows only while the step of a crushed bond is halved, without end
         (``docs/results.md``). It leaves the rest to the probes run beside the loading.
+        A loading mesh estimated above the limit is refused before anything runs: from the
+        configuration (:func:`estimated_sizes`), then from the mesh itself at the start of
+        the loading (:func:`cemgran.loading.check_loading_memory`).
     """
 
     axis: str = "y"
@@ -771,13 +774,24 @@ MAX_PACKING_FRACTION = 0.85
 RUN_NAME_RE = re.compile(r"[A-Za-z0-9._-]{1,64}")
 # The largest integer any key takes (HDF5 attributes and FreeFEM's integers are 64-bit).
 MAX_INT = 2**63 - 1
-# Memory per P2 degree of freedom of a FreeFEM program, bytes: the paper loading's largest
-# process, 2.22 GiB at 511k dofs (benchmarks/time_budget.py's resources), rounded up.
-BYTES_PER_DOF = 5000.0
+# Resident memory of a loading program per P2 dof of its initial mesh, bytes: `paper` on
+# seed 1 held 7.6 GiB by 1.52 % (1.09 M dofs at the start, 1.24 M after its re-meshes, the
+# contact pairs and MUMPS's fill of the loaded tangent), seed 4 7.7 GiB by 1.54 %.
+LOADING_BYTES_PER_DOF = 7500.0
+# Memory of a wave program per P2 dof of its mesh, bytes: a `paper` probe held 3.3 GiB on
+# its 796k-dof wave mesh (both meshes in memory while the state is carried over), rounded
+# up.
+WAVE_BYTES_PER_DOF = 5000.0
 # Triangles per unit area of a mesh of size h: 1 / (area of an equilateral triangle).
 TRIANGLES_PER_H2 = 4 / math.sqrt(3)
 # P2 vector degrees of freedom per triangle: 2 components × (vertices + edges) ≈ 2 × 2.
 DOFS_PER_TRIANGLE = 4.0
+# The triangles the beads' grading adds around a bond's meshed neck, per triangle of the
+# neck itself (:func:`neck_triangles`): the one constant of the loading mesh's estimate,
+# fitted to the meshes of `small` (seed 1: 1, 2 and 4 elements across) and `paper` (seeds
+# 1 and 2 at 2 across, seed 1 at 3), whose P2 dofs the estimate then gives within -21 to
+# +14 % (`tests/test_meshing.py`).
+NECK_GRADING = 0.5
 # Share of the cell refined to the bond size in the wave mesh (the bonds and the grading
 # around them): the paper mesh's 121k triangles at h_wave = 0.12 mm and factor 0.3.
 WAVE_REFINED_SHARE = 0.136
@@ -837,6 +851,30 @@ def _gib(nbytes: float) -> str:
     return f"{nbytes / 2.0**30:.3g} GiB"
 
 
+def neck_triangles(cfg: RunConfig) -> float:
+    """Triangles of the bonds' necks meshed finer than ``mesh.h_fine``, before any mesh.
+
+    A bond between beads of the mean radius R with the gap g is t(x) = g + x²/R thick at
+    the distance x from its axis. Where t < n h_fine (n = ``mesh.bond_elements_across``)
+    the mesher sizes its elements t/n, so that neck holds TRIANGLES_PER_H2 n² ∫ dx / t
+    = TRIANGLES_PER_H2 n² 2 √(R/g) arctan √(n h_fine / g − 1) triangles. The gaps are
+    uniform in [``g_min``, ``g_max``], as the packer draws them; the beads' grading
+    around each neck is :data:`NECK_GRADING` times its triangles.
+
+    Returns
+    -------
+    float
+        Triangles, of all ``packing.n_bonds`` bonds, the grading included.
+    """
+    p, m = cfg.packing, cfg.mesh
+    n, radius = m.bond_elements_across, 0.5 * (p.r_min + p.r_max)
+    gaps = [p.g_min + (p.g_max - p.g_min) * (k + 0.5) / 256 for k in range(256)]
+    per_bond = sum(2 * math.sqrt(radius / g) * math.atan(math.sqrt(max(n * m.h_fine / g - 1,
+                                                                       0.0)))
+                   for g in gaps) / len(gaps)
+    return (1 + NECK_GRADING) * p.n_bonds * TRIANGLES_PER_H2 * n**2 * per_bond
+
+
 def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
     """Rough sizes of a run, from the configuration alone (before any mesh exists).
 
@@ -849,7 +887,7 @@ def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
         (time steps of the longest probe), ``trace_bytes`` (one probe's records),
         ``snapshot_bytes``, and
         ``loading_bytes`` / ``wave_bytes``: the memory of the largest FreeFEM process of
-        each stage (:data:`BYTES_PER_DOF`).
+        each stage (:data:`LOADING_BYTES_PER_DOF`, :data:`WAVE_BYTES_PER_DOF`).
     """
     c, m, p = cfg.cell, cfg.mesh, cfg.packing
     area = c.width * c.height
@@ -861,7 +899,7 @@ def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
         periphery = min(area, p.n_beads * 2 * math.pi * r_mean * m.grading_distance)
         tri_load = TRIANGLES_PER_H2 * (bond_area / m.h_fine**2
                                        + periphery / (m.periphery_factor * m.h_fine)**2
-                                       + area / m.h_coarse**2)
+                                       + area / m.h_coarse**2) + neck_triangles(cfg)
     pr = cfg.probe
     tri_wave = TRIANGLES_PER_H2 * area / m.h_wave**2 * (
         1 + WAVE_REFINED_SHARE / m.wave_bond_factor**2)
@@ -878,8 +916,8 @@ def estimated_sizes(cfg: RunConfig) -> dict[str, float]:
         "wave_steps": steps,
         "trace_bytes": 8.0 * 2 * pr.n_receivers * steps,
         "snapshot_bytes": 8.0 * wave_dofs * len(pr.snapshots_us),
-        "loading_bytes": BYTES_PER_DOF * DOFS_PER_TRIANGLE * tri_load,
-        "wave_bytes": BYTES_PER_DOF * wave_dofs,
+        "loading_bytes": LOADING_BYTES_PER_DOF * DOFS_PER_TRIANGLE * tri_load,
+        "wave_bytes": WAVE_BYTES_PER_DOF * wave_dofs,
     }
 
 
@@ -893,7 +931,7 @@ def _check_sizes(cfg: RunConfig) -> None:
     share = min(MEMORY_SHARE, cfg.loading.memory_share)
     _check(est["loading_bytes"] <= share * machine_memory_bytes(), "mesh.h_fine", m.h_fine,
            f"a loading mesh that fits in memory: about {est['loading_dofs']:.3g} P2 dofs, "
-           f"{_gib(est['loading_bytes'])} at {BYTES_PER_DOF:.0f} B a dof, against "
+           f"{_gib(est['loading_bytes'])} at {LOADING_BYTES_PER_DOF:.0f} B a dof, against "
            f"{share:.0%} of this machine's {_gib(machine_memory_bytes())} (coarser "
            "mesh.h_fine / h_coarse, a smaller cell, or a larger loading.memory_share)")
     _check(est["wave_bytes"] + est["trace_bytes"] + est["snapshot_bytes"] <= budget,

@@ -51,7 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import RunConfig, machine_memory_bytes, state_name, validate
+from .config import (LOADING_BYTES_PER_DOF, ConfigError, RunConfig, machine_memory_bytes,
+                     state_name, validate)
 from .freefem import EXIT_MEMORY_LIMIT
 from .store import (
     STRESS_SIGN,
@@ -1220,6 +1221,42 @@ RESUMABLE_EXITS = {EXIT_MEMORY_LIMIT: "stopped at its memory limit (loading.memo
                    -9: "killed (signal 9: the kernel's out-of-memory killer, or a kill -9)"}
 
 
+def check_loading_memory(cfg: RunConfig, run_dir: str | Path) -> float:
+    """Refuse a loading whose mesh needs more memory than its limit, before it starts.
+
+    The configuration's check (:func:`cemgran.config.estimated_sizes`) estimates the mesh;
+    this one counts the P2 dofs of the mesh the stage will load (``mesh/report.json``), at
+    :data:`cemgran.config.LOADING_BYTES_PER_DOF`. A loading that cannot fit would otherwise
+    run for hours and stop at its limit.
+
+    Returns
+    -------
+    float
+        The estimated resident memory of the loading program, MiB.
+
+    Raises
+    ------
+    ConfigError
+        On ``loading.memory_share``, with the mesh's dofs, the estimate and the limit.
+    """
+    report_path = Path(run_dir) / "mesh" / "report.json"
+    if not report_path.is_file():        # a mesh made outside the mesh stage: not counted
+        return 0.0
+    dofs = 2 * json.loads(report_path.read_text())["loading"]["p2_nodes"]
+    need = LOADING_BYTES_PER_DOF * dofs
+    share = cfg.loading.memory_share
+    limit = share * machine_memory_bytes()
+    if need > limit:
+        raise ConfigError("loading.memory_share", share,
+                          f"a limit above what the loading mesh needs: mesh/loading.msh has "
+                          f"{dofs / 1e6:.3g} M P2 dofs, about {need / 2**30:.3g} GiB at "
+                          f"{LOADING_BYTES_PER_DOF:.0f} B a dof, more than {share:.0%} of this "
+                          f"machine's {machine_memory_bytes() / 2**30:.3g} GiB "
+                          f"({limit / 2**30:.3g} GiB); a larger loading.memory_share, or a "
+                          "coarser mesh (mesh.h_fine, mesh.bond_elements_across)")
+    return need / 2**20
+
+
 def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
                progress: Callable[[dict], None] | None = None, tangent: str = "consistent",
                echo: Callable[[str], None] | None = None, **options) -> Path:
@@ -1253,6 +1290,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
     validate(cfg)
     run_dir = Path(out_dir)
     require_file(run_dir / "mesh" / "loading.msh", "cemgran mesh")
+    check_loading_memory(cfg, run_dir)
     work = run_dir / "loading"
     program, sha = render_program(cfg, run_dir, tangent=tangent, **options)
     stamp = work / "ckpt" / "program.sha256"

@@ -176,7 +176,7 @@ def test_the_memory_estimate_counts_the_mesh_the_waves_run_on():
 
 
 def test_a_loading_estimated_above_its_memory_limit_is_refused(monkeypatch):
-    """The paper loading (estimated from the configuration at 2.3 GiB) fits in half of a
+    """The paper loading (estimated from the configuration at 6.8 GiB) fits in half of a
     24-GiB machine, not in a twentieth of it: refused before any computation, naming the
     limit."""
     import cemgran.config as config

@@ -718,3 +718,30 @@ def test_a_resumed_loading_drops_the_states_and_probes_of_an_earlier_stop(tmp_pa
     assert adopt_stop_state(cfg, work) == "e0.0020-stop"
     assert (work / "states" / "e0.0020-stop" / "fields.txt").is_file()
     assert (work / "states" / "e0.0020" / "fields.txt").is_file()
+
+
+def test_a_loading_whose_mesh_exceeds_its_memory_limit_is_refused_before_it_runs(
+        tmp_path, monkeypatch):
+    """A mesh of 2 M P2 dofs needs 14 GiB at 7.5 kB a dof: past half of a 24-GiB machine
+    the stage refuses it, naming the limit, the dofs and the estimate, before any program
+    starts; at 0.7 of it the check passes and returns the estimate."""
+    import json
+
+    import cemgran.config as config
+    import cemgran.loading as loading
+    from cemgran.config import ConfigError
+
+    monkeypatch.setattr(config, "machine_memory_bytes", lambda: 24 * 2.0**30)
+    monkeypatch.setattr(loading, "machine_memory_bytes", lambda: 24 * 2.0**30)
+    (tmp_path / "mesh").mkdir()
+    (tmp_path / "mesh" / "loading.msh").write_text("")
+    (tmp_path / "mesh" / "report.json").write_text(
+        json.dumps({"loading": {"p2_nodes": 1_000_000}}))
+    cfg = preset("small")
+    with pytest.raises(ConfigError, match=r"loading\.memory_share = 0\.5 .*2 M P2 dofs, "
+                       r"about 14 GiB.*50% of this machine's 24 GiB"):
+        load_stage(cfg, tmp_path)
+    assert not (tmp_path / "loading").exists()
+    roomy = with_value(cfg, "loading.memory_share", 0.7)
+    assert loading.check_loading_memory(roomy, tmp_path) == pytest.approx(
+        7500 * 2e6 / 2**20)

@@ -202,6 +202,21 @@ def test_every_bond_has_the_elements_across_its_thinnest_section(small_run):
     assert min(_triangles_across(w, pk, j) for j in range(pk.n_bonds)) >= 1
 
 
+@pytest.mark.parametrize("across", [1.0, 4.0])
+def test_the_configuration_s_mesh_estimate_counts_the_elements_across_the_necks(tmp_path,
+                                                                                across):
+    """The loading mesh's P2 dofs estimated before any mesh exists are within 25 % of the
+    meshed ones, at 1 and at 4 elements across the necks (51.7k and 171k dofs on `small`):
+    the necks' refinement is most of the mesh at 4 across, a third of it at 1."""
+    from cemgran.config import estimated_sizes
+
+    cfg = with_value(preset("small"), "mesh.bond_elements_across", across)
+    pack_stage(cfg, tmp_path)
+    rep = mesh_stage(cfg, tmp_path)
+    meshed = 2 * rep["loading"]["p2_nodes"]
+    assert estimated_sizes(cfg)["loading_dofs"] == pytest.approx(meshed, rel=0.25)
+
+
 def _two_bead_packing(gap: float):
     from cemgran.packing import Packing
 
