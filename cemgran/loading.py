@@ -51,8 +51,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import (LOADING_BYTES_PER_DOF, ConfigError, RunConfig, machine_memory_bytes,
-                     state_name, validate)
+from .config import (
+    LOADING_BYTES_PER_DOF,
+    ConfigError,
+    RunConfig,
+    machine_memory_bytes,
+    state_name,
+    validate,
+)
 from .freefem import EXIT_MEMORY_LIMIT
 from .store import (
     STRESS_SIGN,
