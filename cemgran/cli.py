@@ -335,8 +335,10 @@ def cmd_ensemble(args) -> int:
     outcome = run_ensemble(ens, args.out, scheduler=args.scheduler, workers=args.workers,
                            resume=args.resume,
                            say=None if _verbosity else (lambda line: None))
+    stopped = (f"{len(outcome.stopped)} stopped from outside (--resume continues them), "
+               if outcome.stopped else "")
     print(f"members: {len(outcome.finished)} finished, {len(outcome.skipped)} finished "
-          f"before, {len(outcome.failed)} failed")
+          f"before, {stopped}{len(outcome.failed)} failed")
     for name, (stage, reason) in outcome.failed.items():
         print(f"  {name}: failed at stage {stage}: {reason}")
     print(f"report: {outcome.report}")

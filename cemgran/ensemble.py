@@ -600,6 +600,10 @@ class Outcome:
     ----------
     finished : list of str
         Members finished by this run.
+    stopped : list of str
+        Members whose loading was stopped from outside (its memory limit, a kill -9):
+        probed and reported as far as they reached; a resumed ensemble continues their
+        loading from its checkpoint.
     skipped : list of str
         Members found finished (not run again).
     failed : dict
@@ -609,6 +613,7 @@ class Outcome:
     """
 
     finished: list[str] = field(default_factory=list)
+    stopped: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failed: dict[str, tuple[str, str]] = field(default_factory=dict)
     report: Path | None = None
@@ -809,12 +814,25 @@ def _schedule(members: list[Member], root: Path, scheduler: str | None, workers:
             if fut.status == "finished":
                 r = fut.result()
                 ran = [k for k, v in r["stages"].items() if v == "ran"]
-                entry.update(status="finished", wall_s=r["wall_s"], host=r["host"],
-                             stage=None, reason=None, finished=round(time.time(), 1))
-                outcome.finished.append(m.name)
-                progress.member_ended(
-                    f"{m.name}: finished in {format_duration(r['wall_s'])} on {r['host']} "
-                    f"({'ran ' + ', '.join(ran) if ran else 'every stage cached'})")
+                stopped = [k for k, v in r["stages"].items() if v == "stopped"]
+                took = f"{format_duration(r['wall_s'])} on {r['host']}"
+                if stopped:
+                    # its report stands for what was reached; only a resume finishes it
+                    entry.update(status="stopped", wall_s=r["wall_s"], host=r["host"],
+                                 stage=stopped[0], reason="stopped from outside",
+                                 finished=round(time.time(), 1))
+                    outcome.stopped.append(m.name)
+                    progress.member_ended(
+                        f"{m.name}: its {stopped[0]} stage was stopped from outside, after "
+                        f"{took}; reported as far as it reached, and a resumed ensemble "
+                        "(--resume) continues it")
+                else:
+                    entry.update(status="finished", wall_s=r["wall_s"], host=r["host"],
+                                 stage=None, reason=None, finished=round(time.time(), 1))
+                    outcome.finished.append(m.name)
+                    progress.member_ended(
+                        f"{m.name}: finished in {took} "
+                        f"({'ran ' + ', '.join(ran) if ran else 'every stage cached'})")
             else:
                 stage, reason = _failure(m, fut.exception(), root)
                 entry.update(status="failed", stage=stage, reason=reason,

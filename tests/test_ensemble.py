@@ -322,6 +322,47 @@ def test_fake_ensemble_runs_reports_and_resumes(tmp_path, fake_members):
     assert any("5 of 6 members are finished already" in ln for ln in lines)
 
 
+def test_a_member_whose_loading_was_stopped_from_outside_is_said_so_and_resumed(
+        tmp_path, fake_members, monkeypatch):
+    """A member whose loading program is stopped at its memory limit is reported as far as
+    it reached, counted as stopped (not finished), and a resumed ensemble runs its loading
+    again, and only that member."""
+    from cemgran.loading import LoadingIncomplete
+
+    calls = fake_members
+    stage_of = pipeline._stage_function
+    fake_load = stage_of("load")
+
+    def load(cfg, out, **kw):
+        fake_load(cfg, out, **kw)
+        marker = out / "stopped-once"
+        if cfg.packing.seed == 2 and not marker.exists():
+            marker.write_text("")
+            with h5py.File(out / "loading.h5", "a") as f:
+                f.attrs.update(completed=0, resumable=1)
+            raise LoadingIncomplete(out / "loading.h5", 0.5 * cfg.loading.final_strain,
+                                    cfg.loading.final_strain, "stopped at its memory limit",
+                                    resumable=True)
+
+    monkeypatch.setattr(pipeline, "_stage_function",
+                        lambda name: load if name == "load" else stage_of(name))
+    ens = ensemble.define("block", seeds="1-2")
+    lines: list[str] = []
+    out = ensemble.run_ensemble(ens, tmp_path, workers=1, processes=False, say=lines.append)
+    stopped = next(m.name for m in ens.members() if m.seed == 2)
+    assert out.stopped == [stopped] and stopped not in out.finished and not out.failed
+    assert any(f"{stopped}: its load stage was stopped from outside" in ln
+               and "--resume" in ln for ln in lines)
+    assert ensemble.read_status(tmp_path)[stopped]["status"] == "stopped"
+    assert (tmp_path / "members" / stopped / "report" / "summary.json").is_file()
+
+    n = len(calls)
+    again = ensemble.run_ensemble(ens, tmp_path, workers=1, processes=False, resume=True,
+                                  say=lines.append)
+    assert again.finished == [stopped] and again.stopped == []
+    assert [c for c in calls[n:] if c[0] == "load"] == [("load", stopped)]
+
+
 def test_report_before_any_member_ran(tmp_path, capsys):
     ens = ensemble.define("block", seeds="1,3", sweep=["bonds.E_GPa=10"])
     ensemble.claim_ensemble(tmp_path, ens)
