@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 import pytest
 from lockholder import start_holder
+from processes import cmdline, freefem_pids_under
 
 from cemgran import ensemble, pipeline
 from cemgran.cli import main
@@ -410,31 +411,6 @@ def test_band_figures_draw_on_a_given_ax_without_pyplot():
 # ----------------------------------------------------------------------------- FreeFEM
 
 
-def _cmdline(pid: int) -> bytes:
-    """The command line of process ``pid``; empty once it has ended."""
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return b""
-
-
-def _freefem_under(root: Path) -> list[int]:
-    """PIDs of the FreeFem++ processes whose working directory is under ``root``."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            if "FreeFem++" not in (d / "comm").read_text() and \
-                    b"FreeFem++" not in (d / "cmdline").read_bytes():
-                continue
-            if str(root.resolve()) in os.readlink(d / "cwd"):
-                found.append(int(d.name))
-        except OSError:
-            continue
-    return found
-
-
 def _alive(pid: int) -> bool:
     import psutil
 
@@ -494,7 +470,7 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
         except queue.Empty:
             pass
     second = root / "members" / "seed1_timeout_s-900"
-    while not _freefem_under(second):
+    while not freefem_pids_under(second):
         assert time.monotonic() - t0 < 300, "".join(seen)
         time.sleep(0.05)
     # A program FreeFEM runs (not the version query of the files' provenance) has
@@ -502,7 +478,7 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
     programs = []
     while not programs:
         assert time.monotonic() - t0 < 300, "".join(seen)
-        programs = [p for p in _freefem_under(second) if b".edp" in _cmdline(p)]
+        programs = [p for p in freefem_pids_under(second) if b".edp" in cmdline(p)]
     env = dict(kv.split("=", 1) for kv in Path(f"/proc/{programs[0]}/environ")
                .read_text().split("\0") if "=" in kv)
     assert env["MALLOC_TRIM_THRESHOLD_"] == MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"]
@@ -513,10 +489,10 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
     proc.wait()
     # the workers and their FreeFEM programs end with the ensemble
     deadline = time.monotonic() + 20
-    while (_freefem_under(root) or any(w.is_running() and w.status() != "zombie"
+    while (freefem_pids_under(root) or any(w.is_running() and w.status() != "zombie"
                                        for w in workers)) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert _freefem_under(root) == []
+    assert freefem_pids_under(root) == []
     assert not [w for w in workers if w.is_running() and w.status() != "zombie"]
     assert not (second / "report" / "summary.json").exists()
 
@@ -527,7 +503,7 @@ def test_block_ensemble_killed_and_resumed(tmp_path, frozen_sources):
     def kill_a_worker():
         t = time.monotonic()
         while time.monotonic() - t < 200 and not killed:
-            for pid in _freefem_under(second):
+            for pid in freefem_pids_under(second):
                 with contextlib.suppress(psutil.Error):
                     worker = psutil.Process(pid).parent()
                     killed.update(freefem=pid, worker=worker.pid)
@@ -620,14 +596,14 @@ def test_small_ensemble_with_a_failure_a_kill_and_a_resume(tmp_path, frozen_sour
         assert proc.poll() is None
         assert time.monotonic() - t0 < 300
         time.sleep(0.1)
-    assert _freefem_under(third), "seed 3's loading ended before the kill"
+    assert freefem_pids_under(third), "seed 3's loading ended before the kill"
     workers = psutil.Process(proc.pid).children(recursive=True)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     deadline = time.monotonic() + 20
-    while _freefem_under(root) and time.monotonic() < deadline:
+    while freefem_pids_under(root) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert _freefem_under(root) == []
+    assert freefem_pids_under(root) == []
     assert not [w for w in workers if w.is_running() and w.status() != "zombie"]
     assert not (third / "report" / "summary.json").exists()
 

@@ -16,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 from meshfiles import msh22_to_savemesh
+from processes import freefem_pids_under
 
 from cemgran.config import preset, validate, with_value
 from cemgran.loading import (
@@ -120,18 +121,6 @@ def test_resume_after_kill_gives_the_same_curve(block_run, tmp_path):
                                    rtol=1e-10, atol=1e-14)
 
 
-def _freefem_in(directory: Path) -> int | None:
-    """The pid of the FreeFem++ process working in ``directory``, if any."""
-    for entry in Path("/proc").iterdir():
-        try:
-            if entry.name.isdigit() and "FreeFem" in (entry / "comm").read_text() \
-                    and Path(os.readlink(entry / "cwd")) == directory.resolve():
-                return int(entry.name)
-        except OSError:
-            continue
-    return None
-
-
 def test_a_loading_program_killed_keeps_what_it_reached_and_resumes(block_run, tmp_path):
     """FreeFEM killed by signal 9 (what the kernel's out-of-memory killer sends) while the
     loading runs: the stage ends as a stop, ``loading.h5`` holds the curve and states
@@ -157,9 +146,9 @@ def test_a_loading_program_killed_keeps_what_it_reached_and_resumes(block_run, t
     t0 = time.monotonic()
     while not target.is_file() and time.monotonic() - t0 < 120 and worker.is_alive():
         time.sleep(0.05)
-    pid = _freefem_in(d / "loading")
-    assert pid is not None, "no loading program to kill"
-    os.kill(pid, signal.SIGKILL)
+    pids = freefem_pids_under(d / "loading")
+    assert len(pids) == 1, f"not one loading program to kill: {pids}"
+    os.kill(pids[0], signal.SIGKILL)
     worker.join(60)
     assert len(raised) == 1 and isinstance(raised[0], LoadingIncomplete), raised
     exc = raised[0]
