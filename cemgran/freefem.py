@@ -620,8 +620,8 @@ def run(program: str | Path, args: Iterable[str] = (), timeout: float | None = N
                            "and was taken for hung", "\n".join(tail))
     if over_memory.is_set():
         raise FreeFemError(program, EXIT_MEMORY_LIMIT, None,
-                           f"held {peak_kib[0] / 2**20:.1f} GiB resident, more than its "
-                           f"limit of {memory_limit_mib / 1024:.1f} GiB", "\n".join(tail))
+                           f"held {peak_kib[0] / 2**20:.2f} GiB resident, more than its "
+                           f"limit of {memory_limit_mib / 1024:.2f} GiB", "\n".join(tail))
     if timed_out.is_set():
         raise FreeFemError(program, 124, None, f"timed out after {timeout:.0f} s",
                            "\n".join(tail))

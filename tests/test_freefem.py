@@ -229,8 +229,8 @@ def test_a_program_past_its_memory_limit_is_stopped_and_says_how_much_it_held(tm
                       "real t0 = clock(), s = 0; while (clock() - t0 < 30) s += a[1];\n")
     stats: dict = {}
     t0 = time.monotonic()
-    with pytest.raises(freefem.FreeFemError, match=r"held 0\.[2-4] GiB resident, more "
-                       r"than its limit of 0\.1 GiB") as err:
+    with pytest.raises(freefem.FreeFemError, match=r"held 0\.[2-4]\d GiB resident, more "
+                       r"than its limit of 0\.15 GiB") as err:
         freefem.run(hungry, timeout=120, stats=stats, memory_limit_mib=150)
     assert err.value.returncode == freefem.EXIT_MEMORY_LIMIT
     assert "memory limit" in str(err.value)
