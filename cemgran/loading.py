@@ -718,6 +718,19 @@ def states_kept_on_resume(cfg: RunConfig, run_dir: str | Path) -> list[str]:
             and (work / "states" / name / "mesh.msh").is_file()]
 
 
+def checkpoint_counts(work: Path, step: int) -> dict[str, int]:
+    """The counts a checkpoint carries (``edp/loading_io.idp``, ``WriteCheckpoint``): those
+    of the run up to its step, named as :func:`program_counts` names them.
+
+    A program stopped from outside prints no counts; the ones of the checkpoint a resume
+    goes on from are what its run has done for good.
+    """
+    header = (work / "ckpt" / f"step_{step}" / "state.txt").open().readline().split()
+    # step lcur wallMoved nRemesh sinceRemesh haveDu duScale nFactor nEroded erodedArea
+    return {"program_remeshes": int(header[3]), "program_factorisations": int(header[7]),
+            "program_eroded": int(header[8])}
+
+
 def latest_checkpoint(work: Path) -> int | None:
     """The last complete checkpoint step in ``work/ckpt`` (its state ends with END)."""
     best = None
@@ -1338,9 +1351,11 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         if (exc.returncode != EXIT_NO_CONVERGENCE and not resumable) or not curve.is_file() \
                 or len(read_curve(curve)["step"]) == 0:
             raise
+        counts = program_counts(exc.tail, "COUNTS")
         if resumable:
             # Stopped from outside: no stop state, the states and checkpoints reached stay.
             last = latest_checkpoint(work)
+            counts = checkpoint_counts(work, last) if last else {}
             said = f": {exc.message}" if exc.returncode == EXIT_MEMORY_LIMIT else ""
             reason = (f"the loading program was {RESUMABLE_EXITS[exc.returncode]}{said}; "
                       "a resumed run (--resume) goes on from "
@@ -1354,7 +1369,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
             stop_state = adopt_stop_state(cfg, work)
         reached = float(read_curve(curve)["strain"][-1])
         path = write_loading_h5(cfg, run_dir, sha, {
-            **program_counts(exc.tail, "COUNTS"),
+            **counts,
             "resumed_from_step": start if start else 0, "completed": 0,
             "stopped_at_strain": reached, "stop_reason": reason,
             "stop_state": stop_state or "", "resumable": int(resumable),
@@ -1407,6 +1422,7 @@ __all__ = ["LoadingIncomplete", "explain_stop", "oedometer_analytic", "damage_la
            "SolverSettings", "template_context", "load_stage", "read_curve", "read_state_fields",
            "state_file_strain",
            "write_loading_h5", "adopt_stop_state", "remove_stop_states", "program_counts",
+           "checkpoint_counts",
            "latest_checkpoint", "state_steps", "BRANCHES", "Cycle", "cycle_schedule",
            "program_step", "program_step_count", "step_branches", "bottom_states",
            "initial_modulus",

@@ -391,12 +391,7 @@ def _record_resources(out: Path, name: str, used: StageResources,
         table.pop(UNFINISHED, None)
     total = used
     if resumed and earlier:
-        parts = [StageResources(**e) for e in earlier] + [used]
-        total = StageResources(
-            wall_s=sum(p.wall_s for p in parts), cpu_s=sum(p.cpu_s for p in parts),
-            peak_tree_mib=max(p.peak_tree_mib for p in parts),
-            peak_process_mib=max(p.peak_process_mib for p in parts),
-            samples=sum(p.samples for p in parts))
+        total = StageResources.combined([StageResources(**e) for e in earlier] + [used])
     attempts = 1 + (len(earlier) if resumed else 0)
     table[name] = {**total.as_dict(), "attempts": attempts, "finished": round(time.time(), 1)}
     atomic_write_text(out / "resources.json", json.dumps(table, indent=2) + "\n")

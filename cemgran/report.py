@@ -411,11 +411,25 @@ def summary(cfg: RunConfig, out: Path, analysis: dict) -> dict:
 
 def stage_resources(out: Path) -> dict[str, dict]:
     """What each stage of the run cost when it last ran (``DIR/resources.json``, written
-    by the pipeline as each stage ends: the report's own stage is not in it yet)."""
-    from .pipeline import STAGE_NAMES, read_resources
+    by the pipeline as each stage ends: the report's own stage is not in it yet). A stage
+    not finished (a loading stopped from outside, which a resume continues) counts its
+    attempts so far, with ``unfinished`` true."""
+    from .pipeline import STAGE_NAMES, UNFINISHED, read_resources
+    from .resources import StageResources
 
     table = read_resources(out)
-    return {n: table[n] for n in STAGE_NAMES if n in table and n != "report"}
+    pending = table.get(UNFINISHED, {})
+    costs = {}
+    for n in STAGE_NAMES:
+        if n == "report":
+            continue
+        if n in table:
+            costs[n] = table[n]
+        elif pending.get(n):
+            parts = [StageResources(**a) for a in pending[n]]
+            costs[n] = {**StageResources.combined(parts).as_dict(), "attempts": len(parts),
+                        "unfinished": True}
+    return costs
 
 
 def resources_markdown(resources: dict[str, dict]) -> str:
@@ -436,6 +450,8 @@ def resources_markdown(resources: dict[str, dict]) -> str:
     for name, r in resources.items():
         n = r.get("attempts", 1)
         label = f"{name} ({n} attempts)" if n > 1 else name
+        if r.get("unfinished"):
+            label = f"{name} (not finished: {n} attempt{'s' if n > 1 else ''} so far)"
         lines.append(f"| {label} | {format_duration(r['wall_s'])} | "
                      f"{format_duration(r['cpu_s'])} | {format_mib(r['peak_tree_mib'])} | "
                      f"{format_mib(r['peak_process_mib'])} |")

@@ -134,6 +134,15 @@ class StageResources:
     def as_dict(self) -> dict:
         return {k: round(v, 2) if isinstance(v, float) else v for k, v in asdict(self).items()}
 
+    @classmethod
+    def combined(cls, parts: list[StageResources]) -> StageResources:
+        """Several attempts of one stage as one: times and samples summed, peaks the
+        largest."""
+        return cls(wall_s=sum(p.wall_s for p in parts), cpu_s=sum(p.cpu_s for p in parts),
+                   peak_tree_mib=max(p.peak_tree_mib for p in parts),
+                   peak_process_mib=max(p.peak_process_mib for p in parts),
+                   samples=sum(p.samples for p in parts))
+
 
 def _cpu_seconds() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF)

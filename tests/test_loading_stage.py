@@ -159,6 +159,11 @@ def test_a_loading_program_killed_keeps_what_it_reached_and_resumes(block_run, t
         assert f.attrs["stopped_at_strain"] == pytest.approx(exc.strain)
         assert "initial" in f["states"] and "e0.0600" not in f["states"]
         assert len(f["curve/step"]) >= 25
+        # no counts printed: those of the checkpoint the resume goes on from, no more than
+        # the uninterrupted run's
+        with h5py.File(path0) as g:
+            for key in ("program_eroded", "program_remeshes", "program_factorisations"):
+                assert 0 <= f.attrs[key] <= g.attrs[key], key
     path = load_stage(cfg, d, resume=True)
     with h5py.File(path) as f, h5py.File(path0) as g:
         assert f.attrs["completed"] == 1 and f.attrs["resumed_from_step"] >= 25

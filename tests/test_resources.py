@@ -257,3 +257,36 @@ def test_an_attempt_killed_without_a_word_is_counted_to_its_last_record(tmp_path
     assert res["pack"]["attempts"] == 1 and pipeline.UNFINISHED not in res
     assert not record.exists()
     assert "load: an earlier attempt ended without a word" in (tmp_path / "run.log").read_text()
+
+
+def test_a_loading_stopped_from_outside_is_in_the_report_s_costs(tmp_path, monkeypatch):
+    """A loading stopped at its memory limit is not a finished stage, but what it cost is
+    the run's cost: the report's table shows its attempt, marked not finished, and counts
+    it in the total."""
+    from cemgran.loading import LoadingIncomplete
+
+    def work(name, out, kw):
+        if name == "load":
+            time.sleep(0.5)
+            raise LoadingIncomplete(out / "loading.h5", 0.001, 0.0158, "stopped at its "
+                                    "memory limit", resumable=True)
+        if name == "report":
+            from cemgran.report import resources_markdown, stage_resources
+
+            (out / "report").mkdir(exist_ok=True)
+            (out / "report" / "resources.md").write_text(
+                resources_markdown(stage_resources(out)))
+
+    rep = fake_pipeline(tmp_path, monkeypatch, work)
+    pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
+    assert "load" not in pipeline.read_resources(tmp_path)          # not finished
+    md = (tmp_path / "report" / "resources.md").read_text()
+    row = next(ln for ln in md.splitlines() if ln.startswith("| load "))
+    assert row.startswith("| load (not finished: 1 attempt so far) | 0.5s")
+    from cemgran.progress import format_duration
+    from cemgran.report import stage_resources
+
+    costs = stage_resources(tmp_path)
+    assert costs["load"]["unfinished"] and costs["load"]["wall_s"] >= 0.5
+    total = format_duration(sum(r["wall_s"] for r in costs.values()))
+    assert f"| **all** | {total} |" in md
