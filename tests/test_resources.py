@@ -109,6 +109,14 @@ def fake_pipeline(tmp_path, monkeypatch, work):
     return Reporter(tmp_path / "run.log", stream=None)
 
 
+def _write_cost_table(out):
+    """What the report stage writes of the run's costs, as report/resources.md."""
+    from cemgran.report import resources_markdown, stage_resources
+
+    (out / "report").mkdir(exist_ok=True)
+    (out / "report" / "resources.md").write_text(resources_markdown(stage_resources(out)))
+
+
 def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, monkeypatch):
     big = int(own_mib()) + 120
 
@@ -116,11 +124,7 @@ def test_the_pipeline_records_each_stage_and_the_report_shows_them(tmp_path, mon
         if name == "load":               # a loading larger than the driver, for a while
             hold(big, 0.5).wait()
         if name == "report":
-            from cemgran.report import resources_markdown, stage_resources
-
-            (out / "report").mkdir(exist_ok=True)
-            (out / "report" / "resources.md").write_text(
-                resources_markdown(stage_resources(out)))
+            _write_cost_table(out)
 
     rep = fake_pipeline(tmp_path, monkeypatch, work)
     pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
@@ -271,11 +275,7 @@ def test_a_loading_stopped_from_outside_is_in_the_report_s_costs(tmp_path, monke
             raise LoadingIncomplete(out / "loading.h5", 0.001, 0.0158, "stopped at its "
                                     "memory limit", resumable=True)
         if name == "report":
-            from cemgran.report import resources_markdown, stage_resources
-
-            (out / "report").mkdir(exist_ok=True)
-            (out / "report" / "resources.md").write_text(
-                resources_markdown(stage_resources(out)))
+            _write_cost_table(out)
 
     rep = fake_pipeline(tmp_path, monkeypatch, work)
     pipeline.run_pipeline(load_config("small"), tmp_path, reporter=rep)
