@@ -809,6 +809,83 @@ def bond_area_ratios(st: StateFields, packed_area: np.ndarray) -> np.ndarray:
         return np.where(packed_area > 0, meshed / packed_area, np.nan)
 
 
+CROSSING_DEPTH_MM = 1e-5
+"""Depth past another body's surface from which a free-surface vertex of a stored state
+counts as crossing that body, mm (10 nm: far above the round-off of the states'
+coordinates). The body contact keeps surfaces 1 µm apart and its penalty closes that by
+0.05 µm under 100 MPa, so a vertex inside another body is one the contact did not hold;
+the mesher and bamg then refuse that state's mesh ("the boundary is crossing")."""
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A free-surface vertex of a stored state inside another body.
+
+    Attributes
+    ----------
+    region, other : int
+        The vertex's region (body) and the one it lies in (beads 1–N, bond j
+        ``BOND_TAG0 + j``).
+    x, y : float
+        The vertex, mm.
+    depth : float
+        Its distance to the nearest edge of the triangle it lies in, mm.
+    """
+
+    region: int
+    other: int
+    x: float
+    y: float
+    depth: float
+
+
+def body_crossings(st: StateFields, min_depth: float = CROSSING_DEPTH_MM) -> list[Crossing]:
+    """The free-surface vertices (``vertex_label`` 6) of a state that lie inside a
+    triangle of another region, deeper than ``min_depth`` (mm), deepest first: one per
+    vertex, in the triangle it lies deepest in."""
+    from scipy.spatial import cKDTree
+
+    from .meshing import triangle_signed_areas
+
+    tri, xy = st.triangles, st.vertices
+    owner = np.full(len(xy), -1, dtype=np.int64)
+    for c in range(3):
+        owner[tri[:, c]] = st.region
+    surface = np.flatnonzero(st.vertex_label == 6)
+    if len(surface) == 0 or len(tri) == 0:
+        return []
+    corners = xy[tri]                                       # (nt, 3, 2)
+    centre = corners.mean(axis=1)
+    reach = np.linalg.norm(corners - centre[:, None, :], axis=2).max(axis=1)
+    near = cKDTree(centre).query_ball_point(xy[surface], r=float(reach.max()))
+    v = np.repeat(surface, [len(n) for n in near])
+    k = np.fromiter((j for n in near for j in n), dtype=np.int64, count=len(v))
+    keep = ((st.region[k] != owner[v]) & np.all(tri[k] != v[:, None], axis=1)
+            & (np.linalg.norm(xy[v] - centre[k], axis=1) <= reach[k]))
+    v, k = v[keep], k[keep]
+    # barycentric coordinates of v in triangle k; the distance to the edge opposite corner
+    # i is lambda_i times the height on that edge, 2A / |edge|
+    a, b, c = corners[k, 0], corners[k, 1], corners[k, 2]
+    area2 = 2 * triangle_signed_areas(xy, tri[k])
+    def twice_area(p, q, r):
+        return (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (r[:, 0] - p[:, 0]) * (q[:, 1] - p[:, 1])
+
+    q = xy[v]
+    lam = np.stack([twice_area(q, b, c), twice_area(a, q, c), twice_area(a, b, q)],
+                   axis=1) / area2[:, None]
+    edge = np.stack([np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1),
+                     np.linalg.norm(b - a, axis=1)], axis=1)
+    depth = (lam * np.abs(area2)[:, None] / edge).min(axis=1)
+    hit = depth > min_depth
+    best: dict[int, tuple[float, int]] = {}
+    for vi, ki, d in zip(v[hit], k[hit], depth[hit]):
+        if d > best.get(vi, (0.0, -1))[0]:
+            best[vi] = (float(d), int(ki))
+    found = [Crossing(int(owner[vi]), int(st.region[ki]), float(xy[vi, 0]), float(xy[vi, 1]),
+                      d) for vi, (d, ki) in best.items()]
+    return sorted(found, key=lambda c: -c.depth)
+
+
 def adopt_stop_state(cfg: RunConfig, work: Path) -> str | None:
     """Make the state a stopped loading program wrote (``DIR/loading/stop_state``) one of
     its states, ``states/e<strain>-stop``, so that it is probed and measured like the
@@ -1115,6 +1192,13 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                 set_units(h["bond_area_ratio"], "1",
                           long_name="meshed area of each bond over its packed area")
                 h.attrs["crushed_bonds"] = int(np.sum(ratio < CRUSHED_BOND_AREA))
+            crossings = body_crossings(st)
+            h.attrs["crossing_vertices"] = len(crossings)
+            if crossings:
+                deepest = crossings[0]
+                h.attrs["crossing_regions"] = [deepest.region, deepest.other]
+                h.attrs["crossing_at_mm"] = [deepest.x, deepest.y]
+                h.attrs["crossing_depth_mm"] = deepest.depth
             vtu = write_vtu(work / "states" / name / "state.vtu", st)
             # Relative to the run directory: the attribute survives a copy of the run.
             h.attrs["vtu"] = vtu.relative_to(run_dir).as_posix()

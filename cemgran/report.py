@@ -261,9 +261,10 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
         eroded = erosion_record(f)
         contacts = contact_record(f)
         crushed = crush_record(f)
+        crossed = crossing_record(f)
     return {"completed": done, "strain_reached": reached,
             "final_strain": cfg.loading.final_strain, "reason": reason, **eroded, **contacts,
-            **crushed}
+            **crushed, **crossed}
 
 
 def crush_record(f: h5py.File) -> dict:
@@ -305,6 +306,50 @@ def crush_markdown(status: dict) -> str:
     text += (f"; the most crushed, bond {status['most_crushed_bond']}, covers "
              f"{100 * status['most_crushed_ratio']:.0f} % of its packed area")
     return text + ".\n\n"
+
+
+def crossing_record(f: h5py.File) -> dict:
+    """Bodies crossing at the stored states (:func:`cemgran.loading.body_crossings`), from
+    ``loading.h5``: ``{strain_first_crossing, crossing_state, crossing_vertices,
+    crossing_regions, crossing_at_mm, crossing_depth_mm}``, of the first state (by load
+    step) with a free-surface vertex inside another body and its deepest one; every
+    value None where no state has one, or the states do not say."""
+    out = dict.fromkeys(("strain_first_crossing", "crossing_state", "crossing_vertices",
+                         "crossing_regions", "crossing_at_mm", "crossing_depth_mm"))
+    states = sorted((int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
+                    for name, g in f["states"].items()
+                    if int(g.attrs.get("crossing_vertices", 0)) > 0) if "states" in f else []
+    if states:
+        _, strain, name, g = states[0]
+        out.update(strain_first_crossing=strain, crossing_state=name,
+                   crossing_vertices=int(g.attrs["crossing_vertices"]),
+                   crossing_regions=[int(r) for r in g.attrs["crossing_regions"]],
+                   crossing_at_mm=[float(c) for c in g.attrs["crossing_at_mm"]],
+                   crossing_depth_mm=float(g.attrs["crossing_depth_mm"]))
+    return out
+
+
+def body_name(region: int) -> str:
+    """A region as the report and the stop reasons name it: bead i (region i + 1), bond
+    j (region BOND_TAG0 + j)."""
+    from .meshing import BOND_TAG0
+
+    return f"bond {region - BOND_TAG0}" if region >= BOND_TAG0 else f"bead {region - 1}"
+
+
+def crossing_markdown(status: dict) -> str:
+    """One paragraph on bodies crossing (:func:`crossing_record`) for ``summary.md``; ""
+    where none do."""
+    if status.get("crossing_state") is None:
+        return ""
+    a, b = status["crossing_regions"]
+    x, y = status["crossing_at_mm"]
+    return (f"**Bodies cross** from the state {status['crossing_state']} on (ε = "
+            f"{100 * status['strain_first_crossing']:.2f} %): {status['crossing_vertices']} "
+            f"free-surface vertices lie inside another body, which the body contact should "
+            f"prevent; the deepest, of {body_name(a)}, lies "
+            f"{1e3 * status['crossing_depth_mm']:.2f} µm inside {body_name(b)} at "
+            f"({x:.3f}, {y:.3f}) mm; bamg refuses to re-mesh such a state (error 1100).\n\n")
 
 
 def erosion_record(f: h5py.File) -> dict:
@@ -519,7 +564,8 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             f"{ls['eroded_area_mm2']:.3g} mm² in all, from ε = "
             f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
             "`loading.h5`).\n\n"), 1)
-    md = md.replace("\n\n", "\n\n" + contacts_markdown(ls) + crush_markdown(ls), 1)
+    md = md.replace("\n\n", "\n\n" + contacts_markdown(ls) + crush_markdown(ls)
+                    + crossing_markdown(ls), 1)
     md += "\n" + states_markdown(analysis)
     if text := shear_markdown(analysis):
         md += "\n" + text + "\n"

@@ -295,6 +295,8 @@ def test_a_stored_state_labels_its_boundary_vertices_and_measures_its_bonds(tmp_
         first = f["states/initial/bond_area_ratio"][...]
         assert first.shape == (1,) and abs(first[0] - 1) < 0.02, first
         assert 0.9 < st["bond_area_ratio"][0] <= first[0] and st.attrs["crushed_bonds"] == 0
+        # the contact holds: no free-surface vertex of any state inside another body
+        assert all(g.attrs["crossing_vertices"] == 0 for g in f["states"].values())
     assert set(np.unique(lab)) == {0, 1, 3, 4, 5, 6}   # no bead is cut by the right wall
     assert np.abs(xy[lab == 1, 1]).max() < 1e-9                  # bottom wall, held
     assert np.abs(xy[lab == 4, 0]).max() < 1e-9                  # left wall, held

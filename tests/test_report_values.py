@@ -9,6 +9,8 @@ from cemgran.config import load_config
 from cemgran.report import (
     contact_record,
     contacts_markdown,
+    crossing_markdown,
+    crossing_record,
     crush_markdown,
     crush_record,
     loading_status,
@@ -84,3 +86,29 @@ def test_crushed_bonds_are_counted_from_the_states(tmp_path):
     write_curve(tmp_path / "old.h5", [0.0, 1e-3], [0, 0], [0.77] * 2, [1.0] * 2)
     with h5py.File(tmp_path / "old.h5") as f:
         assert crush_markdown(crush_record(f)) == ""
+
+
+def test_bodies_crossing_are_reported_from_the_first_state_that_has_them(tmp_path):
+    """States out of step order: the first by load step with a vertex inside another body
+    (1.2 %) is reported, with its deepest vertex, named as the stop reasons name bodies."""
+    write_curve(tmp_path / "loading.h5", [0.0, 1e-3], [0, 0], [0.77] * 2, [1.0] * 2)
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        for name, step, strain, n in (("e0.0140", 70, 0.014, 3), ("initial", 0, 0.0, 0),
+                                      ("e0.0120", 60, 0.012, 2)):
+            g = f.create_group(f"states/{name}")
+            g.attrs.update(step=step, strain=strain, crossing_vertices=n)
+            if n:
+                g.attrs.update(crossing_regions=[131, 100764], crossing_at_mm=[22.27, 5.4],
+                               crossing_depth_mm=1e-3 * n)
+        rec = crossing_record(f)
+    assert rec == {"strain_first_crossing": 0.012, "crossing_state": "e0.0120",
+                   "crossing_vertices": 2, "crossing_regions": [131, 100764],
+                   "crossing_at_mm": [22.27, 5.4], "crossing_depth_mm": 2e-3}
+    text = crossing_markdown(rec)
+    assert "from the state e0.0120 on (ε = 1.20 %): 2 free-surface vertices" in text
+    assert "the deepest, of bead 130, lies 2.00 µm inside bond 763 at (22.270, 5.400)" in text
+    assert loading_status(load_config("small"), tmp_path)["crossing_state"] == "e0.0120"
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        for name in ("e0.0120", "e0.0140"):
+            f[f"states/{name}"].attrs["crossing_vertices"] = 0
+        assert crossing_markdown(crossing_record(f)) == ""
