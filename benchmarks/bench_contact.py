@@ -15,18 +15,16 @@ pass/fail test.
 
 from __future__ import annotations
 
-import argparse
 import re
-import shutil
 import statistics
 import sys
 import tempfile
 from pathlib import Path
 
-from stored_state import state_mesh
+from stored_state import parsed_state, program_directory, state_parser
 
 from cemgran.config import load_config
-from cemgran.freefem import EDP_DIR, run, write_pref
+from cemgran.freefem import run
 
 PROGRAM = """load "MUMPS_seq"
 load "gmsh"
@@ -60,24 +58,18 @@ for (int k = 0; k < {repeat}; ++k) {{
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir", type=Path, nargs="?",
-                    help="a paper-scale run directory (without one: nothing to do)")
-    ap.add_argument("--state", default="e0.0120")
+    ap = state_parser(__doc__, "e0.0120")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--displace", type=float, default=0.0,
                     help="amplitude (mm) of a displacement applied to the state first")
-    a = ap.parse_args(argv)
-    mesh = state_mesh(__file__, a.run_dir, a.state)
+    a, mesh, missing = parsed_state(__file__, ap, argv)
     if mesh is None:
-        return 0 if a.run_dir is None else 2
+        return missing
     cfg = load_config(None, path=a.run_dir / "config.toml")
     kpen = cfg.beads.E / cfg.mesh.h_fine        # the loading stage's default penalty
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        for lib in ("contact.idp", "mesh_file.idp"):
-            shutil.copy(EDP_DIR / lib, work / lib)
-        write_pref(work)
+        program_directory(work, ("contact.idp", "mesh_file.idp"))
         prog = work / "bench_contact.edp"
         prog.write_text(PROGRAM.format(mesh=mesh.resolve(), kpen=kpen, width=cfg.cell.width,
                                        height=cfg.cell.height, repeat=a.repeat,
