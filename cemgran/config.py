@@ -775,7 +775,7 @@ RUN_NAME_RE = re.compile(r"[A-Za-z0-9._-]{1,64}")
 # The largest integer any key takes (HDF5 attributes and FreeFEM's integers are 64-bit).
 MAX_INT = 2**63 - 1
 # Resident memory of a loading program per P2 dof of its initial mesh, bytes: `paper` on
-# seed 1 held 7.6 GiB by 1.52 % (1.09 M dofs at the start, 1.24 M after its re-meshes, the
+# seed 1 held 7.6 GiB by 1.52 % (1.11 M dofs at the start, 1.24 M after its re-meshes, the
 # contact pairs and MUMPS's fill of the loaded tangent), seed 4 7.7 GiB by 1.54 %.
 LOADING_BYTES_PER_DOF = 7500.0
 # Memory of a wave program per P2 dof of its mesh, bytes: a `paper` probe held 3.3 GiB on
