@@ -814,25 +814,22 @@ def _schedule(members: list[Member], root: Path, scheduler: str | None, workers:
             if fut.status == "finished":
                 r = fut.result()
                 ran = [k for k, v in r["stages"].items() if v == "ran"]
-                stopped = [k for k, v in r["stages"].items() if v == "stopped"]
+                stage = next((k for k, v in r["stages"].items() if v == "stopped"), None)
                 took = f"{format_duration(r['wall_s'])} on {r['host']}"
-                if stopped:
-                    # its report stands for what was reached; only a resume finishes it
-                    entry.update(status="stopped", wall_s=r["wall_s"], host=r["host"],
-                                 stage=stopped[0], reason="stopped from outside",
-                                 finished=round(time.time(), 1))
-                    outcome.stopped.append(m.name)
-                    progress.member_ended(
-                        f"{m.name}: its {stopped[0]} stage was stopped from outside, after "
-                        f"{took}; reported as far as it reached, and a resumed ensemble "
-                        "(--resume) continues it")
+                # a stopped member's report stands for what was reached; a resume finishes it
+                entry.update(status="stopped" if stage else "finished", wall_s=r["wall_s"],
+                             host=r["host"], stage=stage,
+                             reason="stopped from outside" if stage else None,
+                             finished=round(time.time(), 1))
+                (outcome.stopped if stage else outcome.finished).append(m.name)
+                if stage:
+                    said = (f"its {stage} stage was stopped from outside, after {took}; "
+                            "reported as far as it reached, and a resumed ensemble "
+                            "(--resume) continues it")
                 else:
-                    entry.update(status="finished", wall_s=r["wall_s"], host=r["host"],
-                                 stage=None, reason=None, finished=round(time.time(), 1))
-                    outcome.finished.append(m.name)
-                    progress.member_ended(
-                        f"{m.name}: finished in {took} "
-                        f"({'ran ' + ', '.join(ran) if ran else 'every stage cached'})")
+                    said = (f"finished in {took} "
+                            f"({'ran ' + ', '.join(ran) if ran else 'every stage cached'})")
+                progress.member_ended(f"{m.name}: {said}")
             else:
                 stage, reason = _failure(m, fut.exception(), root)
                 entry.update(status="failed", stage=stage, reason=reason,

@@ -845,8 +845,6 @@ def body_crossings(st: StateFields, min_depth: float = CROSSING_DEPTH_MM) -> lis
     vertex, in the triangle it lies deepest in."""
     from scipy.spatial import cKDTree
 
-    from .meshing import triangle_signed_areas
-
     tri, xy = st.triangles, st.vertices
     owner = np.full(len(xy), -1, dtype=np.int64)
     for c in range(3):
@@ -865,11 +863,11 @@ def body_crossings(st: StateFields, min_depth: float = CROSSING_DEPTH_MM) -> lis
     v, k = v[keep], k[keep]
     # barycentric coordinates of v in triangle k; the distance to the edge opposite corner
     # i is lambda_i times the height on that edge, 2A / |edge|
-    a, b, c = corners[k, 0], corners[k, 1], corners[k, 2]
-    area2 = 2 * triangle_signed_areas(xy, tri[k])
     def twice_area(p, q, r):
         return (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (r[:, 0] - p[:, 0]) * (q[:, 1] - p[:, 1])
 
+    a, b, c = corners[k, 0], corners[k, 1], corners[k, 2]
+    area2 = twice_area(a, b, c)
     q = xy[v]
     lam = np.stack([twice_area(q, b, c), twice_area(a, q, c), twice_area(a, b, q)],
                    axis=1) / area2[:, None]
@@ -1273,6 +1271,8 @@ def explain_stop(reason: str, packing_file: str | Path | None,
     tag = int(m.group(1))
     import h5py
 
+    from .meshing import region_name
+
     with h5py.File(packing_file, "r") as f:
         if tag >= BOND_TAG0 and "bonds/pair" in f:
             j = tag - BOND_TAG0
@@ -1286,7 +1286,7 @@ def explain_stop(reason: str, packing_file: str | Path | None,
             if state:
                 what += f"; at the stop {state}"
         elif 1 <= tag <= len(f["beads/radius"]):
-            what = f"bead {tag - 1}"
+            what = region_name(tag)
         else:
             return reason
     where = ("the triangle the move inverts is in" if "distorted mesh" in reason
@@ -1435,7 +1435,6 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
         if (exc.returncode != EXIT_NO_CONVERGENCE and not resumable) or not curve.is_file() \
                 or len(read_curve(curve)["step"]) == 0:
             raise
-        counts = program_counts(exc.tail, "COUNTS")
         if resumable:
             # Stopped from outside: no stop state, the states and checkpoints reached stay.
             last = latest_checkpoint(work)
@@ -1451,6 +1450,7 @@ def load_stage(cfg: RunConfig, out_dir: str | Path, resume: bool = False,
             reason = explain_stop(reason, run_dir / "packing.h5",
                                   work / STOP_STATE_DIR / "fields.txt")
             stop_state = adopt_stop_state(cfg, work)
+            counts = program_counts(exc.tail, "COUNTS")
         reached = float(read_curve(curve)["strain"][-1])
         path = write_loading_h5(cfg, run_dir, sha, {
             **counts,

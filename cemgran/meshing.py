@@ -61,6 +61,12 @@ WALL_TAGS = {"bottom": 1, "right": 2, "top": 3, "left": 4}
 INTERFACE_TAG = 5
 FREE_TAG = 6
 
+
+def region_name(region: int) -> str:
+    """A region as the report and the stop reasons name it: bead i (region i + 1), bond
+    j (region BOND_TAG0 + j)."""
+    return f"bond {region - BOND_TAG0}" if region >= BOND_TAG0 else f"bead {region - 1}"
+
 MENISCUS_ARC = 0.5
 """A bond's meniscus has ``n_across`` elements (at least 2) per this arc (rad). The chords of the
 concave menisci add their segments to the bond: meshed at ``mesh.h_fine`` alone (menisci

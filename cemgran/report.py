@@ -329,17 +329,11 @@ def crossing_record(f: h5py.File) -> dict:
     return out
 
 
-def body_name(region: int) -> str:
-    """A region as the report and the stop reasons name it: bead i (region i + 1), bond
-    j (region BOND_TAG0 + j)."""
-    from .meshing import BOND_TAG0
-
-    return f"bond {region - BOND_TAG0}" if region >= BOND_TAG0 else f"bead {region - 1}"
-
-
 def crossing_markdown(status: dict) -> str:
     """One paragraph on bodies crossing (:func:`crossing_record`) for ``summary.md``; ""
     where none do."""
+    from .meshing import region_name
+
     if status.get("crossing_state") is None:
         return ""
     a, b = status["crossing_regions"]
@@ -347,8 +341,8 @@ def crossing_markdown(status: dict) -> str:
     return (f"**Bodies cross** from the state {status['crossing_state']} on (ε = "
             f"{100 * status['strain_first_crossing']:.2f} %): {status['crossing_vertices']} "
             f"free-surface vertices lie inside another body, which the body contact should "
-            f"prevent; the deepest, of {body_name(a)}, lies "
-            f"{1e3 * status['crossing_depth_mm']:.2f} µm inside {body_name(b)} at "
+            f"prevent; the deepest, of {region_name(a)}, lies "
+            f"{1e3 * status['crossing_depth_mm']:.2f} µm inside {region_name(b)} at "
             f"({x:.3f}, {y:.3f}) mm; bamg refuses to re-mesh such a state (error 1100).\n\n")
 
 
