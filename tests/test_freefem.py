@@ -1,5 +1,6 @@
 """FreeFEM runner: the pref fix, rendering, progress, errors with their line."""
 
+import re
 import shutil
 import time
 from pathlib import Path
@@ -229,9 +230,12 @@ def test_a_program_past_its_memory_limit_is_stopped_and_says_how_much_it_held(tm
                       "real t0 = clock(), s = 0; while (clock() - t0 < 30) s += a[1];\n")
     stats: dict = {}
     t0 = time.monotonic()
-    with pytest.raises(freefem.FreeFemError, match=r"held 0\.[2-4]\d GiB resident, more "
-                       r"than its limit of 0\.15 GiB") as err:
+    with pytest.raises(freefem.FreeFemError, match=r"more than its limit of 0\.15 GiB") as err:
         freefem.run(hungry, timeout=120, stats=stats, memory_limit_mib=150)
+    # what it held when the watcher looked: past the limit, at most the 400 MB it touches
+    # (on a busy machine the watcher can catch it just past the limit)
+    held = float(re.search(r"held (\d+\.\d\d) GiB resident", str(err.value)).group(1))
+    assert 150 / 1024 <= held + 0.005 and held <= 0.4
     assert err.value.returncode == freefem.EXIT_MEMORY_LIMIT
     assert "memory limit" in str(err.value)
     assert 150 < stats["peak_resident_mib"] < 500
