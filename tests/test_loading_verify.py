@@ -8,7 +8,7 @@
 ``edp/verify_contact_vertex.edp``: a wedge's tip in an L's reflex corner;
 ``edp/verify_mesh_file.edp``: meshes savemesh refuses or truncates, written and read back exactly;
 ``edp/verify_transfer.edp``: the re-mesh transfer's L2 projection against interpolation;
-``edp/verify_free_surface_remesh.edp``: the re-mesh splits free-surface edges on their polygon;
+``edp/verify_surface_size.edp``: the re-mesh's size at the free surface it keeps;
 ``edp/verify_erosion.edp``: the erosion of crushed cement on a bead | bond | bead strip.
 """
 
@@ -434,22 +434,19 @@ def test_the_l2_transfer_keeps_a_rough_fields_moments_where_interpolation_does_n
             assert got[tag + q + "_l2"] < got[tag + q + "_ip"] / 3
 
 
-def test_the_remesh_splits_free_surface_edges_on_their_polygon_and_keeps_every_area(tmp_path):
-    # A free surface of 10 edges, re-meshed to a quarter of their length (the paper's
-    # refinement ratio). Kept as required edges they cannot be split and the triangles on
-    # them are slivers (measured least quality 0.044). Split on their own polygon
-    # (thetamax = 0, remesh.idp) they follow the size, every old vertex stays, the new ones
-    # lie on the old edges and both regions keep their areas; bamg's default curved
-    # reconstruction moves the surface by about 1e-3 instead.
-    prog = _program(tmp_path, "verify_free_surface_remesh.edp")
-    run(prog, args=["-out", "free_surface_remesh.txt"], timeout=60)
-    got = _key_values((tmp_path / "free_surface_remesh.txt").read_text().split())
-    assert got["kept_n6"] == 10 and got["kept_qmin"] < 0.1
-    assert got["split_n6"] >= 40 and got["split_max6"] < 1.5 * 0.025
-    assert got["split_lost"] == 0 and got["split_off"] < 1e-12 and got["split_area"] < 1e-12
-    assert got["split_qmin"] > 0.5
-    assert got["split_n5"] == got["kept_n5"] == 4
-    assert got["smooth_off"] > 1e-4 and got["smooth_area"] > 1e-4
+def test_the_remesh_size_at_a_kept_free_surface_avoids_slivers(tmp_path):
+    # A rectangle whose free surface (10 edges of 0.1, kept by adaptmesh) is re-meshed
+    # with an interior size a quarter of those edges. FreeSurfaceSize gives the edges'
+    # length at their vertices and nothing elsewhere; without it as a floor the triangles
+    # on the kept edges are slivers (measured least quality 0.089), with it they are
+    # well shaped (0.69).
+    prog = _program(tmp_path, "verify_surface_size.edp")
+    run(prog, args=["-out", "surface_size.txt"], timeout=60)
+    got = _key_values((tmp_path / "surface_size.txt").read_text().split())
+    assert got["size_err"] < 1e-12 and got["size_off"] == 0
+    assert got["kept_plain"] == got["kept_floor"] == 10
+    assert got["qmin_floor"] > 0.5
+    assert got["qmin_plain"] < 0.2
 
 
 def test_erosion_removes_crushed_cement_and_what_it_leaves_detached_and_nothing_else(tmp_path):

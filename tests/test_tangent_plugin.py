@@ -99,10 +99,10 @@ def _load_both_ways(tmp_path, final_strain=None, **options):
 def test_the_loading_gives_the_same_curve_through_erosions(tmp_path):
     """The squeezed bond eroded (each erosion a new topology, so a new varf): the plugin's
     curve is FreeFEM's forms' to round-off, with the same factorisations, every one after
-    the first of a topology a refill. Loaded to 2 %, through the three erosions of its last
-    step (7 triangles in all) and before the crushed rim of the next step, whose erosion
-    the cap refuses."""
-    p, v = _load_both_ways(tmp_path, final_strain=0.02, body_contact=False)
+    the first of a topology a refill. Loaded to 2.6 %, past the erosion at 2.108 % and
+    before the halvings of the squeezed rim from 2.7 % on, where round-off decides how
+    many factorisations a step's stop takes."""
+    p, v = _load_both_ways(tmp_path, final_strain=0.026, body_contact=False)
     assert p["completed"] and v["completed"]
     assert p["eroded"] > 0 and p["eroded"] == v["eroded"]
     np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
@@ -126,8 +126,8 @@ def test_the_loading_gives_the_same_curve_with_body_contacts(tmp_path):
     np.testing.assert_array_equal(p["contacts"], v["contacts"])
     np.testing.assert_allclose(p["stress"], v["stress"], rtol=1e-10, atol=1e-10)
     assert p["completed"] == v["completed"]
-    # the same factorisations, but for an attempt that does not converge and is cut
-    # (measured: two in step 28), which round-off can end an iteration sooner (512
-    # against 514)
-    assert abs(p["factorisations"] - v["factorisations"]) <= 0.01 * v["factorisations"]
+    # the same factorisations; in a step that stops (measured: at 2.238 %, its halvings
+    # not converging) round-off can end an attempt an iteration sooner (428 against 430)
+    assert abs(p["factorisations"] - v["factorisations"]) <= (
+        0 if p["completed"] else 0.01 * v["factorisations"])
     assert p["tangent_refills"] > 10 * p["tangent_varfs"]
