@@ -27,7 +27,9 @@ renders it, runs it through :func:`cemgran.freefem.run`, parses what it writes a
 ``contact/first_step, bodies``
     the pairs of bodies (region tags: beads from 1, bonds from 100001) that came into
     contact, each once, from its first step; the root attributes ``contact_body_pairs``
-    (how many) and ``contact_bead_pairs`` (of them, bead against bead).
+    (how many), ``contact_bead_pairs`` (of them, bead against bead) and, with the run's
+    ``packing.h5``, ``contact_own_bead_pairs`` (a bond against one of its own beads: its
+    free surface folded onto that bead).
 
 Every dataset with a unit has a ``units`` attribute (``"1"``: a dimensionless fraction);
 the root attribute ``stress_sign`` says the convention (``"tension positive"``).
@@ -1013,6 +1015,33 @@ def read_contact_bodies(path: Path, last_step: int) -> np.ndarray:
     return np.array(rows, dtype=np.int64).reshape(-1, 3)
 
 
+def own_bead_contacts(bodies: np.ndarray, bond_pairs: np.ndarray, bond_tag0: int) -> int:
+    """How many pairs of bodies in contact are a bond and one of its own two beads.
+
+    Such a contact is the bond's free surface folded onto its bead next to their
+    interface (cement squeezed out of the neck); a bond against a third bead, or two
+    beads, is a contact through the packing.
+
+    Parameters
+    ----------
+    bodies : ndarray (n, 2) or (n, 3)
+        Region tags of the pairs (the last two columns; :func:`read_contact_bodies`'s rows
+        or ``contact/bodies``): beads from 1, bonds from ``bond_tag0``.
+    bond_pairs : ndarray (M, 2)
+        The 0-based bead indices each bond joins (``packing.h5`` ``bonds/pair``).
+    bond_tag0 : int
+        Region tag of the first bond.
+    """
+    tags = np.asarray(bodies, dtype=np.int64)[:, -2:]
+    lo, hi = tags.min(axis=1), tags.max(axis=1)
+    bond = hi - bond_tag0
+    # one bead and one bond, the bond known to the packing
+    mixed = (lo < bond_tag0) & (hi >= bond_tag0) & (bond < len(bond_pairs))
+    bead = lo[mixed] - 1
+    ends = np.asarray(bond_pairs, dtype=np.int64)[bond[mixed]]
+    return int(((ends[:, 0] == bead) | (ends[:, 1] == bead)).sum())
+
+
 def truncate_contact_bodies(path: Path, last_step: int) -> None:
     """Keep the lines of ``path`` of steps <= ``last_step`` (before a resume from that
     step's checkpoint: the resumed run writes the pairs of the later steps again)."""
@@ -1060,13 +1089,15 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         return np.concatenate([[first], curve[name]])
 
     area0 = cfg.cell.width * cfg.cell.height
-    packed_bond_area = None
+    packed_bond_area = bond_pairs = None
     if (run_dir / "packing.h5").is_file():
         import h5py
 
         with h5py.File(run_dir / "packing.h5", "r") as pk:
             if "bonds/area" in pk:
                 packed_bond_area = pk["bonds/area"][...]
+            if "bonds/pair" in pk:
+                bond_pairs = pk["bonds/pair"][...]
     bead0 = curve["bead_area"][0] if len(curve["bead_area"]) else 0.0
     pf0 = bead0 / area0 if cfg.packing.kind != "block" else 0.0
     stress = col("stress")
@@ -1142,6 +1173,8 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
         bond_tag0 = int(_labels(run_dir).get("bond_tag0", BOND_TAG0))
         f.attrs["contact_body_pairs"] = len(bodies)
         f.attrs["contact_bead_pairs"] = int((bodies[:, 1:] < bond_tag0).all(axis=1).sum())
+        if bond_pairs is not None:
+            f.attrs["contact_own_bead_pairs"] = own_bead_contacts(bodies, bond_pairs, bond_tag0)
         sg = f.create_group("states")
         stored = [(step, name, s, False) for step, name, s in state_steps(cfg)]
         # A cycle's bottom is stored at the strain it reached (from its fields.txt).

@@ -364,11 +364,12 @@ def erosion_record(f: h5py.File) -> dict:
 def contact_record(f: h5py.File) -> dict:
     """The body-to-body contacts of the loading, from ``loading.h5``:
     ``{body_contacts_max, steps_with_body_contacts, strain_first_body_contact,
-    contact_body_pairs, contact_bead_pairs}``: the most pairs of contact points active at
-    once, in how many steps any was, from which strain (the curve), and how many pairs of
-    bodies ever touched, of them how many bead against bead (the ``contact/`` group; None in
-    a file written before it existed). The sample is meant to need none: the paper reports
-    no new contact between grains."""
+    contact_body_pairs, contact_bead_pairs, contact_own_bead_pairs}``: the most pairs of
+    contact points active at once, in how many steps any was, from which strain (the
+    curve), and how many pairs of bodies ever touched, of them how many bead against bead
+    and how many a bond against one of its own beads (the ``contact/`` group; None in a
+    file written before it existed, or without the packing). The sample is meant to need
+    none: the paper reports no new contact between grains."""
     n = np.nan_to_num(f["curve/body_contacts"][:]) if "body_contacts" in f["curve"] \
         else np.zeros(0)
     strain = f["curve/strain"][-len(n):] if len(n) else np.zeros(0)
@@ -377,7 +378,7 @@ def contact_record(f: h5py.File) -> dict:
             "steps_with_body_contacts": int(len(hit)),
             "strain_first_body_contact": float(strain[hit[0]]) if len(hit) else None,
             **{k: int(f.attrs[k]) if k in f.attrs else None
-               for k in ("contact_body_pairs", "contact_bead_pairs")}}
+               for k in ("contact_body_pairs", "contact_bead_pairs", "contact_own_bead_pairs")}}
 
 
 def contacts_markdown(status: dict) -> str:
@@ -390,8 +391,14 @@ def contacts_markdown(status: dict) -> str:
     elif pairs == 0:
         text = "Body-to-body contact: no two bodies touched during the loading"
     else:
+        own = status.get("contact_own_bead_pairs")
+        parts = [f"{beads} bead against bead"]
+        if own is not None:
+            parts.append(f"{own} a bond against one of its own beads (its free surface "
+                         f"folded onto that bead)")
+        parts.append("the others a bond against a third bead or a bond")
         text = (f"Body-to-body contact: {pairs} pairs of bodies touched during the loading "
-                f"({beads} bead against bead, the others a bond against a bead or a bond)")
+                f"({', '.join(parts)})")
     if first is not None:
         text += (f", from ε = {100 * first:.3f} % on, at most "
                  f"{status.get('body_contacts_max', 0)} contact points at once")

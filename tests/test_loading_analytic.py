@@ -15,6 +15,7 @@ from cemgran.loading import (
     initial_modulus,
     latest_checkpoint,
     oedometer_analytic,
+    own_bead_contacts,
     read_contact_bodies,
     read_curve,
     render_program,
@@ -254,6 +255,19 @@ def test_the_contact_pairs_of_bodies_are_counted_once_from_their_first_step(tmp_
     # before a resume from step 10: the lines of the steps after it go
     truncate_contact_bodies(path, 10)
     assert path.read_text() == "3 7 100012\n8 7 12\n"
+
+
+def test_a_bond_against_its_own_bead_is_told_from_a_contact_through_the_packing():
+    """Bond 100002 joins beads 3 and 5 (0-based 2 and 4): its contacts with beads 3 and 5
+    are its own, with bead 4 a third bead's; bead against bead and bond against bond are
+    neither, and neither is a tag past the packing's bonds."""
+    pairs = np.array([[0, 1], [2, 4]])
+    rows = np.array([[1, 3, 100002], [2, 100002, 5], [3, 4, 100002], [4, 3, 5],
+                     [5, 100001, 100002], [6, 1, 100001], [7, 3, 100009]])
+    assert own_bead_contacts(rows, pairs, 100001) == 3         # 3-100002, 5-100002, 1-100001
+    assert own_bead_contacts(rows[:, 1:], pairs, 100001) == 3  # contact/bodies' two columns
+    assert own_bead_contacts(rows[2:5], pairs, 100001) == 0
+    assert own_bead_contacts(np.zeros((0, 2)), pairs, 100001) == 0
 
 
 def test_the_step_control_library_ships_beside_the_program(tmp_path):

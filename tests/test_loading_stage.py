@@ -466,11 +466,13 @@ def test_body_contact_carries_the_squeezed_bond_further(tmp_path):
         pairs = {tuple(int(t) for t in b) for b in f["contact/bodies"][:]}
         first = f["contact/first_step"][:]
         n_pairs, n_bead_pairs = f.attrs["contact_body_pairs"], f.attrs["contact_bead_pairs"]
+        n_own = f.attrs["contact_own_bead_pairs"]
     assert contacts.max() > 0, "the cement should have come into contact with a bead"
     # the pairs of bodies that came into contact: the bond (100001) with one or both of
     # its beads (1, 2), each once; the beads themselves never meet through the bond
     assert pairs and pairs <= {(1, 100001), (2, 100001)}
     assert n_pairs == len(pairs) == len(first) and n_bead_pairs == 0
+    assert n_own == n_pairs          # every one the bond folded onto its own bead
     # first met at the end of an accepted increment: no later than the first step whose
     # last increment ends with a pair active
     assert 1 <= first.min() <= steps[np.argmax(contacts > 0)]

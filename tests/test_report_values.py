@@ -48,7 +48,8 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
         rec = contact_record(f)
     assert rec == {"body_contacts_max": 5, "steps_with_body_contacts": 2,
                    "strain_first_body_contact": 2e-3, "contact_body_pairs": None,
-                   "contact_bead_pairs": None}      # no contact/ group: not recorded
+                   "contact_bead_pairs": None,      # no contact/ group: not recorded
+                   "contact_own_bead_pairs": None}
     assert "were not recorded" in contacts_markdown(rec)
     assert "no two bodies touched" in contacts_markdown(dict(rec, contact_body_pairs=0))
     with h5py.File(tmp_path / "loading.h5", "a") as f:
@@ -59,6 +60,11 @@ def test_body_contacts_are_counted_from_the_curve(tmp_path):
     text = contacts_markdown(status)
     assert "4 pairs of bodies" in text and "1 bead against bead" in text
     assert "from ε = 0.200 %" in text and "at most 5 contact points" in text
+    assert "its own beads" not in text          # not recorded: not claimed
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        f.attrs["contact_own_bead_pairs"] = 2
+    text = contacts_markdown(loading_status(load_config("small"), tmp_path))
+    assert "2 a bond against one of its own beads" in text
 
 
 def test_crushed_bonds_are_counted_from_the_states(tmp_path):
