@@ -18,7 +18,9 @@ renders it, runs it through :func:`cemgran.freefem.run`, parses what it writes a
     ``docs/cycles.md``): the rows with ``branch == 0`` are the monotonic curve;
 ``states/<name>``
     the deformed mesh with its regions, P1dc damage, plastic strain and stress, and the
-    damage integral of every bond; beside it ``DIR/loading/states/<name>/{mesh.msh,
+    damage integral of every bond; the attributes ``crossing_vertices`` (free-surface
+    vertices inside another body, :func:`body_crossings`) and ``junctions_folded``,
+    ``junction_void_min_deg`` (:func:`junction_void_angles`); beside it ``DIR/loading/states/<name>/{mesh.msh,
     damage.txt}`` (the wave stage's input) and a binary ``state.vtu`` for ParaView, all
     of them in the series ``DIR/loading/states.pvd`` (time = the strain). Each has the
     attributes ``branch`` and ``cycle`` of its step; with ``loading.cycle_bottom_states``
@@ -819,6 +821,30 @@ coordinates). The body contact keeps surfaces 1 µm apart and its penalty closes
 the mesher and bamg then refuse that state's mesh ("the boundary is crossing")."""
 
 
+FOLDED_JUNCTION_DEG = 90.0
+"""Void angle at a bead/bond junction below which a stored state counts the junction as
+folded, degrees. The packed menisci leave their beads with voids of 144–147° (30° of
+cement wedge on a bead); under 90° the bond's free surface has turned by more than 50°
+about the junction, towards its bead, where the cement squeezed out of the neck spreads
+along the bead and the body contact starts to hold the two."""
+
+
+def junction_void_angles(st: StateFields) -> np.ndarray:
+    """The angle of the void at every junction of a bead's interface with its bond's free
+    surface (an interface vertex, ``vertex_label`` 5, that the material does not surround),
+    degrees: 360° less the angles of the triangles at it. Walls' vertices are left out."""
+    xy, tri = st.vertices, st.triangles
+    total = np.zeros(len(xy))
+    for c in range(3):
+        u = xy[tri[:, (c + 1) % 3]] - xy[tri[:, c]]
+        v = xy[tri[:, (c + 2) % 3]] - xy[tri[:, c]]
+        # the angle at corner c, from its cross and dot products (no arccos rounding)
+        np.add.at(total, tri[:, c], np.abs(np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
+                                                      (u * v).sum(axis=1))))
+    void = 360.0 - np.degrees(total[st.vertex_label == 5])
+    return void[void > 1e-6]           # an inner interface vertex: 360° to round-off
+
+
 @dataclass(frozen=True)
 class Crossing:
     """A free-surface vertex of a stored state inside another body.
@@ -1223,6 +1249,9 @@ def write_loading_h5(cfg: RunConfig, run_dir: Path, program_hash: str,
                 set_units(h["bond_area_ratio"], "1",
                           long_name="meshed area of each bond over its packed area")
                 h.attrs["crushed_bonds"] = int(np.sum(ratio < CRUSHED_BOND_AREA))
+            voids = junction_void_angles(st)
+            h.attrs["junctions_folded"] = int(np.sum(voids < FOLDED_JUNCTION_DEG))
+            h.attrs["junction_void_min_deg"] = float(voids.min()) if len(voids) else np.nan
             crossings = body_crossings(st)
             h.attrs["crossing_vertices"] = len(crossings)
             if crossings:

@@ -262,9 +262,10 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
         contacts = contact_record(f)
         crushed = crush_record(f)
         crossed = crossing_record(f)
+        folded = fold_record(f)
     return {"completed": done, "strain_reached": reached,
             "final_strain": cfg.loading.final_strain, "reason": reason, **eroded, **contacts,
-            **crushed, **crossed}
+            **crushed, **crossed, **folded}
 
 
 def crush_record(f: h5py.File) -> dict:
@@ -344,6 +345,44 @@ def crossing_markdown(status: dict) -> str:
             f"prevent; the deepest, of {region_name(a)}, lies "
             f"{1e3 * status['crossing_depth_mm']:.2f} µm inside {region_name(b)} at "
             f"({x:.3f}, {y:.3f}) mm; bamg refuses to re-mesh such a state (error 1100).\n\n")
+
+
+def fold_record(f: h5py.File) -> dict:
+    """Bonds folded onto their beads at the stored states
+    (:func:`cemgran.loading.junction_void_angles`), from ``loading.h5``:
+    ``{strain_first_fold, fold_state, junctions_folded_last, junction_void_min_deg}``: the
+    first state (by load step) with a junction under
+    :data:`cemgran.loading.FOLDED_JUNCTION_DEG`, and the last state's count and least
+    angle; every value None where the states do not say."""
+    out = dict.fromkeys(("strain_first_fold", "fold_state", "junctions_folded_last",
+                         "junction_void_min_deg"))
+    states = sorted((int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
+                    for name, g in f["states"].items()
+                    if "junctions_folded" in g.attrs) if "states" in f else []
+    if not states:
+        return out
+    g = states[-1][3]
+    out.update(junctions_folded_last=int(g.attrs["junctions_folded"]),
+               junction_void_min_deg=float(g.attrs["junction_void_min_deg"]))
+    folded = [st for st in states if int(st[3].attrs["junctions_folded"]) > 0]
+    if folded:
+        out.update(strain_first_fold=folded[0][1], fold_state=folded[0][2])
+    return out
+
+
+def fold_markdown(status: dict) -> str:
+    """One paragraph on bonds folded onto their beads (:func:`fold_record`) for
+    ``summary.md``; "" where none is."""
+    from .loading import FOLDED_JUNCTION_DEG
+
+    if status.get("fold_state") is None:
+        return ""
+    return (f"**Bonds fold onto their beads** from the state {status['fold_state']} on (ε = "
+            f"{100 * status['strain_first_fold']:.2f} %): at the last stored state "
+            f"{status['junctions_folded_last']} junctions of a bond's free surface with its "
+            f"bead enclose less than {FOLDED_JUNCTION_DEG:.0f}° of void (the least "
+            f"{status['junction_void_min_deg']:.1f}°, against 144–147° as packed): cement "
+            f"squeezed out of the neck lies along the bead.\n\n")
 
 
 def erosion_record(f: h5py.File) -> dict:
@@ -566,7 +605,7 @@ def report_stage(cfg: RunConfig, out: str | Path, reporter=None) -> Path:
             f"{100 * ls['strain_first_erosion']:.3f} % on (`curve/eroded_area` of "
             "`loading.h5`).\n\n"), 1)
     md = md.replace("\n\n", "\n\n" + contacts_markdown(ls) + crush_markdown(ls)
-                    + crossing_markdown(ls), 1)
+                    + crossing_markdown(ls) + fold_markdown(ls), 1)
     md += "\n" + states_markdown(analysis)
     if text := shear_markdown(analysis):
         md += "\n" + text + "\n"

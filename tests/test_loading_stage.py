@@ -297,6 +297,10 @@ def test_a_stored_state_labels_its_boundary_vertices_and_measures_its_bonds(tmp_
         assert 0.9 < st["bond_area_ratio"][0] <= first[0] and st.attrs["crushed_bonds"] == 0
         # the contact holds: no free-surface vertex of any state inside another body
         assert all(g.attrs["crossing_vertices"] == 0 for g in f["states"].values())
+        # the bond's four junctions with its beads keep their voids at 0.4 %: none folded
+        for g in (f["states/initial"], st):
+            assert g.attrs["junctions_folded"] == 0
+            assert 90 < g.attrs["junction_void_min_deg"] < 180, g.attrs["junction_void_min_deg"]
     assert set(np.unique(lab)) == {0, 1, 3, 4, 5, 6}   # no bead is cut by the right wall
     assert np.abs(xy[lab == 1, 1]).max() < 1e-9                  # bottom wall, held
     assert np.abs(xy[lab == 4, 0]).max() < 1e-9                  # left wall, held

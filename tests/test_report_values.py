@@ -13,6 +13,8 @@ from cemgran.report import (
     crossing_record,
     crush_markdown,
     crush_record,
+    fold_markdown,
+    fold_record,
     loading_status,
     wave_modulus,
 )
@@ -118,3 +120,32 @@ def test_bodies_crossing_are_reported_from_the_first_state_that_has_them(tmp_pat
         for name in ("e0.0120", "e0.0140"):
             f[f"states/{name}"].attrs["crossing_vertices"] = 0
         assert crossing_markdown(crossing_record(f)) == ""
+
+
+def test_folded_bonds_are_reported_from_the_first_state_that_has_them(tmp_path):
+    """States out of step order: the first by load step with a junction under 90° (0.54 %)
+    names where folding starts; the count and least angle are the last state's."""
+    write_curve(tmp_path / "loading.h5", [0.0, 1e-3], [0, 0], [0.77] * 2, [1.0] * 2)
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        for name, step, strain, n, least in (("e0.0065", 33, 0.0064, 118, 4.8),
+                                             ("initial", 0, 0.0, 0, 143.6),
+                                             ("e0.0054", 27, 0.0054, 39, 5.0),
+                                             ("e0.0040", 20, 0.004, 0, 112.7)):
+            g = f.create_group(f"states/{name}")
+            g.attrs.update(step=step, strain=strain, junctions_folded=n,
+                           junction_void_min_deg=least)
+        rec = fold_record(f)
+    assert rec == {"strain_first_fold": 0.0054, "fold_state": "e0.0054",
+                   "junctions_folded_last": 118, "junction_void_min_deg": 4.8}
+    text = fold_markdown(rec)
+    assert "from the state e0.0054 on (ε = 0.54 %)" in text
+    assert "118 junctions" in text and "the least 4.8°" in text
+    assert loading_status(load_config("small"), tmp_path)["fold_state"] == "e0.0054"
+    with h5py.File(tmp_path / "loading.h5", "a") as f:
+        for name in ("e0.0054", "e0.0065"):
+            f[f"states/{name}"].attrs["junctions_folded"] = 0
+        assert fold_markdown(fold_record(f)) == ""
+    # states written before the count say nothing
+    write_curve(tmp_path / "old.h5", [0.0, 1e-3], [0, 0], [0.77] * 2, [1.0] * 2)
+    with h5py.File(tmp_path / "old.h5") as f:
+        assert fold_record(f)["junctions_folded_last"] is None
