@@ -20,11 +20,12 @@ renders it, runs it through :func:`cemgran.freefem.run`, parses what it writes a
     the deformed mesh with its regions, P1dc damage, plastic strain and stress, and the
     damage integral of every bond; the attributes ``crossing_vertices`` (free-surface
     vertices inside another body, :func:`body_crossings`) and ``junctions_folded``,
-    ``junction_void_min_deg`` (:func:`junction_void_angles`); beside it ``DIR/loading/states/<name>/{mesh.msh,
-    damage.txt}`` (the wave stage's input) and a binary ``state.vtu`` for ParaView, all
-    of them in the series ``DIR/loading/states.pvd`` (time = the strain). Each has the
-    attributes ``branch`` and ``cycle`` of its step; with ``loading.cycle_bottom_states``
-    the bottom of a cycle is stored too, as ``<state>-bottom`` at the strain it reached;
+    ``junction_void_min_deg`` (:func:`junction_void_angles`); beside it
+    ``DIR/loading/states/<name>/{mesh.msh, damage.txt}`` (the wave stage's input) and a
+    binary ``state.vtu`` for ParaView, all of them in the series
+    ``DIR/loading/states.pvd`` (time = the strain). Each has the attributes ``branch``
+    and ``cycle`` of its step; with ``loading.cycle_bottom_states`` the bottom of a cycle
+    is stored too, as ``<state>-bottom`` at the strain it reached;
 
 ``contact/first_step, bodies``
     the pairs of bodies (region tags: beads from 1, bonds from 100001) that came into
