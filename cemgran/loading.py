@@ -824,10 +824,11 @@ the mesher and bamg then refuse that state's mesh ("the boundary is crossing")."
 
 FOLDED_JUNCTION_DEG = 90.0
 """Void angle at a bead/bond junction below which a stored state counts the junction as
-folded, degrees. The packed menisci leave their beads with voids of 144–147° (30° of
-cement wedge on a bead); under 90° the bond's free surface has turned by more than 50°
-about the junction, towards its bead, where the cement squeezed out of the neck spreads
-along the bead and the body contact starts to hold the two."""
+folded, degrees. The packed menisci leave their beads with voids of 144–147° (at the
+default ``packing.bond_contact_angle`` of 30°; 134–138° at 40°); under 90° the bond's
+free surface has turned by some 50° or more about the junction, towards its bead, where
+the cement squeezed out of the neck spreads along the bead and the body contact starts
+to hold the two."""
 
 
 def junction_void_angles(st: StateFields) -> np.ndarray:

@@ -268,6 +268,16 @@ def loading_status(cfg: RunConfig, out: Path) -> dict:
             **crushed, **crossed, **folded}
 
 
+def _states_by_step(f: h5py.File, has) -> list[tuple[int, float, str, h5py.Group]]:
+    """The stored states of ``loading.h5`` for which ``has(group)`` holds, as
+    ``(step, strain, name, group)`` in load-step order (then strain, then name)."""
+    if "states" not in f:
+        return []
+    states = [(int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
+              for name, g in f["states"].items() if has(g)]
+    return sorted(states, key=lambda t: t[:3])
+
+
 def crush_record(f: h5py.File) -> dict:
     """The crushed bonds of the stored states (meshed area below
     :data:`cemgran.loading.CRUSHED_BOND_AREA` of the packed one), from ``loading.h5``:
@@ -276,12 +286,9 @@ def crush_record(f: h5py.File) -> dict:
     every value None in a file whose states carry no ``bond_area_ratio``."""
     out = dict.fromkeys(("crushed_bonds_last", "crushed_state_last", "strain_first_crushed",
                          "most_crushed_bond", "most_crushed_ratio"))
-    states = [(int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
-              for name, g in f["states"].items() if "bond_area_ratio" in g] \
-        if "states" in f else []
+    states = _states_by_step(f, lambda g: "bond_area_ratio" in g)
     if not states:
         return out
-    states.sort(key=lambda t: (t[0], t[1]))
     _, _, name, g = states[-1]
     ratio = g["bond_area_ratio"][...]
     j = int(np.nanargmin(ratio))
@@ -317,9 +324,7 @@ def crossing_record(f: h5py.File) -> dict:
     value None where no state has one, or the states do not say."""
     out = dict.fromkeys(("strain_first_crossing", "crossing_state", "crossing_vertices",
                          "crossing_regions", "crossing_at_mm", "crossing_depth_mm"))
-    states = sorted((int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
-                    for name, g in f["states"].items()
-                    if int(g.attrs.get("crossing_vertices", 0)) > 0) if "states" in f else []
+    states = _states_by_step(f, lambda g: int(g.attrs.get("crossing_vertices", 0)) > 0)
     if states:
         _, strain, name, g = states[0]
         out.update(strain_first_crossing=strain, crossing_state=name,
@@ -356,9 +361,7 @@ def fold_record(f: h5py.File) -> dict:
     angle; every value None where the states do not say."""
     out = dict.fromkeys(("strain_first_fold", "fold_state", "junctions_folded_last",
                          "junction_void_min_deg"))
-    states = sorted((int(g.attrs.get("step", 0)), float(g.attrs["strain"]), name, g)
-                    for name, g in f["states"].items()
-                    if "junctions_folded" in g.attrs) if "states" in f else []
+    states = _states_by_step(f, lambda g: "junctions_folded" in g.attrs)
     if not states:
         return out
     g = states[-1][3]
